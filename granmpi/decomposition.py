@@ -1,0 +1,202 @@
+"""Particle ownership: one global order along a space-filling curve, ghosts.
+
+Particles are numbered along a Morton (Z-order) curve over cells of the box, so
+that a contiguous range of global indices is a spatially compact domain. Rank r
+of P owns the balanced contiguous range ``ownership_range(N, P, r)``; the
+distributed matrices of later stages use the same ownership (3 rows per
+particle). The order depends only on positions and a tie-breaking identity, never
+on the number of ranks.
+
+A :class:`Halo` holds the ghosts of a rank: copies of the particles of other
+ranks within a cutoff of its own, refreshed with one ``Alltoallv``.
+"""
+
+import numpy as np
+from mpi4py import MPI
+
+__all__ = [
+    "ownership_range",
+    "morton_keys",
+    "wrap",
+    "sfc_order",
+    "Halo",
+    "reorder",
+    "max_ranks",
+]
+
+_BITS = 21  # bits per dimension in a 63-bit Morton key
+
+
+def ownership_range(n_global, size, rank):
+    """The contiguous range [lo, hi) of global indices that a rank owns."""
+    return (n_global * rank) // size, (n_global * (rank + 1)) // size
+
+
+def wrap(x, box):
+    """Positions wrapped into the periodic box [0, L) in every dimension."""
+    w = x - box * np.floor(x / box)
+    return np.where(w >= box, w - box, w)
+
+
+def _spread_bits(v):
+    v = v.astype(np.uint64) & np.uint64(0x1FFFFF)
+    v = (v | (v << np.uint64(32))) & np.uint64(0x1F00000000FFFF)
+    v = (v | (v << np.uint64(16))) & np.uint64(0x1F0000FF0000FF)
+    v = (v | (v << np.uint64(8))) & np.uint64(0x100F00F00F00F00F)
+    v = (v | (v << np.uint64(4))) & np.uint64(0x10C30C30C30C30C3)
+    v = (v | (v << np.uint64(2))) & np.uint64(0x1249249249249249)
+    return v
+
+
+def morton_keys(x, box, cell):
+    """Morton keys of the cells (side about ``cell``) holding positions ``x``."""
+    ncell = np.maximum(1, np.floor(box / cell)).astype(np.int64)
+    if np.any(ncell >= 2**_BITS):
+        raise ValueError("box too large for 21-bit Morton keys")
+    c = np.floor(wrap(x, box) / box * ncell).astype(np.int64)
+    c = np.minimum(c, ncell - 1)
+    return (_spread_bits(c[:, 0]) << np.uint64(2)) | (_spread_bits(c[:, 1]) << np.uint64(1)) | _spread_bits(c[:, 2])
+
+
+def sfc_order(x, box, tiebreak, cell=1.0):
+    """Permutation that sorts particles along the curve, ties by ``tiebreak``."""
+    return np.lexsort((tiebreak, morton_keys(x, box, cell)))
+
+
+def max_ranks(box, cell):
+    """The largest rank count whose domains are each at least one cell."""
+    return int(np.prod(np.maximum(1, np.floor(box / cell))))
+
+
+def _allgatherv(comm, local):
+    local = np.ascontiguousarray(local)
+    counts = np.array(comm.allgather(local.shape[0]), dtype=np.int64)
+    width = int(np.prod(local.shape[1:], dtype=np.int64))
+    out = np.empty((int(counts.sum()),) + local.shape[1:], dtype=local.dtype)
+    mpitype = MPI._typedict[local.dtype.char]
+    comm.Allgatherv(local, [out, counts * width, _displs(counts) * width, mpitype])
+    return out, counts
+
+
+def _displs(counts):
+    d = np.zeros_like(counts)
+    np.cumsum(counts[:-1], out=d[1:])
+    return d
+
+
+def reorder(comm, gid, arrays, x, box, keep=None, cell=1.0):
+    """Renumber particles along the curve of positions ``x``; rebalance.
+
+    ``gid`` are the current global indices of the local particles, ``arrays``
+    per-particle arrays (positions among them) to carry along, ``keep`` a mask
+    of particles to keep (removed particles leave the numbering). Returns the
+    new global indices of the particles this rank owns afterwards (a
+    contiguous range), the carried arrays in that order, and the new total.
+    The result is independent of the rank count: the order is decided on
+    identical gathered keys.
+    """
+    if keep is None:
+        keep = np.ones(len(gid), dtype=bool)
+    keys = morton_keys(x[keep], box, cell).astype(np.int64)
+    gathered, counts = _allgatherv(comm, np.stack([keys, gid[keep]], axis=1))
+    order = np.lexsort((gathered[:, 1], gathered[:, 0]))
+    n_new = len(order)
+    new_index = np.empty(n_new, dtype=np.int64)
+    new_index[order] = np.arange(n_new)
+    start = int(_displs(counts)[comm.Get_rank()])
+    new_gid = new_index[start:start + int(counts[comm.Get_rank()])]
+    size = comm.Get_size()
+    bounds = np.array([ownership_range(n_new, size, r)[0] for r in range(size)])
+    dest = np.searchsorted(bounds, new_gid, side="right") - 1
+    out = [_send_to(comm, dest, new_gid)]
+    out += [_send_to(comm, dest, np.asarray(a)[keep]) for a in arrays]
+    perm = np.argsort(out[0])
+    return out[0][perm], [a[perm] for a in out[1:]], n_new
+
+
+def _send_to(comm, dest, rows):
+    """Send each row of ``rows`` to rank ``dest[i]``; returns rows received."""
+    rows = np.asarray(rows)
+    size = comm.Get_size()
+    order = np.argsort(dest, kind="stable")
+    send = np.ascontiguousarray(rows[order])
+    scounts = np.bincount(dest, minlength=size).astype(np.int64)
+    rcounts = np.array(comm.alltoall(scounts.tolist()), dtype=np.int64)
+    width = int(np.prod(rows.shape[1:], dtype=np.int64))
+    recv = np.empty((int(rcounts.sum()),) + rows.shape[1:], dtype=rows.dtype)
+    mpitype = MPI._typedict[rows.dtype.char]
+    comm.Alltoallv(
+        [send, scounts * width, _displs(scounts) * width, mpitype],
+        [recv, rcounts * width, _displs(rcounts) * width, mpitype],
+    )
+    return recv
+
+
+class Halo:
+    """Ghost copies of other ranks' particles within ``cutoff`` of this rank's.
+
+    Built from wrapped positions. A particle is sent to every rank that owns a
+    particle in its cell or a neighbouring cell (cells of side >= cutoff), so
+    every pair closer than the cutoff has both partners on the rank that owns
+    either one. On one rank there are no ghosts (periodic images are handled
+    by the minimum-image convention).
+    """
+
+    def __init__(self, comm, x_own, box, cutoff):
+        self.comm = comm
+        size, rank = comm.Get_size(), comm.Get_rank()
+        self.n_own = len(x_own)
+        self.scounts = np.zeros(size, dtype=np.int64)
+        self.send_index = np.zeros(0, dtype=np.int64)
+        if size > 1:
+            self._build(x_own, box, cutoff, size, rank)
+        self.rcounts = np.array(comm.alltoall(self.scounts.tolist()), dtype=np.int64) if size > 1 else np.zeros(1, np.int64)
+        self.n_ghost = int(self.rcounts.sum())
+
+    def _build(self, x_own, box, cutoff, size, rank):
+        ncell = np.maximum(1, np.floor(box / cutoff)).astype(np.int64)
+        c = np.minimum(np.floor(wrap(x_own, box) / box * ncell).astype(np.int64), ncell - 1)
+        cid = (c[:, 0] * ncell[1] + c[:, 1]) * ncell[2] + c[:, 2]
+        mine = np.unique(cid)
+        all_cells, counts = _allgatherv(self.comm, mine)
+        owner = np.repeat(np.arange(size), counts)
+        srt = np.argsort(all_cells, kind="stable")
+        all_cells, owner = all_cells[srt], owner[srt]
+        # the 27 neighbour cells of each of my cells
+        mc = np.stack(np.unravel_index(mine, tuple(ncell)), axis=1)
+        off = np.array([(a, b, d) for a in (-1, 0, 1) for b in (-1, 0, 1) for d in (-1, 0, 1)])
+        nb = (mc[:, None, :] + off[None, :, :]) % ncell
+        nb_id = (nb[..., 0] * ncell[1] + nb[..., 1]) * ncell[2] + nb[..., 2]
+        src = np.repeat(mine, 27)
+        nb_id = nb_id.ravel()
+        lo = np.searchsorted(all_cells, nb_id, side="left")
+        hi = np.searchsorted(all_cells, nb_id, side="right")
+        reps = hi - lo
+        idx = np.repeat(lo - np.cumsum(np.r_[0, reps[:-1]]), reps) + np.arange(int(reps.sum()))
+        pair_cell = np.repeat(src, reps)
+        pair_rank = owner[idx]
+        sel = pair_rank != rank
+        pairs = np.unique(np.stack([pair_rank[sel], pair_cell[sel]], axis=1), axis=0)
+        send = []
+        for r in range(size):
+            cells_r = pairs[pairs[:, 0] == r, 1]
+            idx_r = np.flatnonzero(np.isin(cid, cells_r)) if len(cells_r) else np.zeros(0, np.int64)
+            self.scounts[r] = len(idx_r)
+            send.append(idx_r)
+        self.send_index = np.concatenate(send).astype(np.int64)
+
+    def exchange(self, own_values):
+        """Ghost values (n_ghost, ...) of per-particle ``own_values`` (n_own, ...)."""
+        own_values = np.asarray(own_values)
+        shape = own_values.shape[1:]
+        recv = np.empty((self.n_ghost,) + shape, dtype=own_values.dtype)
+        if self.comm.Get_size() == 1:
+            return recv
+        width = int(np.prod(shape, dtype=np.int64))
+        send = np.ascontiguousarray(own_values[self.send_index])
+        mpitype = MPI._typedict[own_values.dtype.char]
+        self.comm.Alltoallv(
+            [send, self.scounts * width, _displs(self.scounts) * width, mpitype],
+            [recv, self.rcounts * width, _displs(self.rcounts) * width, mpitype],
+        )
+        return recv

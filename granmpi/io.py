@@ -1,0 +1,210 @@
+"""granmpi's HDF5 files: the public schema, provenance, atomic collective writes.
+
+Layout (schema version 1; ``docs/schema.md`` documents every field):
+
+- root attributes: ``schema``, ``schema_version``, ``granmpi_version``,
+  ``git_hash``, ``petsc4py_version``, ``slepc4py_version``, ``mpi_library``,
+  ``h5py_version``, ``numpy_version``, ``n_ranks``, ``command``, ``created``;
+- ``/packing/positions`` (N, 3) float64, ``/packing/box`` (3,) float64,
+  ``/packing/contacts`` (M, 2) int64 with i < j, sorted; attributes on
+  ``/packing`` give the parameters and the quality report.
+
+Files are written collectively (every rank writes its own rows) into a
+temporary file beside the target, and renamed only after every rank has
+closed it, so a killed job never leaves a half-written or clobbered result.
+"""
+
+import datetime
+import os
+import shlex
+import subprocess
+import sys
+from contextlib import contextmanager
+
+import numpy as np
+
+from . import __version__
+from .errors import InputError
+from .parallel import exscan_int
+
+import h5py  # noqa: E402  (after granmpi set H5PY_ALWAYS_USE_MPI)
+
+__all__ = ["SCHEMA", "SCHEMA_VERSION", "provenance", "check_output_path", "atomic_h5",
+           "write_packing", "read_packing", "open_result"]
+
+SCHEMA = "granmpi"
+SCHEMA_VERSION = 1
+
+PACKING_ATTRS = ("phi", "diameter", "spring_constant", "mass", "seed", "n_initial",
+                 "n_rattlers", "max_force", "energy_per_particle", "pressure", "z", "q6")
+
+
+def _git_hash():
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        out = subprocess.run(["git", "-C", here, "rev-parse", "HEAD"], capture_output=True,
+                             text=True, timeout=10)
+        return out.stdout.strip() if out.returncode == 0 else "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def provenance(comm, command=None):
+    """Attributes that make a file describe where it came from (collective-safe)."""
+    from mpi4py import MPI
+
+    def version(module):
+        try:
+            return __import__(module).__version__
+        except ImportError:
+            return "not installed"
+
+    info = dict(
+        schema=SCHEMA,
+        schema_version=SCHEMA_VERSION,
+        granmpi_version=__version__,
+        git_hash=_git_hash(),
+        petsc4py_version=version("petsc4py"),
+        slepc4py_version=version("slepc4py"),
+        mpi_library=MPI.Get_library_version().replace("\x00", "").strip().splitlines()[0],
+        h5py_version=h5py.__version__,
+        numpy_version=np.__version__,
+        n_ranks=comm.Get_size(),
+        command=command if command is not None else shlex.join(sys.argv),
+        created=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    )
+    return comm.bcast(info, root=0)  # identical on every rank
+
+
+def check_output_path(comm, path, force):
+    """Refuse to overwrite an existing file without ``force``; check the folder."""
+    problem = None
+    if comm.Get_rank() == 0:
+        folder = os.path.dirname(os.path.abspath(path))
+        if os.path.exists(path) and not force:
+            problem = f"output file {path} exists; pass --force to overwrite it"
+        elif not os.path.isdir(folder):
+            problem = f"output folder {folder} does not exist"
+        elif not os.access(folder, os.W_OK):
+            problem = f"output folder {folder} is not writable"
+    problem = comm.bcast(problem, root=0)
+    if problem:
+        raise InputError(problem)
+
+
+def _h5_open(comm, path, mode):
+    if comm.Get_size() > 1:
+        return h5py.File(path, mode, driver="mpio", comm=comm)
+    return h5py.File(path, mode)
+
+
+@contextmanager
+def atomic_h5(comm, path):
+    """Open a new HDF5 file for a collective write that appears whole or not at all."""
+    tmp = None
+    if comm.Get_rank() == 0:
+        tmp = f"{path}.tmp-{os.getpid()}"
+    tmp = comm.bcast(tmp, root=0)
+    ok = False
+    try:
+        with _h5_open(comm, tmp, "w") as f:
+            yield f
+        ok = True
+    finally:
+        ok = comm.allreduce(ok, op=_land())
+        comm.Barrier()
+        if comm.Get_rank() == 0:
+            if ok:
+                os.replace(tmp, path)
+            elif os.path.exists(tmp):
+                os.remove(tmp)
+        comm.Barrier()
+
+
+def _land():
+    from mpi4py import MPI
+
+    return MPI.LAND
+
+
+def _write_rows(comm, group, name, local, total_rows, dtype):
+    """Collective write of every rank's rows into one dataset."""
+    local = np.asarray(local, dtype=dtype)
+    start = exscan_int(comm, len(local))
+    dset = group.create_dataset(name, shape=(total_rows,) + local.shape[1:], dtype=dtype)
+    if comm.Get_size() > 1:
+        with dset.collective:
+            dset[start:start + len(local)] = local
+    elif len(local):
+        dset[start:start + len(local)] = local
+    return dset
+
+
+def write_packing(comm, path, packing, force=False, command=None):
+    """Write a packing as a new granmpi file (collective, atomic)."""
+    check_output_path(comm, path, force)
+    info = provenance(comm, command)
+    with atomic_h5(comm, path) as f:
+        for key, value in info.items():
+            f.attrs[key] = value
+        g = f.create_group("packing")
+        _write_rows(comm, g, "positions", packing.positions, packing.n, np.float64)
+        g.create_dataset("box", data=np.asarray(packing.box, dtype=np.float64))
+        order = np.lexsort((packing.contacts[:, 1], packing.contacts[:, 0]))
+        _write_rows(comm, g, "contacts", packing.contacts[order], packing.n_contacts, np.int64)
+        for key in sorted(packing.attrs):
+            g.attrs[key] = packing.attrs[key]
+
+
+def open_result(path, mode="r"):
+    """Open a granmpi file for serial reading, checking its schema (no MPI needed)."""
+    if not os.path.exists(path):
+        raise InputError(f"{path}: no such file")
+    try:
+        f = h5py.File(path, mode)
+    except OSError as exc:
+        raise InputError(f"{path}: not a readable HDF5 file ({exc})") from None
+    try:
+        check_schema(f, path)
+    except InputError:
+        f.close()
+        raise
+    return f
+
+
+def check_schema(f, path):
+    if f.attrs.get("schema") != SCHEMA:
+        raise InputError(f"{path}: not a granmpi file (no schema attribute '{SCHEMA}')")
+    version = int(f.attrs.get("schema_version", -1))
+    if version != SCHEMA_VERSION:
+        raise InputError(f"{path}: schema version {version}, this granmpi reads version "
+                         f"{SCHEMA_VERSION}")
+    for required in ("packing/positions", "packing/box", "packing/contacts"):
+        if required not in f:
+            raise InputError(f"{path}: missing required dataset /{required}")
+
+
+def read_packing(comm, path):
+    """Read a packing: this rank's contiguous range of particles and its contacts."""
+    from .decomposition import ownership_range
+    from .packing import Packing
+
+    error = None
+    if comm.Get_rank() == 0:
+        try:
+            open_result(path).close()
+        except InputError as exc:
+            error = str(exc)
+    error = comm.bcast(error, root=0)
+    if error:
+        raise InputError(error)
+    with _h5_open(comm, path, "r") as f:
+        g = f["packing"]
+        n = g["positions"].shape[0]
+        lo, hi = ownership_range(n, comm.Get_size(), comm.Get_rank())
+        positions = g["positions"][lo:hi]
+        box = g["box"][...]
+        contacts = g["contacts"][...]
+        attrs = {k: (v.item() if hasattr(v, "item") else v) for k, v in g.attrs.items()}
+    mine = (contacts[:, 0] >= lo) & (contacts[:, 0] < hi)
+    return Packing(comm, box, positions, lo, n, contacts[mine], len(contacts), attrs)

@@ -1,0 +1,143 @@
+"""FIRE energy minimisation of a distributed harmonic-sphere packing.
+
+FIRE 2.0 (Guenole et al., Comput. Mater. Sci. 175, 109584, 2020) with the
+semi-implicit Euler step and the half-step correction on uphill moves. Each
+rank moves its own particles; ghosts are refreshed every step through a
+:class:`~granmpi.decomposition.Halo` and the pair list is rebuilt when some
+particle has moved more than half the skin. Every global quantity comes from
+:func:`~granmpi.parallel.exact_sum` or an exact maximum, so the trajectory, and
+the minimum it reaches, are the same on any number of ranks.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .contacts import PairList
+from .decomposition import Halo, wrap
+from .errors import ConvergenceError
+from .log import Progress
+from .parallel import exact_sum, global_max
+import time
+
+__all__ = ["FireParameters", "FireResult", "fire", "LocalForces"]
+
+
+@dataclass(frozen=True)
+class FireParameters:
+    """FIRE settings, in units of sigma, m and k."""
+
+    dt_start: float = 0.05
+    dt_max: float = 0.5
+    dt_min: float = 0.002
+    n_delay: int = 5
+    f_inc: float = 1.1
+    f_dec: float = 0.5
+    alpha_start: float = 0.1
+    f_alpha: float = 0.99
+    skin: float = 0.3
+
+
+@dataclass
+class FireResult:
+    x: np.ndarray
+    iterations: int
+    max_force: float
+    rebuilds: int
+    seconds: float
+
+
+class LocalForces:
+    """Forces on a rank's particles, with ghosts and a Verlet list kept current."""
+
+    def __init__(self, comm, gid, x, box, sigma, k, skin):
+        self.comm, self.gid, self.box = comm, gid, box
+        self.sigma, self.k, self.skin = sigma, k, skin
+        self.rebuilds = 0
+        self.rebuild(x)
+
+    def rebuild(self, x):
+        """Wrap positions, find ghosts, build the pair list; returns wrapped x."""
+        x = wrap(x, self.box)
+        cutoff = self.sigma + self.skin
+        self.halo = Halo(self.comm, x, self.box, cutoff)
+        ghost_gid = self.halo.exchange(self.gid)
+        xl = np.concatenate([x, self.halo.exchange(x)])
+        self.pairs = PairList(xl, np.concatenate([self.gid, ghost_gid]), len(x), self.box, cutoff)
+        self.x_local = xl
+        self.x_built = x.copy()
+        self.rebuilds += 1
+        return x
+
+    def local_positions(self, x):
+        """Own plus ghost positions for the current pair list."""
+        self.x_local[: len(x)] = x
+        self.x_local[len(x):] = self.halo.exchange(x)
+        return self.x_local
+
+    def needs_rebuild(self, x):
+        d = x - self.x_built
+        local = np.max(d[:, 0] ** 2 + d[:, 1] ** 2 + d[:, 2] ** 2) if len(x) else 0.0
+        return global_max(self.comm, [local])[0] > (0.5 * self.skin) ** 2
+
+    def __call__(self, x):
+        return self.pairs.forces(self.local_positions(x), self.sigma, self.k)
+
+
+def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=1_000_000,
+         params=FireParameters(), logger=None):
+    """Minimise the energy until the largest force on any particle is below ``ftol``.
+
+    ``gid`` and ``x`` are this rank's global indices and positions. Returns a
+    :class:`FireResult` with the wrapped positions at the minimum. Raises
+    :class:`ConvergenceError` if ``max_iter`` steps do not reach ``ftol``.
+    """
+    forces = LocalForces(comm, gid, x, box, sigma, k, params.skin)
+    x = forces.x_built.copy()
+    v = np.zeros_like(x)
+    f = forces(x)
+    dt, alpha, n_pos = params.dt_start * np.sqrt(mass / k), params.alpha_start, 0
+    dt_max, dt_min = params.dt_max * np.sqrt(mass / k), params.dt_min * np.sqrt(mass / k)
+    start = time.perf_counter()
+    progress = Progress(logger, "FIRE iteration") if logger else None
+    fmax = np.inf
+    for it in range(max_iter + 1):
+        fv = (f * v).sum(axis=1)
+        vv = (v * v).sum(axis=1)
+        ff = (f * f).sum(axis=1)
+        (p, vnorm2, fnorm2), gmax = exact_sum(comm, np.stack([fv, vv, ff], axis=1), return_max=True)
+        fmax = np.sqrt(gmax[2])
+        if fmax < ftol:
+            break
+        if it == max_iter:
+            raise ConvergenceError(
+                f"FIRE did not reach --ftol {ftol:g} in {max_iter} iterations "
+                f"(largest force {fmax:.3e} k sigma); raise --max-iter")
+        if progress:
+            progress.update(it, f"max force {fmax:.3e}")
+        if p > 0:
+            n_pos += 1
+            if n_pos > params.n_delay:
+                dt = min(dt * params.f_inc, dt_max)
+                alpha *= params.f_alpha
+        else:
+            n_pos = 0
+            dt = max(dt * params.f_dec, dt_min)
+            alpha = params.alpha_start
+            x -= 0.5 * dt * v
+            v[:] = 0.0
+            vnorm2, p = 0.0, 0.0
+        # |v + dt F/m|^2 from the reduced sums, so no further reduction is needed
+        c = dt / mass
+        vnew2 = max(vnorm2 + 2.0 * c * p + c * c * fnorm2, 0.0)
+        v += c * f
+        if fnorm2 > 0:
+            v *= 1.0 - alpha
+            v += (alpha * np.sqrt(vnew2 / fnorm2)) * f
+        x += dt * v
+        if forces.needs_rebuild(x):
+            x = forces.rebuild(x)
+        f = forces(x)
+    seconds = time.perf_counter() - start
+    return FireResult(wrap(x, box), it, float(fmax), forces.rebuilds, seconds)
+

@@ -1,0 +1,234 @@
+"""Jammed packings of frictionless harmonic spheres, made and held distributed.
+
+A packing is N monodisperse spheres of diameter sigma, mass m and contact
+stiffness k in a periodic orthorhombic box. :func:`make_packing` draws uniform
+random positions from a seed, minimises the energy with FIRE to a force
+tolerance, removes rattlers (particles with fewer than ``min_contacts``
+contacts, repeated until none is left, re-minimising after each removal) and
+numbers the rest along a space-filling curve. :func:`prepare_packing` does the
+same for imported positions. The result on every rank is a :class:`Packing`:
+this rank's contiguous range of particles, its contacts and the quality
+report, identical for any rank count.
+"""
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .contacts import PairList
+from .decomposition import Halo, max_ranks, ownership_range, reorder, sfc_order, wrap
+from .errors import InputError
+from .minimize import FireParameters, fire
+from .parallel import allreduce_sum_int, exact_sum, exscan_int, global_max
+from .structure import q6_global
+
+__all__ = ["Packing", "make_packing", "prepare_packing", "box_for", "validate_common"]
+
+# Overlaps deeper than this fraction of the diameter make the harmonic
+# contact model meaningless; imported configurations with them are refused.
+MAX_IMPORT_OVERLAP = 0.5
+
+
+@dataclass
+class Packing:
+    """This rank's part of a packing: particles [offset, offset + len(positions))."""
+
+    comm: object
+    box: np.ndarray
+    positions: np.ndarray
+    offset: int
+    n: int
+    contacts: np.ndarray  # (m_local, 2) global indices i < j, i owned here
+    n_contacts: int
+    attrs: dict = field(default_factory=dict)
+
+    @property
+    def gid(self):
+        return np.arange(self.offset, self.offset + len(self.positions))
+
+
+def box_for(n, phi, diameter):
+    """Side of the periodic cube holding n spheres at volume fraction phi."""
+    return (n * math.pi * diameter**3 / (6.0 * phi)) ** (1.0 / 3.0)
+
+
+def _positive_finite(name, value):
+    if not (isinstance(value, (int, float, np.floating, np.integer)) and math.isfinite(value) and value > 0):
+        raise InputError(f"{name} must be a positive finite number, got {value!r}")
+
+
+def validate_common(ftol, min_contacts, diameter, spring_constant, mass, max_iter):
+    """Checks shared by made and imported packings; raises InputError."""
+    for name, value in (("--ftol", ftol), ("--diameter", diameter),
+                        ("--spring-constant", spring_constant), ("--mass", mass)):
+        _positive_finite(name, value)
+    if not isinstance(min_contacts, (int, np.integer)) or min_contacts < 0:
+        raise InputError(f"--min-contacts must be a non-negative integer, got {min_contacts!r}")
+    if not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
+        raise InputError(f"--max-iter must be a positive integer, got {max_iter!r}")
+
+
+def _check_box(comm, n, box, diameter, skin):
+    cutoff = diameter + skin
+    if np.any(box <= 2.0 * cutoff):
+        raise InputError(
+            f"N={n} is too small for the box: its side {box.min():.4g} sigma must exceed "
+            f"{2 * cutoff:.4g} sigma (twice the contact cutoff {cutoff:.4g} sigma) for the "
+            "minimum-image convention")
+    limit = max_ranks(box, cutoff)
+    if comm.Get_size() > min(limit, n):
+        raise InputError(
+            f"{comm.Get_size()} ranks are more than this domain can be split into: a box of "
+            f"{n} particles has {limit} cells of side {cutoff:.3g} sigma, at most "
+            f"{min(limit, n)} ranks")
+
+
+def make_packing(comm, n, phi, seed, ftol=1e-13, min_contacts=4, diameter=1.0,
+                 spring_constant=1.0, mass=1.0, max_iter=1_000_000, logger=None,
+                 fire_params=FireParameters()):
+    """Make a jammed packing from uniformly random positions (collective)."""
+    if not isinstance(n, (int, np.integer)) or n < 2:
+        raise InputError(f"-n must be an integer of at least 2, got {n!r}")
+    if not (isinstance(phi, (int, float)) and math.isfinite(phi) and 0 < phi < 1):
+        raise InputError(f"--phi must lie strictly between 0 and 1, got {phi!r}")
+    if not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise InputError(f"--seed must be a non-negative integer, got {seed!r}")
+    validate_common(ftol, min_contacts, diameter, spring_constant, mass, max_iter)
+    box = np.full(3, box_for(n, phi, diameter))
+    _check_box(comm, n, box, diameter, fire_params.skin)
+    # Every rank draws the same N positions (O(N) memory, once) and keeps its
+    # own range of the space-filling-curve order, so the random numbers belong
+    # to particles, never to ranks.
+    x_all = np.random.default_rng(seed).random((n, 3)) * box
+    order = sfc_order(x_all, box, np.arange(n), cell=diameter)
+    lo, hi = ownership_range(n, comm.Get_size(), comm.Get_rank())
+    x = x_all[order[lo:hi]].copy()
+    del x_all, order
+    packing = _minimise_and_prune(comm, np.arange(lo, hi), x, box, n, ftol, min_contacts,
+                                  diameter, spring_constant, mass, max_iter, True,
+                                  logger, fire_params)
+    packing.attrs.update(phi=float(phi), seed=int(seed))
+    return packing
+
+
+def prepare_packing(comm, positions, box, relax=False, ftol=1e-13, min_contacts=4,
+                    diameter=1.0, spring_constant=1.0, mass=1.0, max_iter=1_000_000,
+                    logger=None, fire_params=FireParameters()):
+    """Turn imported positions (the same full array on every rank) into a packing."""
+    validate_common(ftol, min_contacts, diameter, spring_constant, mass, max_iter)
+    positions = np.asarray(positions, dtype=np.float64)
+    box = np.asarray(box, dtype=np.float64)
+    n = len(positions)
+    _check_box(comm, n, box, diameter, fire_params.skin)
+    order = sfc_order(positions, box, np.arange(n), cell=diameter)
+    lo, hi = ownership_range(n, comm.Get_size(), comm.Get_rank())
+    x = wrap(positions[order[lo:hi]], box)
+    gid = np.arange(lo, hi)
+    deepest = _deepest_overlap(comm, gid, x, box, diameter)
+    if deepest > MAX_IMPORT_OVERLAP * diameter:
+        raise InputError(
+            f"the imported configuration has an overlap of {deepest:.3g} sigma, deeper than "
+            f"{MAX_IMPORT_OVERLAP} sigma: the harmonic contact model is meaningless there")
+    packing = _minimise_and_prune(comm, gid, x, box, n, ftol, min_contacts, diameter,
+                                  spring_constant, mass, max_iter, relax, logger, fire_params)
+    phi = n * math.pi * diameter**3 / (6.0 * float(np.prod(box)))
+    packing.attrs.update(phi=phi, seed=-1)
+    return packing
+
+
+def _deepest_overlap(comm, gid, x, box, diameter):
+    halo = Halo(comm, x, box, diameter)
+    xl = np.concatenate([x, halo.exchange(x)])
+    pairs = PairList(xl, np.concatenate([gid, halo.exchange(gid)]), len(x), box, diameter)
+    _, r = pairs.separations(xl)
+    local = diameter - r.min() if len(r) else 0.0
+    return global_max(comm, [local])[0]
+
+
+def _minimise_and_prune(comm, gid, x, box, n_initial, ftol, min_contacts, diameter,
+                        spring_constant, mass, max_iter, relax, logger, fire_params):
+    iterations, seconds, n = 0, 0.0, n_initial
+    while True:
+        if relax:
+            result = fire(comm, gid, x, box, ftol, diameter, spring_constant, mass,
+                          max_iter, fire_params, logger)
+            x, iterations, seconds = result.x, iterations + result.iterations, seconds + result.seconds
+            if logger:
+                logger.info("FIRE: %d particles, %d iterations, largest force %.3e, %.1f s",
+                            n, result.iterations, result.max_force, result.seconds)
+        keep = _non_rattlers(comm, gid, x, box, diameter, min_contacts)
+        gid, (x,), n_new = reorder(comm, gid, [x], x, box, keep, cell=diameter)
+        removed, n = n - n_new, n_new
+        if logger and removed:
+            logger.info("removed %d rattlers (fewer than %d contacts)", removed, min_contacts)
+        if n == 0:
+            raise InputError(
+                "no rigid packing: every particle is a rattler, so the minimum has zero "
+                "energy (phi is below jamming)")
+        if removed == 0 or not relax:
+            break
+        _check_box(comm, n, box, diameter, fire_params.skin)
+    packing = _measure(comm, gid, x, box, n, diameter, spring_constant)
+    packing.attrs.update(
+        diameter=float(diameter), spring_constant=float(spring_constant), mass=float(mass),
+        n_initial=int(n_initial), n_rattlers=int(n_initial - n), ftol=float(ftol),
+        min_contacts=int(min_contacts), minimization_iterations=int(iterations),
+        minimization_seconds=float(seconds), relaxed=bool(relax))
+    if relax and packing.attrs["pressure"] * diameter**2 < 10.0 * ftol:
+        raise InputError(
+            f"no rigid packing: the pressure {packing.attrs['pressure']:.3g} is at the force "
+            "tolerance, so the minimum has (nearly) zero energy (phi is below jamming)")
+    return packing
+
+
+def _contact_pairs(comm, gid, x, box, diameter):
+    halo = Halo(comm, x, box, diameter)
+    xl = np.concatenate([x, halo.exchange(x)])
+    pairs = PairList(xl, np.concatenate([gid, halo.exchange(gid)]), len(x), box, diameter)
+    return halo, pairs, xl
+
+
+def _non_rattlers(comm, gid, x, box, diameter, min_contacts):
+    """Mask of own particles left after iterative rattler removal."""
+    halo, pairs, xl = _contact_pairs(comm, gid, x, box, diameter)
+    in_contact, _, _ = pairs.contacts(xl, diameter)
+    incidence = abs(pairs.Dt)
+    alive = np.ones(len(x), dtype=np.float64)
+    while True:
+        alive_local = np.concatenate([alive, halo.exchange(alive)])
+        live_pair = in_contact & (alive_local[pairs.a] > 0) & (alive_local[pairs.b] > 0)
+        count = incidence @ live_pair.astype(np.float64)
+        drop = (alive > 0) & (count < min_contacts)
+        if allreduce_sum_int(comm, int(drop.sum())) == 0:
+            return alive > 0
+        alive[drop] = 0.0
+
+
+def _measure(comm, gid, x, box, n, diameter, k):
+    """Contacts and the quality report of a finished packing (collective)."""
+    halo, pairs, xl = _contact_pairs(comm, gid, x, box, diameter)
+    in_contact, d, r = pairs.contacts(xl, diameter)
+    mine = in_contact & (pairs.a < len(x))  # each contact reported by one rank
+    overlap = diameter - r[mine]
+    f = pairs.forces(xl, diameter, k)
+    fmax2 = (f * f).sum(axis=1)
+    sums, gmax = exact_sum(comm, np.stack([
+        np.r_[0.5 * k * overlap**2, np.zeros(len(fmax2))],
+        np.r_[k * overlap * r[mine], np.zeros(len(fmax2))],
+        np.r_[np.zeros(len(overlap)), fmax2]], axis=1), return_max=True)
+    volume = float(np.prod(box))
+    contacts = np.stack([pairs.gid_a[mine], pairs.gid_b[mine]], axis=1).astype(np.int64)
+    m = allreduce_sum_int(comm, len(contacts))
+    attrs = dict(
+        z=2.0 * m / n,
+        energy_per_particle=float(sums[0] / n),
+        pressure=float(sums[1] / (3.0 * volume)),
+        max_force=float(np.sqrt(gmax[2])),
+        q6=q6_global(comm, d[mine]),
+        n_contacts=int(m),
+        phi_final=float(n * math.pi * diameter**3 / (6.0 * volume)),
+    )
+    offset = exscan_int(comm, len(x))
+    return Packing(comm, box, x, offset, n, contacts, m, attrs)

@@ -1,0 +1,90 @@
+"""MPI helpers: rank-independent reductions and error handling.
+
+Sums of floating-point numbers depend on the order of addition, so a plain
+``Allreduce`` gives results that change with the number of ranks. granmpi's
+minimiser must produce the same packing on 1, 2 or 3 ranks, so every global
+sum it uses goes through :func:`exact_sum`: each term is rounded once to a
+fixed-point integer (a step that depends only on the term itself), and the
+integers are added exactly. The result is the same for any split of the terms.
+"""
+
+import math
+import sys
+import traceback
+from contextlib import contextmanager
+
+import numpy as np
+from mpi4py import MPI
+
+__all__ = ["exact_sum", "global_max", "allreduce_sum_int", "exscan_int", "abort_on_error"]
+
+# Bits of headroom kept free so that adding up to 2**_HEADROOM terms never
+# overflows int64. 2**24 terms per reduction is 16 million per call.
+_HEADROOM = 24
+_MANTISSA = 62 - _HEADROOM
+
+
+def global_max(comm, values):
+    """Elementwise maximum over ranks of a 1-D float array (exact)."""
+    values = np.ascontiguousarray(values, dtype=np.float64)
+    out = np.empty_like(values)
+    comm.Allreduce(values, out, op=MPI.MAX)
+    return out
+
+
+def exact_sum(comm, terms, return_max=False):
+    """Rank-independent global sums of the columns of a (n_local, k) array.
+
+    A 1-D array is one column. Returns an array of k floats. The result does
+    not depend on how the terms are split among ranks or ordered within a
+    rank; with ``return_max`` the global maxima of |term| per column come too
+    (they are exact). Its absolute error is at most n * max|term| * 2**-38 (a relative
+    error below 4e-12 for sums of positive terms).
+    """
+    terms = np.asarray(terms, dtype=np.float64)
+    if terms.ndim == 1:
+        terms = terms[:, None]
+    k = terms.shape[1]
+    local_max = np.abs(terms).max(axis=0) if terms.shape[0] else np.zeros(k)
+    gmax = global_max(comm, local_max)
+    usable = np.isfinite(gmax) & (gmax > 0)
+    exps = np.array([_MANTISSA - math.frexp(g)[1] if u else 0 for g, u in zip(gmax, usable)], dtype=np.int64)
+    scaled = np.ldexp(np.where(usable, terms, 0.0), exps)
+    local = np.rint(scaled).astype(np.int64).sum(axis=0) if terms.shape[0] else np.zeros(k, np.int64)
+    total = np.empty_like(local)
+    comm.Allreduce(np.ascontiguousarray(local), total, op=MPI.SUM)
+    result = np.ldexp(total.astype(np.float64), -exps)
+    result[~np.isfinite(gmax)] = np.nan
+    return (result, gmax) if return_max else result
+
+
+def allreduce_sum_int(comm, value):
+    """Global sum of an integer."""
+    return int(comm.allreduce(int(value), op=MPI.SUM))
+
+
+def exscan_int(comm, value):
+    """Exclusive prefix sum of an integer over ranks (0 on rank 0)."""
+    offset = comm.exscan(int(value), op=MPI.SUM)
+    return 0 if offset is None else int(offset)
+
+
+@contextmanager
+def abort_on_error(comm):
+    """End every rank if one rank raises an unexpected exception.
+
+    An exception raised on one rank only would leave the others waiting in a
+    collective call for ever. Inside this context such an exception is printed
+    with its rank and the whole job is aborted with exit code 1.
+    """
+    try:
+        yield
+    except SystemExit:
+        raise
+    except BaseException:
+        if comm.Get_size() > 1:
+            sys.stderr.write(f"granmpi: rank {comm.Get_rank()} of {comm.Get_size()} failed:\n")
+            traceback.print_exc()
+            sys.stderr.flush()
+            comm.Abort(1)
+        raise
