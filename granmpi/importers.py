@@ -214,7 +214,8 @@ def _to_int(path: str, line: int, token: str, what: str) -> int:
     try:
         return int(token)
     except ValueError:
-        raise _err(path, f"{what} is not an integer: {token!r}", line) from None
+        raise _err(path, f"{what} is not an integer: {token!r}",
+                   line) from None
 
 
 def _check_count(path: str, n: int, line: Optional[int] = None) -> None:
@@ -250,7 +251,7 @@ def _describe(raw: _Raw, i: int) -> str:
 
 
 def _finalize(path: str, raw: _Raw) -> Tuple[np.ndarray, np.ndarray]:
-    """Validate ``raw``, shift it to a lower corner at 0 and wrap into [0, L)."""
+    """Check ``raw``, shift its lower corner to 0 and wrap it into [0, L)."""
     pos, lengths = raw.positions, raw.lengths
     _check_count(path, len(pos))
     if not (np.all(np.isfinite(lengths)) and np.all(np.isfinite(raw.lo))):
@@ -260,7 +261,8 @@ def _finalize(path: str, raw: _Raw) -> Tuple[np.ndarray, np.ndarray]:
     if np.any(lengths <= 0):
         axis = int(np.argmax(lengths <= 0))
         raise _err(path, f"box side along {_AXES[axis]} from "
-                         f"{raw.box_source} is not positive: {lengths[axis]!r}")
+                         f"{raw.box_source} is not positive: "
+                         f"{lengths[axis]!r}")
     finite = np.isfinite(pos).all(axis=1)
     if not finite.all():
         bad = np.flatnonzero(~finite)
@@ -371,8 +373,8 @@ def _xyz_cell(path: str, info: dict) -> Tuple[np.ndarray, np.ndarray]:
     if tilted.any():
         row, col = np.argwhere(tilted)[0]
         raise _err(path, "triclinic cells are not supported: Lattice row "
-                         f"{row + 1}, column {col + 1} is {off[row, col]!r}; only "
-                         "diagonal (orthorhombic) cells can be read", 2)
+                         f"{row + 1}, column {col + 1} is {off[row, col]!r}; "
+                         "only diagonal (orthorhombic) cells can be read", 2)
     origin = (_numbers(path, info["origin"], 3, "Origin")
               if "origin" in info else np.zeros(3))
     return origin, diag

@@ -1,0 +1,38 @@
+# make demo   -- set up (if needed) and run the built-in default job
+# make test   -- set up (if needed) and run the whole suite on 1, 2 and 3 ranks
+PY      := .venv/bin/python
+export OMPI_ALLOW_RUN_AS_ROOT := 1
+export OMPI_ALLOW_RUN_AS_ROOT_CONFIRM := 1
+export OMP_NUM_THREADS := 1
+MPIRUN  := mpirun --oversubscribe
+DEMO_RANKS ?= 2
+
+.PHONY: setup demo test test-serial test-mpi2 test-mpi3 bench clean
+
+setup:
+	@bash scripts/setup.sh
+
+demo: setup
+	@mkdir -p out
+	$(MPIRUN) -n $(DEMO_RANKS) $(PY) -m granmpi pack -n 2000 --phi 0.74 --seed 1 -o out/demo.h5 --force
+
+test: setup
+	$(MAKE) --no-print-directory test-serial test-mpi2 test-mpi3
+
+PYTEST  := $(PY) -m pytest -q --color=no -p no:cacheprovider
+RANK0   := scripts/rank0-output.sh
+
+test-serial:
+	$(PYTEST) tests
+
+test-mpi2:
+	$(MPIRUN) -n 2 $(RANK0) $(PYTEST) tests
+
+test-mpi3:
+	$(MPIRUN) -n 3 $(RANK0) $(PYTEST) -m invariance tests
+
+bench: setup
+	$(PY) benchmarks/bench_packing.py
+
+clean:
+	rm -rf out .pytest_cache
