@@ -6,6 +6,7 @@ rank aborts every rank with status 1.
 """
 
 import argparse
+import shlex
 import sys
 
 from . import __version__
@@ -78,7 +79,7 @@ def _run_pack(args, comm, logger):
             raise InputError("--box and --relax apply only to --from imports")
         packing = make_packing(comm, args.n, args.phi, args.seed, **common)
     _report(logger, packing)
-    write_packing(comm, args.output, packing, force=args.force)
+    write_packing(comm, args.output, packing, force=args.force, command=args.command_line)
     logger.info("wrote %s", args.output)
     return 0
 
@@ -112,7 +113,12 @@ def _report(logger, packing):
 
 
 def main(argv=None):
-    args = build_parser().parse_args(argv)
+    """Run the command line; returns the exit status (0 ok, 2 bad input)."""
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # --help, --version, or an argparse error
+        return exc.code
+    args.command_line = shlex.join(["granmpi", *(sys.argv[1:] if argv is None else argv)])
     from mpi4py import MPI
 
     from .errors import GranmpiError

@@ -7,11 +7,26 @@ import time
 __all__ = ["get_logger", "Progress"]
 
 
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever ``sys.stderr`` is at the time of each record."""
+
+    def __init__(self):
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value):
+        pass
+
+
 def get_logger(comm, name="granmpi"):
     """The granmpi logger, set up for this rank of ``comm``."""
     logger = logging.getLogger(name)
     if not getattr(logger, "_granmpi_configured", False):
-        handler = logging.StreamHandler(sys.stderr)
+        handler = _StderrHandler()
         rank = comm.Get_rank()
         prefix = "" if comm.Get_size() == 1 else f"[{rank}] "
         handler.setFormatter(logging.Formatter(f"{prefix}%(message)s"))
