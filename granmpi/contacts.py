@@ -4,13 +4,13 @@ The pair potential is ``phi(r) = k/2 (sigma - r)^2`` for ``r < sigma``. A
 :class:`PairList` holds every pair within ``cutoff`` (sigma plus a skin) that
 has at least one partner owned by this rank, each pair once, oriented so that
 the partner with the smaller global index comes first and sorted by the global
-indices of both. Two sparse matrices do the work:
+indices of both. The work per step:
 
-- ``D`` (pairs x local particles), +1 and -1 per row, gives the separation
-  vectors ``d = D x + shift`` (the periodic image shift is fixed at build time,
-  so positions need not be re-wrapped until the next build);
-- ``Dt`` (own particles x pairs) = the own rows of ``D^T`` sums the pair forces
-  onto particles.
+- separations ``d = x_a - x_b + shift``, where the periodic image shift is
+  fixed at build time, so positions need not be re-wrapped until the next
+  build;
+- ``Dt`` (own particles x pairs), the own rows of the signed incidence matrix
+  transposed, sums the pair forces onto particles.
 
 Each particle's force is summed over its pairs in the order of its partners'
 global indices, whatever the rank count, so forces are bitwise independent
@@ -41,24 +41,23 @@ class PairList:
         a, b = a[keep], b[keep]
         swap = gid[a] > gid[b]
         a, b = np.where(swap, b, a), np.where(swap, a, b)
-        order = np.lexsort((gid[b], gid[a]))
+        order = np.argsort(gid[a] * (int(gid.max(initial=0)) + 1) + gid[b])
         self.a, self.b = a[order], b[order]
         self.n_own, self.n_local = n_own, len(x)
         self.box = box
         d = x[self.a] - x[self.b]
         self.shift = -box * np.rint(d / box)
+        self._shift_t = np.ascontiguousarray(self.shift.T)
         n_pairs = len(self.a)
         pair = np.arange(n_pairs)
-        self.D = sp.csr_matrix(
-            (np.tile([1.0, -1.0], n_pairs), np.stack([self.a, self.b], axis=1).ravel(),
-             np.arange(0, 2 * n_pairs + 1, 2)), shape=(n_pairs, self.n_local))
-        # own rows of D^T, each row's pairs in increasing pair order
+        # own rows of D^T: for each particle, its pairs as first partner (by the
+        # second's global index), then as second partner (by the first's)
         rows = np.concatenate([self.a, self.b])
         cols = np.concatenate([pair, pair])
         vals = np.concatenate([np.ones(n_pairs), -np.ones(n_pairs)])
         own = rows < n_own
         rows, cols, vals = rows[own], cols[own], vals[own]
-        order = np.argsort(rows * max(n_pairs, 1) + cols, kind="stable")
+        order = np.argsort(rows, kind="stable")
         indptr = np.zeros(n_own + 1, dtype=np.int64)
         np.cumsum(np.bincount(rows, minlength=n_own), out=indptr[1:])
         self.Dt = sp.csr_matrix((vals[order], cols[order], indptr), shape=(n_own, n_pairs))
@@ -67,20 +66,35 @@ class PairList:
     def __len__(self):
         return len(self.a)
 
-    def separations(self, x):
-        """Separation vectors x_a - x_b (minimum image) and distances."""
-        d = self.D @ x
-        d += self.shift
-        r = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2])
+    def _components(self, x):
+        """Separation components (3, P), contiguous, and distances."""
+        xt = np.ascontiguousarray(x.T)
+        d = np.empty((3, len(self.a)))
+        for c in range(3):
+            np.take(xt[c], self.a, out=d[c])
+            d[c] -= xt[c].take(self.b)
+            d[c] += self._shift_t[c]
+        r = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
         return d, r
+
+    def separations(self, x):
+        """Separation vectors x_a - x_b (P, 3), minimum image, and distances."""
+        d, r = self._components(x)
+        return np.ascontiguousarray(d.T), r
 
     def forces(self, x, sigma=1.0, k=1.0):
         """Forces (n_own, 3) on the owned particles."""
-        d, r = self.separations(x)
-        overlap = sigma - r
-        s = np.where(overlap > 0, k * overlap / np.where(r > 0, r, 1.0), 0.0)
-        d *= s[:, None]
-        return self.Dt @ d
+        d, r = self._components(x)
+        s = sigma - r
+        np.maximum(s, 0.0, out=s)
+        np.divide(s, r, out=s, where=r > 0)
+        if k != 1.0:
+            s *= k
+        f = np.empty((self.n_own, 3))
+        for c in range(3):
+            d[c] *= s
+            f[:, c] = self.Dt @ d[c]
+        return f
 
     def contacts(self, x, sigma=1.0):
         """Mask of the pairs in contact (r < sigma), their separations and distances."""

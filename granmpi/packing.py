@@ -139,9 +139,7 @@ def prepare_packing(comm, positions, box, relax=False, ftol=1e-13, min_contacts=
 
 
 def _deepest_overlap(comm, gid, x, box, diameter):
-    halo = Halo(comm, x, box, diameter)
-    xl = np.concatenate([x, halo.exchange(x)])
-    pairs = PairList(xl, np.concatenate([gid, halo.exchange(gid)]), len(x), box, diameter)
+    _, pairs, xl = _contact_pairs(comm, gid, x, box, diameter)
     _, r = pairs.separations(xl)
     local = diameter - r.min() if len(r) else 0.0
     return global_max(comm, [local])[0]

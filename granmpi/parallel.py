@@ -49,8 +49,11 @@ def exact_sum(comm, terms, return_max=False):
     gmax = global_max(comm, local_max)
     usable = np.isfinite(gmax) & (gmax > 0)
     exps = np.array([_MANTISSA - math.frexp(g)[1] if u else 0 for g, u in zip(gmax, usable)], dtype=np.int64)
-    scaled = np.ldexp(np.where(usable, terms, 0.0), exps)
-    local = np.rint(scaled).astype(np.int64).sum(axis=0) if terms.shape[0] else np.zeros(k, np.int64)
+    # multiplying by a power of two is exact; rint rounds each term once
+    scale = np.where(usable, np.ldexp(1.0, exps), 0.0)
+    if not np.all(usable):
+        terms = np.where(usable, terms, 0.0)
+    local = np.rint(terms * scale).astype(np.int64).sum(axis=0) if terms.shape[0] else np.zeros(k, np.int64)
     total = np.empty_like(local)
     comm.Allreduce(np.ascontiguousarray(local), total, op=MPI.SUM)
     result = np.ldexp(total.astype(np.float64), -exps)
