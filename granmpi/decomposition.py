@@ -176,14 +176,15 @@ class Halo:
         pair_cell = np.repeat(src, reps)
         pair_rank = owner[idx]
         sel = pair_rank != rank
-        pairs = np.unique(np.stack([pair_rank[sel], pair_cell[sel]], axis=1), axis=0)
+        n_cells = int(np.prod(ncell))
+        wanted = np.unique(pair_rank[sel] * n_cells + pair_cell[sel])  # (rank, cell), sorted
         send = []
-        for r in range(size):
-            cells_r = pairs[pairs[:, 0] == r, 1]
-            idx_r = np.flatnonzero(np.isin(cid, cells_r)) if len(cells_r) else np.zeros(0, np.int64)
+        for r in np.unique(wanted // n_cells):
+            cells_r = wanted[wanted // n_cells == r] % n_cells
+            idx_r = np.flatnonzero(np.isin(cid, cells_r, assume_unique=False))
             self.scounts[r] = len(idx_r)
             send.append(idx_r)
-        self.send_index = np.concatenate(send).astype(np.int64)
+        self.send_index = np.concatenate(send).astype(np.int64) if send else np.zeros(0, np.int64)
 
     def exchange(self, own_values):
         """Ghost values (n_ghost, ...) of per-particle ``own_values`` (n_own, ...)."""
