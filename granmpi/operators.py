@@ -1,0 +1,326 @@
+"""Distributed linear operators of a packing: Hessians, compatibility, damping.
+
+Physics (units sigma, m, k). Contacts are harmonic, ``phi(r) = k/2 (sigma - r)^2``
+for ``r < sigma``. For a contact (i, j), i < j, with ``n = (x_i - x_j) / r``
+(minimum image):
+
+- unstressed Hessian H: ``H_ij = -k n n^T``, ``H_ii = k sum_l n_il n_il^T``;
+- stressed Hessian K: ``K_ij = -(k n n^T - k (sigma - r)/r (I - n n^T))``;
+- both have ``X_ii = -sum_j X_ij``, so the three uniform translations are a
+  null space (rotations are not: the box is periodic);
+- compatibility matrix A (M x 3N): the row of contact c = (i, j) holds n^T in
+  the columns of i and -n^T in those of j, so ``H = k A^T A``;
+- damping Gamma (see :class:`Damping`): 'stokes' ``eta_s I``; 'normal'
+  ``(eta_n/k) H``; 'mixed' ``eta_s I + (eta_n/k) H``; 'tangential' normal and
+  tangential dashpots in one matrix, ``Gamma_ij = -(eta_n n n^T + eta_t (I - n n^T))``
+  (pass ``eta_n=0`` for tangential dashpots alone).
+
+Ownership. Rank r owns particles [offset, offset + n_own) (``ownership_range``)
+and so rows and columns 3*offset .. 3*(offset + n_own) of every 3N operator,
+and the rows of A of the contacts whose first particle i it owns (contacts are
+numbered in (i, j) order, so the numbering does not depend on the rank
+count). Each rank assembles its own rows completely from the contacts that
+touch its particles (found through a :class:`~granmpi.decomposition.Halo`):
+nothing is sent during assembly, each contact enters each of its two rows
+once, and a diagonal block is summed in the order of the partners' global
+indices, so the matrices are bitwise the same on any number of ranks.
+
+Matrices are 'aij' with block size 3 (what GAMG and MUMPS Cholesky accept
+directly), preallocated exactly: per block row, 1 + the owned partners in the
+diagonal part, the other partners in the off-diagonal part. Each has an
+options prefix and ``setFromOptions()`` is the last configuration call
+before preallocation, so ``-granmpi_hessian_mat_type baij`` (or sbaij) works;
+PETSc reads the command line only if the entry point called
+``petsc4py.init(sys.argv)`` before importing this module.
+
+Lifetime. Every function here is collective and every PETSc object it returns
+belongs to the caller, who must ``destroy()`` it on every rank in the same
+order (the garbage collector does not). :class:`Damping` is a context
+manager; :func:`destroying` turns any objects into one.
+"""
+
+import math
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import numpy as np
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from .contacts import PairList
+from .decomposition import Halo
+from .errors import InputError
+
+__all__ = ["contact_geometry", "assemble_hessian", "compatibility_matrix",
+           "translation_nullspace", "damping_operator", "Damping", "DAMPING_MODELS",
+           "to_dense", "destroying", "DENSE_LIMIT"]
+
+DAMPING_MODELS = ("stokes", "normal", "mixed", "tangential")
+# to_dense refuses operators with more rows or columns than this: a dense
+# copy of 30000 x 30000 is 7.2 GB on every rank.
+DENSE_LIMIT = 30000
+
+_Opt = PETSc.Mat.Option
+
+
+def _touching(packing):
+    """Contacts with a particle owned here (i, j, n, r, in (i, j) order), checked.
+
+    Collective: raises InputError on every rank unless those with i owned
+    here are exactly ``packing.contacts``.
+    """
+    sigma, comm = packing.attrs["diameter"], packing.comm
+    x = np.asarray(packing.positions, dtype=np.float64)
+    halo = Halo(comm, x, packing.box, sigma)
+    xl = np.concatenate([x, halo.exchange(x)])
+    gl = np.concatenate([packing.gid, halo.exchange(packing.gid)])
+    pairs = PairList(xl, gl, len(x), packing.box, sigma)
+    touching, d, r = pairs.contacts(xl, sigma)
+    i, j, r = pairs.gid_a[touching], pairs.gid_b[touching], r[touching]
+    own = (i >= packing.offset) & (i < packing.offset + len(x))
+    expected = np.asarray(packing.contacts, dtype=np.int64).reshape(-1, 2)
+    expected = expected[np.lexsort((expected[:, 1], expected[:, 0]))]
+    same = np.array_equal(np.stack([i[own], j[own]], axis=1), expected)
+    if not comm.allreduce(int(same), op=MPI.MIN):
+        found, held = comm.allreduce(int(own.sum())), comm.allreduce(len(expected))
+        raise InputError(
+            f"the contacts recomputed from the positions (r < sigma = {sigma}), {found} of "
+            f"them, are not packing.contacts ({held}): the positions or the diameter "
+            "changed after the contacts were found")
+    return i, j, d[touching] / r[:, None], r, own
+
+
+def contact_geometry(packing):
+    """(i, j, n (m, 3), r (m,)) of this rank's contacts, in (i, j) order (collective).
+
+    Recomputed from the positions (through a Halo of cutoff sigma and a
+    PairList); raises InputError on every rank if they are not ``packing.contacts``.
+    """
+    i, j, n, r, own = _touching(packing)
+    return i[own], j[own], n[own], r[own]
+
+
+def _create(comm, rows, cols, bsize, prefix):
+    mat = PETSc.Mat().create(comm=comm)
+    mat.setSizes(((rows, PETSc.DECIDE), (cols, PETSc.DECIDE)), bsize=bsize)
+    mat.setType(PETSc.Mat.Type.AIJ)
+    mat.setOptionsPrefix(prefix)
+    mat.setFromOptions()
+    return mat
+
+
+def _kind(mat, prefix, allowed=("sbaij", "baij", "aij")):
+    kind = mat.getType()
+    family = next((f for f in ("sbaij", "baij", "aij") if f in kind), None)
+    if family in allowed:
+        return family
+    mat.destroy()
+    raise InputError(f"-{prefix}mat_type {kind} is not supported: use one of {', '.join(allowed)}")
+
+
+def _pair_operator(packing, prefix, normal, transverse):
+    """Sum over contacts of blocks -(normal n n^T + transverse (I - n n^T)).
+
+    ``normal`` and ``transverse`` map the contact distances r to per-contact
+    coefficients. Diagonal blocks are minus the sum of the row's others.
+    """
+    i, j, n, r, own_i = _touching(packing)
+    lo, n_own = packing.offset, len(packing.positions)
+    hi = lo + n_own
+    nn = n[:, :, None] * n[:, None, :]
+    b = -(normal(r)[:, None, None] * nn + transverse(r)[:, None, None] * (np.eye(3) - nn))
+    own_j = (j >= lo) & (j < hi)
+    p = np.concatenate([i[own_i], j[own_j]])  # each contact once per owned end
+    q = np.concatenate([j[own_i], i[own_j]])
+    b = np.concatenate([b[own_i], b[own_j]])
+    order = np.lexsort((q, p))
+    p, q, b = p[order], q[order], b[order]
+    diag = np.zeros((n_own, 3, 3))
+    np.subtract.at(diag, p - lo, b)  # sequential, in partner order
+    rows = np.concatenate([p, np.arange(lo, hi)])
+    cols = np.concatenate([q, np.arange(lo, hi)])
+    vals = np.concatenate([b, diag])
+
+    mat = _create(packing.comm, 3 * n_own, 3 * n_own, 3, prefix)
+    kind = _kind(mat, prefix)
+    if kind == "sbaij":  # upper block triangle only
+        keep = cols >= rows
+        rows, cols, vals = rows[keep], cols[keep], vals[keep]
+    inside = (cols >= lo) & (cols < hi)
+    d = np.bincount(rows[inside] - lo, minlength=n_own)
+    o = np.bincount(rows[~inside] - lo, minlength=n_own)
+    if kind == "aij":
+        d, o = np.repeat(3 * d, 3), np.repeat(3 * o, 3)
+    mat.setPreallocationNNZ((d.astype(PETSc.IntType), o.astype(PETSc.IntType)))
+    mat.setOption(_Opt.NEW_NONZERO_ALLOCATION_ERR, True)
+    if kind == "sbaij":
+        mat.setOption(_Opt.IGNORE_LOWER_TRIANGULAR, True)
+    _set_csr(mat, lo * 3, 3 * n_own, (3 * rows[:, None, None] + np.arange(3)[:, None]),
+             (3 * cols[:, None, None] + np.arange(3)), vals)
+    mat.setOption(_Opt.SYMMETRIC, True)
+    mat.setOption(_Opt.SYMMETRY_ETERNAL, True)
+    nullspace = translation_nullspace(mat)
+    mat.setNullSpace(nullspace)
+    mat.setNearNullSpace(nullspace)
+    nullspace.destroy()  # the matrix keeps its own reference
+    return mat
+
+
+def _set_csr(mat, row0, n_rows, rows, cols, vals):
+    """Insert scalar entries (any shape, broadcast together) into own rows; assemble."""
+    rows, cols, vals = (a.ravel() for a in np.broadcast_arrays(rows, cols, vals))
+    order = np.lexsort((cols, rows))
+    mat.setOption(_Opt.NO_OFF_PROC_ENTRIES, True)  # own rows only: no assembly messages
+    indptr = np.zeros(n_rows + 1, dtype=PETSc.IntType)
+    np.cumsum(np.bincount(rows - row0, minlength=n_rows), out=indptr[1:])
+    mat.setValuesCSR(indptr, cols[order].astype(PETSc.IntType), vals[order])
+    mat.assemble()
+
+
+def assemble_hessian(packing, stressed=False, prefix="granmpi_hessian_"):
+    """The 3N x 3N Hessian H (or the stressed K) as a PETSc Mat (collective).
+
+    Symmetric, the translation null space attached (also as near null space,
+    for GAMG). The unstressed H is flagged SPD for CG/GAMG although it is only
+    semi-definite: solve with it only on the complement of the translations.
+    """
+    k, sigma = packing.attrs["spring_constant"], packing.attrs["diameter"]
+    transverse = (lambda r: -k * (sigma - r) / r) if stressed else np.zeros_like
+    mat = _pair_operator(packing, prefix, lambda r: np.full_like(r, k), transverse)
+    if not stressed and mat.getType() != PETSc.Mat.Type.MPIBAIJ:  # 3.18 MPIBAIJ refuses MAT_SPD
+        mat.setOption(_Opt.SPD, True)
+    mat.setAttr("granmpi_stressed", bool(stressed))
+    return mat
+
+
+def compatibility_matrix(packing, prefix="granmpi_compatibility_"):
+    """A (M x 3N), ``H = k A^T A``; rows of the contacts owned here (collective)."""
+    i, j, n, _ = contact_geometry(packing)
+    lo, n_own = packing.offset, len(packing.positions)
+    comm, m = packing.comm, len(i)
+    row0 = comm.exscan(m) or 0
+    mat = _create(comm, m, 3 * n_own, (1, 3), prefix)
+    _kind(mat, prefix, allowed=("aij",))
+    far = 3 * ((j < lo) | (j >= lo + n_own)).astype(np.int64)
+    mat.setPreallocationNNZ(((6 - far).astype(PETSc.IntType), far.astype(PETSc.IntType)))
+    mat.setOption(_Opt.NEW_NONZERO_ALLOCATION_ERR, True)
+    cols = np.concatenate([3 * i[:, None] + np.arange(3), 3 * j[:, None] + np.arange(3)], axis=1)
+    _set_csr(mat, row0, m, (row0 + np.arange(m))[:, None], cols, np.concatenate([n, -n], axis=1))
+    return mat
+
+
+def translation_nullspace(mat):
+    """The 3 normalised uniform translations of a 3N operator, as a PETSc NullSpace."""
+    vectors = []
+    for axis in range(3):
+        v = mat.createVecs("right")
+        with v as a:  # get and restore the array, so PETSc sees the change
+            a[:] = 0.0
+            a[axis::3] = 1.0 / math.sqrt(mat.getSize()[1] // 3)
+        vectors.append(v)
+    nullspace = PETSc.NullSpace().create(constant=False, vectors=vectors, comm=mat.getComm())
+    for v in vectors:
+        v.destroy()
+    return nullspace
+
+
+@dataclass
+class Damping:
+    """Gamma = scale * I + hessian_factor * H + matrix (matrix: None, or a Mat).
+
+    For the tangential model ``matrix`` holds the normal dashpots too, so
+    every model costs at most one MatMult. Destroy it (or use ``with``).
+    """
+
+    model: str
+    scale: float
+    hessian_factor: float
+    matrix: object = None
+
+    def __post_init__(self):
+        if self.matrix is not None and self.hessian_factor:
+            raise ValueError("a Damping holds either a matrix or a hessian_factor, not both")
+
+    def mult(self, hessian, v, out):
+        """out = Gamma v; ``hessian`` is the unstressed H (unused by stokes and tangential)."""
+        if self.matrix is not None:
+            self.matrix.mult(v, out)
+            if self.scale:
+                out.axpy(self.scale, v)
+        elif self.hessian_factor:
+            hessian.mult(v, out)
+            out.axpby(self.scale, self.hessian_factor, v)  # out = scale v + factor H v
+        else:
+            out.axpby(self.scale, 0.0, v)  # beta = 0: out is not read
+
+    def destroy(self):
+        if self.matrix is not None:
+            self.matrix.destroy()
+            self.matrix = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.destroy()
+
+
+def damping_operator(model, hessian, packing, eta_s=0.158, eta_n=0.158, eta_t=0.0,
+                     prefix="granmpi_damping_"):
+    """The damping operator of ``model`` (collective for 'tangential').
+
+    ``hessian`` must be the unstressed H for 'normal' and 'mixed' (it is not
+    copied); parameters a model does not use are ignored. 'tangential' needs
+    eta_t > 0.
+    """
+    if model not in DAMPING_MODELS:
+        raise InputError(f"unknown damping model {model!r}: choose one of {', '.join(DAMPING_MODELS)}")
+    for name, value in (("eta_s", eta_s), ("eta_n", eta_n), ("eta_t", eta_t)):
+        if not (isinstance(value, (int, float, np.integer, np.floating))
+                and math.isfinite(value) and value >= 0):
+            raise InputError(f"{name} must be a non-negative finite number, got {value!r}")
+    k = packing.attrs["spring_constant"]
+    if model in ("normal", "mixed") and (hessian is None or hessian.getAttr("granmpi_stressed")):
+        raise InputError(f"the {model} damping model needs the unstressed Hessian "
+                         "(assemble_hessian(packing, stressed=False))")
+    if model == "stokes":
+        return Damping(model, float(eta_s), 0.0)
+    if model == "normal":
+        return Damping(model, 0.0, eta_n / k)
+    if model == "mixed":
+        return Damping(model, float(eta_s), eta_n / k)
+    if eta_t <= 0:
+        raise InputError(f"eta_t must be positive for the tangential damping model, got {eta_t!r}")
+    matrix = _pair_operator(packing, prefix, lambda r: np.full_like(r, eta_n),
+                            lambda r: np.full_like(r, eta_t))
+    return Damping(model, 0.0, 0.0, matrix)
+
+
+def to_dense(mat):
+    """The whole of a PETSc Mat as a numpy array on every rank (collective; small only)."""
+    n_rows, n_cols = mat.getSize()
+    if max(n_rows, n_cols) > DENSE_LIMIT:
+        raise InputError(f"to_dense refuses a {n_rows} x {n_cols} matrix: more than "
+                         f"{DENSE_LIMIT} rows or columns")
+    full = mat.convert(PETSc.Mat.Type.AIJ) if "sbaij" in mat.getType() else mat
+    lo, hi = full.getOwnershipRange()
+    indptr, cols, vals = full.getValuesCSR()
+    if full is not mat:
+        full.destroy()
+    rows = lo + np.repeat(np.arange(hi - lo), np.diff(indptr))
+    comm = mat.getComm().tompi4py()
+    dense = np.zeros((n_rows, n_cols))
+    for r, c, v in comm.allgather((rows, cols, vals)):
+        dense[r, c] = v
+    return dense
+
+
+@contextmanager
+def destroying(*objects):
+    """``with destroying(a, b) as (a, b):`` destroys a, then b, on leaving."""
+    try:
+        yield objects[0] if len(objects) == 1 else objects
+    finally:
+        for obj in objects:
+            if obj is not None:
+                obj.destroy()
