@@ -1,0 +1,121 @@
+"""SLEPc eigenmodes against dense LAPACK, and the physics of the lowest modes."""
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from granmpi.elastic import elastic_moduli
+from granmpi.errors import ConvergenceError, InputError
+from granmpi.modes import FloppyError, lowest_modes
+from granmpi.operators import assemble_hessian, to_dense
+from granmpi.packing import make_packing
+
+from conftest import gather_rows
+
+NEV = 12
+
+
+@pytest.fixture(scope="module")
+def system():
+    p = make_packing(MPI.COMM_WORLD, 300, 0.74, seed=3)
+    H = assemble_hessian(p)
+    dense = to_dense(H)
+    yield p, H, dense
+    H.destroy()
+
+
+@pytest.mark.parametrize("method", ["sinvert", "lobpcg", "davidson", "dense"])
+def test_eigenpairs_against_lapack(comm, system, method):
+    p, H, dense = system
+    ref = np.linalg.eigvalsh(dense)
+    modes = lowest_modes(comm, H, NEV, method=method)
+    assert np.allclose(modes.eigenvalues, ref[3:3 + NEV], rtol=1e-8, atol=0)
+    assert modes.residuals.max() < 1e-8 * ref[-1]
+    # true residuals, recomputed here from the gathered vectors
+    V = gather_rows(comm, modes.vectors.T)  # (3N, K)
+    assert np.abs(dense @ V - V * modes.eigenvalues).max() < 1e-8 * ref[-1]
+    assert np.abs(V.T @ V - np.eye(NEV)).max() < 1e-8  # orthonormal
+    translations = np.kron(np.ones((p.n, 1)), np.eye(3)) / np.sqrt(p.n)
+    assert np.abs(translations.T @ V).max() < 1e-8  # translations deflated
+
+
+def test_dense_path_returns_every_mode(comm, system):
+    p, H, dense = system
+    modes = lowest_modes(comm, H, "all", method="dense")
+    assert len(modes.eigenvalues) == 3 * p.n - 3
+    assert np.allclose(modes.eigenvalues, np.linalg.eigvalsh(dense)[3:], rtol=1e-10)
+
+
+@pytest.mark.invariance
+def test_same_eigenvalues_on_any_rank_count(comm, system):
+    p, H, _ = system
+    serial_p = make_packing(MPI.COMM_SELF, 300, 0.74, seed=3)
+    serial_H = assemble_hessian(serial_p)
+    ref = lowest_modes(MPI.COMM_SELF, serial_H, NEV, method="sinvert").eigenvalues
+    serial_H.destroy()
+    got = lowest_modes(comm, H, NEV, method="sinvert").eigenvalues
+    assert np.allclose(got, ref, rtol=1e-9, atol=0)
+
+
+def test_extra_zero_modes_are_refused(comm):
+    """Rattlers left in (min_contacts=0 near jamming) give extra zero modes."""
+    p = make_packing(comm, 300, 0.66, seed=2, min_contacts=0)
+    H = assemble_hessian(p)
+    try:
+        for method in ("dense", "sinvert"):
+            with pytest.raises(FloppyError, match="zero modes"):
+                lowest_modes(comm, H, 6, method=method)
+    finally:
+        H.destroy()
+
+
+def test_bad_requests_and_non_convergence(comm, system):
+    _, H, _ = system
+    for kwargs, word in ((dict(nev=0), "--nev"), (dict(nev=10**6), "--nev"),
+                         (dict(nev=5, method="magic"), "--method"),
+                         (dict(nev="all", method="sinvert"), "dense")):
+        with pytest.raises(InputError, match=word):
+            lowest_modes(comm, H, **kwargs)
+    with pytest.raises(ConvergenceError, match="converged") as info:
+        lowest_modes(comm, H, 20, method="lobpcg", max_it=3)
+    kept = info.value.modes
+    assert len(kept.eigenvalues) < 20 and len(kept.residuals) == len(kept.eigenvalues)
+
+
+def test_petsc_options_pass_through(comm, system):
+    _, H, dense = system
+    opts = PETSc.Options()
+    opts["granmpi_st_pc_type"] = "lu"
+    opts["granmpi_st_pc_factor_mat_solver_type"] = "mumps"
+    try:
+        modes = lowest_modes(comm, H, 4, method="sinvert")
+    finally:
+        del opts["granmpi_st_pc_type"]
+        del opts["granmpi_st_pc_factor_mat_solver_type"]
+    assert modes.settings["pc_type"] == "lu"
+    assert np.allclose(modes.eigenvalues, np.linalg.eigvalsh(dense)[3:7], rtol=1e-8)
+
+
+def test_lowest_shell_is_transverse_plane_waves(comm):
+    """N = 8000, phi = 0.74: the first shell sits at lambda = m c_T^2 (2 pi / L)^2."""
+    p = make_packing(comm, 8000, 0.74, seed=1)
+    H = assemble_hessian(p)
+    try:
+        moduli = elastic_moduli(p, H)
+        modes = lowest_modes(comm, H, 12, method="sinvert")
+        V = gather_rows(comm, modes.vectors.T)
+    finally:
+        H.destroy()
+    L = p.box[0]
+    predicted = p.attrs["mass"] * moduli["c_T"] ** 2 * (2 * np.pi / L) ** 2
+    # 12 transverse waves of |q| = 2 pi / L: 3 directions x 2 polarisations x (cos, sin)
+    assert abs(modes.eigenvalues.mean() / predicted - 1) < 0.05
+    # transverse: the displacement field is (nearly) divergence-free at that q
+    x = gather_rows(comm, p.positions)
+    u = V.reshape(p.n, 3, -1)
+    q = 2 * np.pi / L * np.eye(3)
+    phase = np.exp(1j * x @ q.T)  # (N, 3 directions)
+    longitudinal = np.einsum("na,nil,ia->l", phase, u, np.eye(3))
+    total = np.einsum("na,nil->l", np.abs(phase), np.abs(u) ** 2)
+    assert np.all(np.abs(longitudinal) ** 2 / p.n < 0.1 * total)
