@@ -45,6 +45,83 @@ def _add_pack(sub):
     p.set_defaults(func=_run_pack)
 
 
+def _add_modes(sub):
+    from .modes import METHODS
+
+    p = sub.add_parser(
+        "modes", help="lowest eigenmodes of the Hessian and the elastic moduli",
+        description="Compute the K lowest non-zero eigenpairs of the unstressed Hessian H of "
+                    "a packing with SLEPc (the three translations deflated) and the bulk and "
+                    "shear moduli and sound speeds, and add /modes and /elastic to FILE. "
+                    "PETSc/SLEPc options pass through with the prefix granmpi_, for example "
+                    "-granmpi_eps_type lobpcg -granmpi_st_pc_type gamg -log_view.")
+    p.add_argument("file", help="a granmpi packing file (updated in place, atomically)")
+    p.add_argument("--nev", default="20",
+                   help="number of eigenpairs, or 'all' with --method dense (default 20)")
+    p.add_argument("--method", choices=METHODS, default="auto",
+                   help="auto: dense for 3N <= 3000, sinvert up to 3N = 600000, then lobpcg")
+    p.add_argument("--tol", type=float, default=1e-10, help="SLEPc relative tolerance (1e-10)")
+    p.add_argument("--max-it", type=int, default=None, help="SLEPc iteration limit")
+    p.add_argument("--store-vectors", action="store_true",
+                   help="also store the eigenvectors as /modes/eigenvectors (K, 3N)")
+    p.add_argument("--no-elastic", action="store_true", help="skip the elastic moduli")
+    p.add_argument("--force", action="store_true", help="replace existing /modes and /elastic")
+    p.set_defaults(func=_run_modes)
+
+
+def _run_modes(args, comm, logger):
+    import time
+
+    from .elastic import elastic_moduli
+    from .errors import ConvergenceError, InputError
+    from .io import check_group_free, read_packing, write_modes
+    from .modes import lowest_modes
+    from .operators import assemble_hessian, destroying
+
+    nev = args.nev if args.nev == "all" else _int_or_error(args.nev, "--nev")
+    if args.tol is not None and not (0 < args.tol < 1):
+        raise InputError(f"--tol must lie between 0 and 1, got {args.tol!r}")
+    packing = read_packing(comm, args.file)
+    check_group_free(comm, args.file, ["modes"] + ([] if args.no_elastic else ["elastic"]),
+                     args.force)
+    start = time.perf_counter()
+    with destroying(assemble_hessian(packing)) as H:
+        logger.info("Hessian: 3N = %d, %d contacts; method %s", 3 * packing.n,
+                    packing.n_contacts, args.method)
+        failure = None
+        try:
+            modes = lowest_modes(comm, H, nev, method=args.method, tol=args.tol,
+                                 max_it=args.max_it, keep_vectors=args.store_vectors)
+        except ConvergenceError as exc:
+            if not hasattr(exc, "modes"):
+                raise
+            modes, failure = exc.modes, exc
+        modes.settings["seconds"] = time.perf_counter() - start
+        moduli = None if args.no_elastic or failure else elastic_moduli(packing, H)
+    write_modes(comm, args.file, modes, moduli, store_vectors=args.store_vectors,
+                command=args.command_line)
+    if len(modes.eigenvalues):
+        logger.info("modes (%s): %d pairs, lambda %.6e .. %.6e, largest residual %.2e, %.1f s",
+                    modes.method, len(modes.eigenvalues), modes.eigenvalues[0],
+                    modes.eigenvalues[-1], modes.residuals.max(), modes.settings["seconds"])
+    if moduli:
+        logger.info("elastic: K = %.6f, G = %.6f, c_L = %.6f, c_T = %.6f", moduli["bulk_modulus"],
+                    moduli["shear_modulus"], moduli["c_L"], moduli["c_T"])
+    if failure:
+        raise failure  # the converged pairs are stored
+    logger.info("updated %s", args.file)
+    return 0
+
+
+def _int_or_error(text, name):
+    from .errors import InputError
+
+    try:
+        return int(text)
+    except ValueError:
+        raise InputError(f"{name} must be an integer or 'all', got {text!r}") from None
+
+
 def build_parser():
     parser = argparse.ArgumentParser(
         prog="granmpi",
@@ -54,6 +131,7 @@ def build_parser():
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     _add_pack(sub)
+    _add_modes(sub)
     return parser
 
 
@@ -112,12 +190,31 @@ def _report(logger, packing):
                 a["minimization_seconds"])
 
 
+def _init_petsc(options):
+    """Hand single-dash options (-granmpi_eps_type lobpcg, -log_view) to PETSc."""
+    if "petsc4py.PETSc" not in sys.modules:
+        import petsc4py
+
+        petsc4py.init(["granmpi"] + list(options))
+    elif options:
+        from petsc4py import PETSc
+
+        PETSc.Options().insertString(" ".join(options))
+
+
 def main(argv=None):
     """Run the command line; returns the exit status (0 ok, 2 bad input)."""
+    parser = build_parser()
     try:
-        args = build_parser().parse_args(argv)
+        args, extra = parser.parse_known_args(argv)
+        bad = [a for a in extra if a.startswith("--")]
+        if extra and not extra[0].startswith("-"):
+            bad.insert(0, extra[0])
+        if bad:
+            parser.error(f"unrecognized arguments: {' '.join(bad)}")
     except SystemExit as exc:  # --help, --version, or an argparse error
         return exc.code
+    _init_petsc(extra)
     args.command_line = shlex.join(["granmpi", *(sys.argv[1:] if argv is None else argv)])
     from mpi4py import MPI
 

@@ -17,6 +17,7 @@ closed it, so a killed job never leaves a half-written or clobbered result.
 import datetime
 import os
 import shlex
+import shutil
 import subprocess
 import sys
 from contextlib import contextmanager
@@ -30,7 +31,7 @@ from .parallel import exscan_int
 import h5py  # noqa: E402  (after granmpi set H5PY_ALWAYS_USE_MPI)
 
 __all__ = ["SCHEMA", "SCHEMA_VERSION", "provenance", "check_output_path", "atomic_h5",
-           "write_packing", "read_packing", "open_result"]
+           "write_packing", "read_packing", "open_result", "check_group_free", "write_modes"]
 
 SCHEMA = "granmpi"
 SCHEMA_VERSION = 1
@@ -99,15 +100,22 @@ def _h5_open(comm, path, mode):
 
 
 @contextmanager
-def atomic_h5(comm, path):
-    """Open a new HDF5 file for a collective write that appears whole or not at all."""
+def atomic_h5(comm, path, update=False):
+    """Open an HDF5 file for a collective write that appears whole or not at all.
+
+    A new file is written to a temporary name beside ``path``; with ``update``
+    the existing file is first copied there and opened for appending. Only when
+    every rank has closed it is it renamed over ``path``.
+    """
     tmp = None
     if comm.Get_rank() == 0:
         tmp = f"{path}.tmp-{os.getpid()}"
+        if update:
+            shutil.copyfile(path, tmp)
     tmp = comm.bcast(tmp, root=0)
     ok = False
     try:
-        with _h5_open(comm, tmp, "w") as f:
+        with _h5_open(comm, tmp, "r+" if update else "w") as f:
             yield f
         ok = True
     finally:
@@ -208,3 +216,63 @@ def read_packing(comm, path):
         attrs = {k: (v.item() if hasattr(v, "item") else v) for k, v in g.attrs.items()}
     mine = (contacts[:, 0] >= lo) & (contacts[:, 0] < hi)
     return Packing(comm, box, positions, lo, n, contacts[mine], len(contacts), attrs)
+
+
+def check_group_free(comm, path, groups, force):
+    """Refuse to replace existing result groups of ``path`` without ``force``."""
+    problem = None
+    if comm.Get_rank() == 0:
+        with open_result(path) as f:
+            present = [g for g in groups if g in f]
+        if present and not force:
+            problem = (f"{path} already holds /{', /'.join(present)}; pass --force to "
+                       "replace them")
+    problem = comm.bcast(problem, root=0)
+    if problem:
+        raise InputError(problem)
+
+
+def _replace_group(f, name):
+    if name in f:
+        del f[name]
+    return f.create_group(name)
+
+
+def write_modes(comm, path, modes, moduli=None, store_vectors=False, command=None):
+    """Add /modes (and /elastic) to a packing file (collective, atomic).
+
+    ``modes.vectors`` holds this rank's rows (K, 3 n_own) of the eigenvectors,
+    written to ``/modes/eigenvectors`` (K, 3N) only with ``store_vectors``.
+    """
+    import json
+
+    n_pairs = len(modes.eigenvalues)
+    with atomic_h5(comm, path, update=True) as f:
+        g = _replace_group(f, "modes")
+        g.create_dataset("eigenvalues", data=np.asarray(modes.eigenvalues, dtype=np.float64))
+        g.create_dataset("residuals", data=np.asarray(modes.residuals, dtype=np.float64))
+        settings = {k: (v.tolist() if isinstance(v, np.ndarray) else v)
+                    for k, v in modes.settings.items()}
+        g.attrs["method"] = modes.method
+        g.attrs["n_requested"] = int(settings.get("n_requested", n_pairs))
+        g.attrs["n_converged"] = n_pairs
+        g.attrs["settings"] = json.dumps(settings, sort_keys=True, default=str)
+        g.attrs["hessian"] = "unstressed"
+        g.attrs["command"] = command if command is not None else shlex.join(sys.argv)
+        if store_vectors:
+            n_dofs = 3 * f["packing/positions"].shape[0]
+            local = np.ascontiguousarray(modes.vectors, dtype=np.float64)
+            start = exscan_int(comm, local.shape[1])
+            dset = g.create_dataset("eigenvectors", shape=(n_pairs, n_dofs), dtype=np.float64)
+            if comm.Get_size() > 1:
+                with dset.collective:
+                    dset[:, start:start + local.shape[1]] = local
+            elif local.size:
+                dset[:, start:start + local.shape[1]] = local
+        if moduli is not None:
+            e = _replace_group(f, "elastic")
+            for key, value in moduli.items():
+                if np.ndim(value):
+                    e.create_dataset(key, data=np.asarray(value))
+                else:
+                    e.attrs[key] = value

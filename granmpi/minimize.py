@@ -48,16 +48,34 @@ class FireResult:
 
 
 class LocalForces:
-    """Forces on a rank's particles, with ghosts and a Verlet list kept current."""
+    """Forces on a rank's particles, with ghosts and a Verlet list kept current.
 
-    def __init__(self, comm, gid, x, box, sigma, k, skin):
+    The skin adapts between ``skin`` and ``max_skin``: while particles move
+    fast (early in a minimisation from random positions) rebuilds would come
+    every few steps, so the skin grows; when rebuilds become rare it shrinks
+    again, so fewer idle pairs are carried. Extra pairs add exact zeros to the
+    forces, and the decision uses only global maxima, so forces stay bitwise
+    independent of the rank count.
+    """
+
+    GROW_BELOW, SHRINK_ABOVE, FACTOR = 12, 60, 1.25
+
+    def __init__(self, comm, gid, x, box, sigma, k, skin, max_skin=None):
         self.comm, self.gid, self.box = comm, gid, box
-        self.sigma, self.k, self.skin = sigma, k, skin
-        self.rebuilds = 0
+        self.sigma, self.k, self.min_skin = sigma, k, skin
+        room = 0.5 * float(np.min(box)) - sigma - 1e-9  # minimum image needs cutoff < L/2
+        self.max_skin = max(skin, min(max_skin if max_skin else 2.0 * skin, room))
+        self.skin = skin
+        self.rebuilds, self.steps_since = 0, 0
         self.rebuild(x)
 
     def rebuild(self, x):
         """Wrap positions, find ghosts, build the pair list; returns wrapped x."""
+        if self.rebuilds:
+            if self.steps_since < self.GROW_BELOW:
+                self.skin = min(self.skin * self.FACTOR, self.max_skin)
+            elif self.steps_since > self.SHRINK_ABOVE:
+                self.skin = max(self.skin / self.FACTOR, self.min_skin)
         x = wrap(x, self.box)
         cutoff = self.sigma + self.skin
         self.halo = Halo(self.comm, x, self.box, cutoff)
@@ -67,6 +85,7 @@ class LocalForces:
         self.x_local = xl
         self.x_built = x.copy()
         self.rebuilds += 1
+        self.steps_since = 0
         return x
 
     def local_positions(self, x):
@@ -76,6 +95,7 @@ class LocalForces:
         return self.x_local
 
     def needs_rebuild(self, x):
+        self.steps_since += 1
         d = x - self.x_built
         local = np.max(d[:, 0] ** 2 + d[:, 1] ** 2 + d[:, 2] ** 2) if len(x) else 0.0
         return global_max(self.comm, [local])[0] > (0.5 * self.skin) ** 2

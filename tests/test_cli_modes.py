@@ -1,0 +1,101 @@
+"""The modes command: what it adds to a file, and what it refuses."""
+
+import json
+import os
+
+import h5py
+import numpy as np
+import pytest
+
+from granmpi.cli import main
+from granmpi.io import read_packing
+
+
+@pytest.fixture
+def packing_file(comm, shared_tmp):
+    path = os.path.join(shared_tmp, "p.h5")
+    assert main(["pack", "-n", "400", "--seed", "6", "-o", path]) == 0
+    comm.Barrier()
+    return path
+
+
+def _dense_spectrum(path):
+    with h5py.File(path, "r") as f:
+        x, box = f["packing/positions"][...], f["packing/box"][...]
+        contacts = f["packing/contacts"][...]
+    n = len(x)
+    H = np.zeros((3 * n, 3 * n))
+    for i, j in contacts:
+        d = x[i] - x[j]
+        d -= box * np.rint(d / box)
+        u = d / np.linalg.norm(d)
+        b = np.outer(u, u)
+        for p, q, s in ((i, i, 1), (j, j, 1), (i, j, -1), (j, i, -1)):
+            H[3 * p:3 * p + 3, 3 * q:3 * q + 3] += s * b
+    return np.linalg.eigh(H)
+
+
+@pytest.mark.parametrize("method", ["sinvert", "lobpcg", "dense"])
+def test_modes_adds_modes_and_elastic(comm, packing_file, method):
+    code = main(["modes", packing_file, "--nev", "8", "--method", method, "--store-vectors"])
+    assert code == 0
+    values, vectors = _dense_spectrum(packing_file)
+    with h5py.File(packing_file, "r") as f:
+        g = f["modes"]
+        assert g.attrs["method"] == method and g.attrs["n_converged"] == 8
+        assert np.allclose(g["eigenvalues"][...], values[3:11], rtol=1e-8)
+        assert g["residuals"].shape == (8,) and g["residuals"][...].max() < 1e-8
+        V = g["eigenvectors"][...]
+        assert V.shape == (8, 3 * f["packing/positions"].shape[0])
+        assert np.abs(V @ V.T - np.eye(8)).max() < 1e-8
+        settings = json.loads(g.attrs["settings"])
+        assert settings["n_requested"] == 8
+        e = f["elastic"].attrs
+        for key in ("bulk_modulus", "shear_modulus", "c_L", "c_T", "density"):
+            assert e[key] > 0
+        assert e["c_L"] > e["c_T"]
+        assert "packing" in f  # the packing is still there
+
+
+def test_modes_refusals_leave_the_file_alone(comm, packing_file, capsys):
+    with open(packing_file, "rb") as f:
+        before = f.read()
+    comm.Barrier()
+    for argv, word in ((["--nev", "0"], "--nev"), (["--nev", "x"], "--nev"),
+                       (["--nev", "all", "--method", "sinvert"], "dense"),
+                       (["--tol", "2"], "--tol")):
+        assert main(["modes", packing_file, *argv]) == 2
+        err = capsys.readouterr().err
+        assert comm.rank > 0 or word in err
+    assert main(["modes", packing_file, "--nevv", "3"]) == 2  # typo: an argparse error
+    assert main(["modes", os.path.join(os.path.dirname(packing_file), "none.h5")]) == 2
+    comm.Barrier()
+    with open(packing_file, "rb") as f:
+        assert f.read() == before
+    assert main(["modes", packing_file, "--nev", "4", "--no-elastic"]) == 0
+    assert main(["modes", packing_file, "--nev", "4"]) == 2  # /modes exists
+    assert main(["modes", packing_file, "--nev", "5", "--force"]) == 0
+    with h5py.File(packing_file, "r") as f:
+        assert f["modes/eigenvalues"].shape == (5,) and "eigenvectors" not in f["modes"]
+
+
+def test_non_convergence_keeps_what_converged(comm, packing_file, capsys):
+    code = main(["modes", packing_file, "--nev", "30", "--method", "lobpcg", "--max-it", "3"])
+    assert code == 2
+    assert comm.rank > 0 or "converged" in capsys.readouterr().err
+    with h5py.File(packing_file, "r") as f:
+        g = f["modes"]
+        assert g.attrs["n_requested"] == 30 and g.attrs["n_converged"] < 30
+        assert g["eigenvalues"].shape == (g.attrs["n_converged"],)
+    assert read_packing(comm, packing_file).n > 0
+
+
+def test_floppy_packing_is_refused(comm, shared_tmp, capsys):
+    path = os.path.join(shared_tmp, "floppy.h5")
+    assert main(["pack", "-n", "300", "--phi", "0.66", "--seed", "2", "--min-contacts", "0",
+                 "-o", path]) == 0
+    assert main(["modes", path, "--nev", "5", "--method", "sinvert"]) == 2
+    assert comm.rank > 0 or "zero modes" in capsys.readouterr().err
+    comm.Barrier()
+    with h5py.File(path, "r") as f:
+        assert "modes" not in f
