@@ -15,6 +15,8 @@ setup:
 demo: setup
 	@mkdir -p out
 	$(MPIRUN) -n $(DEMO_RANKS) $(PY) -m granmpi pack -n 2000 --phi 0.74 --seed 1 -o out/demo.h5 --force
+	$(MPIRUN) -n $(DEMO_RANKS) $(PY) -m granmpi modes out/demo.h5 --nev 30 --store-vectors --force
+	$(PY) analysis/packing_report.py out/demo.h5
 
 test: setup
 	$(MAKE) --no-print-directory test-serial test-mpi2 test-mpi3

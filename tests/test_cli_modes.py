@@ -99,3 +99,20 @@ def test_floppy_packing_is_refused(comm, shared_tmp, capsys):
     comm.Barrier()
     with h5py.File(path, "r") as f:
         assert "modes" not in f
+
+
+def test_petsc_options_on_the_command_line(comm, packing_file):
+    from petsc4py import PETSc
+
+    try:
+        assert main(["modes", packing_file, "--nev", "4", "--method", "sinvert", "--no-elastic",
+                     "-granmpi_st_pc_type", "lu", "-granmpi_eps_tol", "1e-11"]) == 0
+    finally:
+        opts = PETSc.Options()
+        for name in ("granmpi_st_pc_type", "granmpi_eps_tol"):
+            if opts.hasName(name):
+                opts.delValue(name)
+    with h5py.File(packing_file, "r") as f:
+        settings = json.loads(f["modes"].attrs["settings"])
+    assert settings["pc_type"] == "lu" and settings["tol"] == 1e-11
+    assert settings["options"]["granmpi_st_pc_type"] == "lu"
