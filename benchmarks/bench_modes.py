@@ -161,7 +161,8 @@ def main():
         f.write("\n".join(lines) + "\n")
     print("\n".join(lines))
     shutil.rmtree(work, ignore_errors=True)
+    return 1 if any(r[2] != "ok" for r in rows) else 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
