@@ -45,9 +45,12 @@ def _add_pack(sub):
     p.set_defaults(func=_run_pack)
 
 
-def _add_modes(sub):
-    from .modes import METHODS
+# the choices of granmpi.modes.METHODS, spelled out so that building the parser
+# does not import PETSc before the command line's PETSc options reach it
+MODE_METHODS = ("auto", "sinvert", "lobpcg", "davidson", "dense")
 
+
+def _add_modes(sub):
     p = sub.add_parser(
         "modes", help="lowest eigenmodes of the Hessian and the elastic moduli",
         description="Compute the K lowest non-zero eigenpairs of the unstressed Hessian H of "
@@ -58,7 +61,7 @@ def _add_modes(sub):
     p.add_argument("file", help="a granmpi packing file (updated in place, atomically)")
     p.add_argument("--nev", default="20",
                    help="number of eigenpairs, or 'all' with --method dense (default 20)")
-    p.add_argument("--method", choices=METHODS, default="auto",
+    p.add_argument("--method", choices=MODE_METHODS, default="auto",
                    help="auto: dense for 3N <= 3000, sinvert up to 3N = 600000, then lobpcg")
     p.add_argument("--tol", type=float, default=1e-10, help="SLEPc relative tolerance (1e-10)")
     p.add_argument("--max-it", type=int, default=None, help="SLEPc iteration limit")

@@ -116,3 +116,10 @@ def test_petsc_options_on_the_command_line(comm, packing_file):
         settings = json.loads(f["modes"].attrs["settings"])
     assert settings["pc_type"] == "lu" and settings["tol"] == 1e-11
     assert settings["options"]["granmpi_st_pc_type"] == "lu"
+
+
+def test_parser_method_choices_match_the_solver():
+    from granmpi.cli import MODE_METHODS
+    from granmpi.modes import METHODS
+
+    assert MODE_METHODS == METHODS
