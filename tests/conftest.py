@@ -52,6 +52,23 @@ def shared_tmp():
         shutil.rmtree(path, ignore_errors=True)
 
 
+@pytest.fixture(scope="module")
+def hessian(packing):
+    """The unstressed Hessian of the requesting module's ``packing`` fixture."""
+    from granmpi.operators import assemble_hessian
+
+    h = assemble_hessian(packing)
+    yield h
+    h.destroy()
+
+
+@pytest.fixture(scope="module")
+def dense_h(hessian):
+    from granmpi.operators import to_dense
+
+    return to_dense(hessian)
+
+
 def gather_rows(comm, local):
     """Concatenate every rank's rows in rank order, on every rank."""
     import numpy as np

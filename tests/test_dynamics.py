@@ -36,18 +36,6 @@ def packing():
     return make_packing(MPI.COMM_WORLD, N, PHI, seed=SEED)
 
 
-@pytest.fixture(scope="module")
-def hessian(packing):
-    h = assemble_hessian(packing)
-    yield h
-    h.destroy()
-
-
-@pytest.fixture(scope="module")
-def dense_h(hessian):
-    return to_dense(hessian)
-
-
 @contextmanager
 def _system(packing, H, model, dt=DT, **kwargs):
     with damping_operator(model, H, packing, **MODELS[model]) as damping:

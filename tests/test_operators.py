@@ -68,18 +68,6 @@ def _dense(n, i, j, blocks):
     return m.reshape(3 * n, 3 * n)
 
 
-@pytest.fixture(scope="module")
-def hessian(packing):
-    h = assemble_hessian(packing)
-    yield h
-    h.destroy()
-
-
-@pytest.fixture(scope="module")
-def dense_h(hessian):
-    return to_dense(hessian)
-
-
 def _close(a, b, rel=1e-12):
     return np.abs(a - b).max() <= rel * np.abs(b).max()
 
