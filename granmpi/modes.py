@@ -60,20 +60,6 @@ def default_method(n_dofs):
     return "sinvert" if n_dofs <= SINVERT_AUTO else "lobpcg"
 
 
-def _translations(H):
-    """The three normalised uniform translations in H's layout."""
-    out = []
-    lo, hi = H.getOwnershipRange()
-    n = H.getSize()[0] // 3
-    for a in range(3):
-        v = H.createVecRight()
-        arr = np.zeros(hi - lo)
-        arr[(np.arange(lo, hi) % 3) == a] = 1.0 / np.sqrt(n)
-        v.setArray(arr)
-        out.append(v)
-    return out
-
-
 def _residuals(H, values, vectors):
     """True residuals ||H e - lambda e|| of local eigenvector rows (collective)."""
     x, y = H.createVecs()
@@ -186,7 +172,9 @@ def _configure(eps, method, nev, tol, max_it, threshold):
 def _slepc(comm, H, nev, method, tol, max_it, threshold):
     from slepc4py import SLEPc
 
-    translations = _translations(H)
+    from .operators import translation_vectors
+
+    translations = translation_vectors(H)
     eps = SLEPc.EPS().create(comm)
     try:
         eps.setOperators(H)

@@ -52,7 +52,7 @@ from .decomposition import Halo
 from .errors import InputError
 
 __all__ = ["contact_geometry", "assemble_hessian", "compatibility_matrix",
-           "translation_nullspace", "damping_operator", "Damping", "DAMPING_MODELS",
+           "translation_nullspace", "translation_vectors", "damping_operator", "Damping", "DAMPING_MODELS",
            "to_dense", "destroying", "DENSE_LIMIT"]
 
 DAMPING_MODELS = ("stokes", "normal", "mixed", "tangential")
@@ -209,8 +209,11 @@ def compatibility_matrix(packing, prefix="granmpi_compatibility_"):
     return mat
 
 
-def translation_nullspace(mat):
-    """The 3 normalised uniform translations of a 3N operator, as a PETSc NullSpace."""
+def translation_vectors(mat):
+    """The 3 normalised uniform translations in the layout of a 3N operator.
+
+    The caller owns (and destroys) the Vecs.
+    """
     vectors = []
     for axis in range(3):
         v = mat.createVecs("right")
@@ -218,6 +221,12 @@ def translation_nullspace(mat):
             a[:] = 0.0
             a[axis::3] = 1.0 / math.sqrt(mat.getSize()[1] // 3)
         vectors.append(v)
+    return vectors
+
+
+def translation_nullspace(mat):
+    """The 3 normalised uniform translations of a 3N operator, as a PETSc NullSpace."""
+    vectors = translation_vectors(mat)
     nullspace = PETSc.NullSpace().create(constant=False, vectors=vectors, comm=mat.getComm())
     for v in vectors:
         v.destroy()
