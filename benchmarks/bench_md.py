@@ -35,7 +35,7 @@ reported:
   ``words_philox``, ``words_pcg64dxsm``: the raw words it needs from numpy's
   Philox and, for comparison, from PCG64DXSM;
 - the operations of a step alone, hot in cache, on Vecs of the same layout:
-  ``maxpy``, ``axpy``, ``waxpy``, ``draw_*`` (the integrator's whole random
+  ``axpby`` (a kick), ``maxpy`` (the previous kick), ``axpy``, ``waxpy``, ``draw_*`` (the integrator's whole random
   force draw) and its pieces ``mean`` (the integrator's mean removal) and
   ``write`` (amplitude times the numbers into the Vec);
 - with ``--variants``: ``variant_<model>_<name>``, one step of prototype
@@ -141,7 +141,7 @@ class ScipyDPDVV:
 # ------------------------------------------------------------------- a step in parts
 
 class _TimedMat:
-    """A Mat stand-in that forwards everything and times ``mult`` (for the breakdown)."""
+    """A Mat stand-in that forwards everything and times ``mult``, ``multAdd`` (for the breakdown)."""
 
     def __init__(self, mat, clock):
         self._mat, self._clock, self.seconds = mat, clock, 0.0
@@ -149,6 +149,11 @@ class _TimedMat:
     def mult(self, x, y):
         t = self._clock()
         self._mat.mult(x, y)
+        self.seconds += self._clock() - t
+
+    def multAdd(self, x, b, y):
+        t = self._clock()
+        self._mat.multAdd(x, b, y)
         self.seconds += self._clock() - t
 
     def __getattr__(self, name):
@@ -177,8 +182,9 @@ def instrumented_step(integ, acc, timers):
     (normal_forces, the mean) and into the integrator (H), so their time is
     known inside ``_draw`` and ``_forces``. ``check_instrumented`` makes sure
     the result is bitwise that of Integrator.step. ``acc`` collects seconds
-    per part: kick (both maxpy), axpy, noise, mean, write (the rest of the
-    draw), hmult (all), forces (the rest of _forces: waxpy, axpy).
+    per part: kick (both axpby/axpy), axpy, noise, mean, write (the rest of
+    the draw), hmult (all products with H, MatMultAdd), forces (the rest of
+    _forces: the waxpy of the normal model).
     """
     clock = time.perf_counter
     for t in timers.values():
@@ -237,7 +243,7 @@ def check_instrumented(dynamics, make, n_steps=3):
         finally:
             remove_timers(dynamics, timers)
         same = all(np.array_equal(x.getArray(), y.getArray())
-                   for x, y in ((a.u, b.u), (a.v, b.v), (a._g, b._g), (a._fr, b._fr)))
+                   for x, y in ((a.u, b.u), (a.v, b.v), (a._d, b._d), (a._nfr, b._nfr)))
         return bool(a.comm.allreduce(int(same), op=__import__("mpi4py").MPI.MIN))
     finally:
         a.destroy()
@@ -247,13 +253,13 @@ def check_instrumented(dynamics, make, n_steps=3):
 # ------------------------------------------------------------------- prototypes
 
 def prototype_integrators(dynamics, noise):
-    """Variants of Integrator for ``run --variants`` (suggestions, measured, not adopted).
+    """Variants of Integrator for ``run --variants`` (measured, not adopted).
 
-    ``multadd``: every H.mult(x, y) done as H.multAdd(x, 0, y) (faster with this PETSc);
-    ``fused``: the draw stores -F^R and one MatMultAdd gives d = H u - F^R ('stokes')
-    or H (u + eta/k v) - F^R ('normal'), so each kick is one axpby/axpy and the
-    waxpy of g disappears; ``fused_pcg``: fused, with the noise's words from
-    PCG64DXSM (seeded ad hoc: timing only, not a usable mapping).
+    ``previous``: the integrator before the fused step (commit 8f2337c): +F^R
+    in its Vec, g = H u + Gamma v with MatMult (plus a waxpy), kicks
+    ``v += h (F^R - g)`` with maxpy; ``fused_pcg``: the current integrator with
+    the noise's words from PCG64DXSM (seeded ad hoc: timing only, not a usable
+    mapping).
     """
 
     def noise_pcg(seed, step, gid):
@@ -267,56 +273,46 @@ def prototype_integrators(dynamics, noise):
         skip = 3 * g0 - 2 * w0
         return out[skip:skip + 3 * n].reshape(n, 3)
 
-    class MultAdd(dynamics.Integrator):
-        def _forces(self, new_u):
-            if not hasattr(self, "_zero"):
-                self._zero = self.u.duplicate()
-                self._zero.set(0.0)
-            H, zero = self.H, self._zero
-
-            class ViaMultAdd:
-                def mult(self, x, y):
-                    H.multAdd(x, zero, y)
-
-            self.H = ViaMultAdd()
-            try:
-                super()._forces(new_u)
-            finally:
-                self.H = H
-
-        def destroy(self):
-            if hasattr(self, "_zero"):
-                self._zero.destroy()
-            super().destroy()
-
-    class Fused(dynamics.Integrator):
-        _noise = staticmethod(noise.normal_forces)
-
+    class Previous(dynamics.Integrator):
         def _draw(self, step):
-            z = self._noise(self.seed, step, self._gid)
+            z = noise.normal_forces(self.seed, step, self._gid)
             if self.remove_mean_force:
                 z -= dynamics._mean_rows(self.comm, z, self.n_total)
-            with self._fr as out:  # -F^R
-                np.multiply(z.reshape(-1), -self._amplitude, out=out)
+            with self._nfr as out:  # +F^R here
+                np.multiply(z.reshape(-1), self._amplitude, out=out)
 
-        def _kick(self):  # _g holds d = g - F^R
-            if self._path == "scalar":
-                self.v.axpby(-self._h, 1.0 - self._h * self.damping.scale, self._g)
-            else:
-                self.v.axpy(-self._h, self._g)
+        def _forces(self, new_u):  # _d holds g = H u + Gamma v
+            d, u, v, g, w = self.damping, self.u, self.v, self._d, self._w
+            if self._path == "fused":
+                w.waxpy(d.hessian_factor, v, u)
+                self.H.mult(w, g)
+                if d.scale:
+                    g.axpy(d.scale, v)
+                return
+            if not hasattr(self, "_hu"):
+                self._hu = self.u.duplicate()
+            if new_u:
+                self.H.mult(u, self._hu)
+            g.waxpy(d.scale, v, self._hu)
 
-        def _forces(self, new_u):
-            if self._path == "scalar":  # eta_s v is in the kick
-                if new_u:
-                    self.H.multAdd(self.u, self._fr, self._g)
-            else:
-                self._w.waxpy(self.damping.hessian_factor, self.v, self.u)
-                self.H.multAdd(self._w, self._fr, self._g)
+        def _kick(self):
+            self.v.maxpy([self._h, -self._h], [self._nfr, self._d])
 
-    class FusedPCG(Fused):
-        _noise = staticmethod(noise_pcg)
+        def destroy(self):
+            if hasattr(self, "_hu"):
+                self._hu.destroy()
+            super().destroy()
 
-    return {"multadd": MultAdd, "fused": Fused, "fused_pcg": FusedPCG}
+    class FusedPCG(dynamics.Integrator):
+        def _draw(self, step):
+            saved = dynamics.normal_forces
+            dynamics.normal_forces = noise_pcg
+            try:
+                super()._draw(step)
+            finally:
+                dynamics.normal_forces = saved
+
+    return {"previous": Previous, "fused_pcg": FusedPCG}
 
 
 # ------------------------------------------------------------------- tile
@@ -396,7 +392,7 @@ def cmd_run(args):
 
     def write():  # what the integrator does with the numbers (at the time of writing)
         with fr as out:
-            np.multiply(z0.reshape(-1), amplitude, out=out)
+            np.multiply(z0.reshape(-1), -amplitude, out=out)
 
     zero = x.duplicate()
     zero.set(0.0)
@@ -407,6 +403,7 @@ def cmd_run(args):
         "step_normal": integs["normal"].step,
         "noise": lambda: normal_forces(SEED, next(step_index), gid),
         "maxpy": lambda: v.maxpy([h, -h], [fr, g]),
+        "axpby": lambda: v.axpby(-h, 1.0 - h * ETA, g),
         "axpy": lambda: x.axpy(DT, v),
         "waxpy": lambda: g.waxpy(ETA, v, q),
         "draw_stokes": lambda: integs["stokes"]._draw(next(step_index)),
@@ -467,7 +464,7 @@ def cmd_run(args):
                 ref.step()
                 for name in classes:
                     variants[f"{model}_{name}"].step()
-            for name in ("multadd", "fused"):
+            for name in ("previous",):
                 d = comm.allreduce(float(np.abs(variants[f"{model}_{name}"].u.getArray()
                                                 - ref.u.getArray()).max()), op=MPI.MAX)
                 scale = comm.allreduce(float(np.abs(ref.u.getArray()).max()), op=MPI.MAX)
@@ -594,10 +591,11 @@ def cmd_report(args):
         return min(cands, key=lambda c: abs(when(c) - when(r))) if cands else None
 
     lines = [
-        "| N | packing | ranks | H.mult [ms] | stokes step [ms] | stokes / H.mult | normal step [ms] "
-        "| normal / H.mult | noise [ms] | noise / H.mult | scipy stokes step [ms] | speed-up stokes "
+        "| N | packing | ranks | H.mult [ms] | H.multAdd [ms] | stokes step [ms] | stokes / H.mult "
+        "| stokes / H.multAdd | normal step [ms] | normal / H.mult | normal / H.multAdd "
+        "| noise [ms] | noise / H.mult | scipy stokes step [ms] | speed-up stokes "
         "| scipy normal step [ms] | speed-up normal | load before / after |",
-        "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+        "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     verdicts = []
     for r in runs:
         m = r["median_ms"]
@@ -605,29 +603,32 @@ def cmd_report(args):
         sc_s = ref["median_ms"]["scipy_step_stokes"] if ref else None
         sc_n = ref["median_ms"]["scipy_step_normal"] if ref else None
         rs, rn = m["step_stokes"] / m["hmult"], m["step_normal"] / m["hmult"]
+        ras, ran = m["step_stokes"] / m["hmultadd"], m["step_normal"] / m["hmultadd"]
         up_s = sc_s / m["step_stokes"] if sc_s else None
         up_n = sc_n / m["step_normal"] if sc_n else None
         lines.append(
             f"| {r['n']} | {r.get('label') or os.path.basename(r['packing'])} | {r['ranks']} "
-            f"| {m['hmult']:.2f} | {m['step_stokes']:.2f} | {rs:.3f} | {m['step_normal']:.2f} "
-            f"| {rn:.3f} | {m['noise']:.3f} | {m['noise'] / m['hmult']:.3f} | {_fmt(sc_s)} "
+            f"| {m['hmult']:.2f} | {m['hmultadd']:.2f} | {m['step_stokes']:.2f} | {rs:.3f} "
+            f"| {ras:.3f} | {m['step_normal']:.2f} | {rn:.3f} | {ran:.3f} | {m['noise']:.3f} | {m['noise'] / m['hmult']:.3f} | {_fmt(sc_s)} "
             f"| {_fmt(up_s)} | {_fmt(sc_n)} | {_fmt(up_n)} "
             f"| {r['load_before'][0]:.2f} / {r['load_after'][0]:.2f} |")
         verdict = (f"- N = {r['n']}, {r['ranks']} rank(s): stokes {rs:.3f} H.mult (goal <= 1.2: "
                    f"{'met' if rs <= 1.2 else 'missed'}), normal {rn:.3f} (goal <= 2.4: "
-                   f"{'met' if rn <= 2.4 else 'missed'})")
+                   f"{'met' if rn <= 2.4 else 'missed'}); against one H.multAdd: stokes {ras:.3f} "
+                   f"({'met' if ras <= 1.2 else 'missed'}), normal {ran:.3f} "
+                   f"({'met' if ran <= 2.4 else 'missed'})")
         if r["ranks"] == 2 and up_s:
             verdict += (f"; {up_s:.2f} (stokes) and {up_n:.2f} (normal) times faster than serial "
                         f"scipy (goal >= 3: {'met' if min(up_s, up_n) >= 3 else 'missed'})")
         verdicts.append(verdict)
     # a step, operation by operation, inside the step
-    groups = [("2 kicks (maxpy)", ("kick", "maxpy", "maxpy_2")), ("axpy", ("axpy",)),
+    groups = [("2 kicks", ("kick", "maxpy", "maxpy_2")), ("axpy", ("axpy",)),
               ("noise", ("noise",)), ("mean removal", ("mean", "exact_mean", "subtract")),
               ("write F^R", ("write", "scale_copy", "set_array")),
               ("rest of forces (waxpy)", ("forces", "waxpy", "waxpy_2")),
-              ("H.mult", ("hmult", "hmult_2"))]
+              ("products with H", ("hmult", "hmult_2"))]
     parts = ["| N | ranks | model | " + " | ".join(g for g, _ in groups)
-             + " | sum | all but H.mult | all but H.mult / one H.mult |",
+             + " | sum | all but the products | all but the products / one H.mult |",
              "|---:|---:|---|" + "---:|" * (len(groups) + 3)]
     for r in runs:
         for model, p in r.get("parts_ms", {}).items():
@@ -639,7 +640,7 @@ def cmd_report(args):
                          + " | ".join(f"{x:.3f}" for x in vals)
                          + f" | {p['total']:.2f} | {rest:.3f} | {rest / r['median_ms']['hmult']:.3f} |")
     hot_names = ("hmultadd", "noise", "noise_before", "words_philox", "words_pcg64dxsm", "mean",
-                 "draw_stokes", "draw_normal", "maxpy", "axpy", "waxpy", "write", "scipy_matvec")
+                 "draw_stokes", "draw_normal", "maxpy", "axpby", "axpy", "waxpy", "write", "scipy_matvec")
     hot = ["| N | ranks | " + " | ".join(hot_names) + " | noise before / after |",
            "|---:|---:|" + "---:|" * (len(hot_names) + 1)]
     for r in runs:
@@ -655,10 +656,11 @@ def cmd_report(args):
            "", "### A step, operation by operation", "",
            "The integrator's own methods called in the order of `Integrator.step` on a twin "
            "integrator (checked bitwise against `Integrator.step`), a clock between them and "
-           "timers around H.mult, `normal_forces` and the mean; medians over all replayed "
-           "steps, ms. 'write F^R': the rest of the draw (subtracting the mean, amplitude "
-           "times the numbers into the Vec); 'rest of forces': `_forces` without its H.mult. "
-           "'stokes' has one H.mult per step, 'normal' two.", ""] + parts + [
+           "timers around the products with H (MatMultAdd), `normal_forces` and the mean; "
+           "medians over all replayed steps, ms. 'write F^R': the rest of the draw "
+           "(subtracting the mean, -amplitude times the numbers into the Vec); 'rest of "
+           "forces': `_forces` without its products. 'stokes' has one product per step, "
+           "'normal' two.", ""] + parts + [
            "", "### Operations alone (hot caches)", "",
            "Each timed alone in the same rounds, ms per call: `noise` is `normal_forces` for "
            "this rank's particles (`noise_before`: the previous implementation), `words_*` the "
@@ -667,27 +669,27 @@ def cmd_report(args):
            "`scipy_matvec` one scipy CSR product.", ""] + hot
     var_runs = [r for r in runs if any(k.startswith("variant_") for k in r["median_ms"])]
     if var_runs:
-        out += ["", "### Suggested integrator changes, measured (prototypes in this script)", "",
+        out += ["", "### Integrator variants, measured (prototypes in this script)", "",
                 "Step time of each variant / one bare H.mult (and / one bare H.multAdd(x, 0, y), "
-                "the fastest product with H here), same rounds. current: "
-                "`Integrator.step` as it is; multadd: every H.mult done as H.multAdd(x, 0, y); "
-                "fused: d = H u - F^R (or H (u + eta/k v) - F^R) from one MatMultAdd, kicks "
-                "v = (1 - h eta_s) v - h d (axpby) or v -= h d (axpy), no waxpy of g; "
-                "fused_pcg: fused with the noise's words from PCG64DXSM (timing only). "
+                "the fastest product with H here), same rounds. current: `Integrator.step` (the "
+                "fused step); previous: the integrator before it (MatMult, +F^R, maxpy kicks); "
+                "fused_pcg: current with the noise's words from PCG64DXSM (timing only). "
                 "Largest relative difference of u from `Integrator` after 20 steps: "
                 + "; ".join(f"N = {r['n']}, {r['ranks']} rank(s): " + ", ".join(
                     f"{k} {v:.0e}" for k, v in r.get("variant_difference", {}).items())
                     for r in var_runs) + ".", "",
-                "| N | ranks | H.multAdd / H.mult | model | current | multadd | fused | fused_pcg "
-                "| fused / H.multAdd |", "|---:|---:|---:|---|---:|---:|---:|---:|---:|"]
+                "| N | ranks | H.multAdd / H.mult | model | current | previous | fused_pcg "
+                "| current / H.multAdd | previous / current |",
+                "|---:|---:|---:|---|---:|---:|---:|---:|---:|"]
         for r in var_runs:
             m = r["median_ms"]
             for model in MODELS:
                 cur = m["step_" + model]
-                cells = [cur] + [m.get(f"variant_{model}_{v}") for v in ("multadd", "fused", "fused_pcg")]
+                cells = [cur] + [m.get(f"variant_{model}_{v}") for v in ("previous", "fused_pcg")]
+                gain = cells[1] / cur if cells[1] else None
                 out.append(f"| {r['n']} | {r['ranks']} | {m['hmultadd'] / m['hmult']:.3f} | {model} | "
                            + " | ".join(_fmt(c / m["hmult"] if c else None, 3) for c in cells)
-                           + f" | {_fmt(cells[2] / m['hmultadd'] if cells[2] else None, 3)} |")
+                           + f" | {cur / m['hmultadd']:.3f} | {_fmt(gain, 3)} |")
     vals = [r for r in runs if r.get("validation")]
     if vals:
         out += ["", "granmpi against the scipy step after 20 steps from rest (largest relative "

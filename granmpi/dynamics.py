@@ -37,18 +37,27 @@ model the total momentum then performs a random walk (the centre-of-mass
 kinetic energy grows linearly in time, the position as t^(3/2)), which is the
 model taken literally; it is there to show that the removal matters.
 
-Least work per step. Only ``g = -(F^C + F^D) = H u + Gamma v`` is kept (plus
-``q = H u`` where it is reused), so the half-kicks are one ``v += h F^R - h g``
-each. Products with H (or the tangential dashpot matrix) per step:
+Least work per step. The Vec of the random force holds -F^R, and the only
+force kept is ``d = H u + Gamma v - F^R`` (in 'stokes' and 'mixed' without its
+``eta_s v`` part, which goes into the kick), formed by one MatMultAdd with -F^R
+as the added vector; a half-kick is then one ``v = (1 - h eta_s) v - h d``
+(``axpby``; ``axpy`` where eta_s = 0). Products with H (or the tangential
+dashpot matrix) per step:
 
-- 'stokes' (Gamma = eta_s I): q = H u at step 3, reused at step 5: **1**;
-- 'normal' (Gamma = (eta_n/k) H): g = H (u + (eta_n/k) v) at step 3 (with the
-  half-step v) and again at step 5 (with the new v): **2** (3 unfused);
-- 'mixed': as 'normal', plus eta_s v added: **2**;
-- 'tangential' (Gamma a separate matrix G): H u at step 3, G v at steps 3 and
-  5: **3** (1 with H, 2 with G). Step 5 cannot be merged into the next step:
-  its G v_n feeds the first half-kick, which the next G v must follow.
+- 'stokes' (Gamma = eta_s I): d = H u - F^R at step 3, reused at step 5
+  (where eta_s v_{n+1} enters the next first half-kick directly): **1**;
+- 'normal' (Gamma = (eta_n/k) H): d = H (u + (eta_n/k) v) - F^R at step 3
+  (with the half-step v) and again at step 5 (with the new v): **2** (3
+  unfused);
+- 'mixed': as 'normal', with eta_s v in the kicks: **2**;
+- 'tangential' (Gamma a separate matrix G): q = H u - F^R at step 3, G v at
+  steps 3 and 5: **3** (1 with H, 2 with G). Step 5 cannot be merged into the
+  next step: its G v_n feeds the first half-kick, which the next G v must
+  follow.
 
+MatMultAdd rather than MatMult: besides saving the vector pass that would add
+-F^R, with Debian's PETSc 3.18 (seqaij/mpiaij) ``MatMultAdd`` computes the same
+product in 0.6 to 0.8 of the time of ``MatMult`` (docs/benchmarks/md.md).
 ``Integrator.products_per_step`` holds the number. Step 5 and ``restore``
 compute the forces by the same operations, so a restored run continues
 bitwise.
@@ -96,6 +105,7 @@ from numpy.polynomial import Polynomial
 from .errors import ConvergenceError, InputError
 from .log import Progress
 from .noise import normal_forces
+from .operators import Destroyable
 
 __all__ = ["Integrator", "stability_limit", "limit_from_spectrum", "mode_stable",
            "mode_stability_limit", "largest_eigenvalue"]
@@ -270,7 +280,7 @@ def stability_limit(H, damping, mass):
 
 # ---------------------------------------------------------------- integrator
 
-class Integrator:
+class Integrator(Destroyable):
     """DPD-VV for ``m u'' + Gamma u' + H u = F^R`` from u = v = 0 at step 0 (collective).
 
     ``H``: the Hessian (its rows 3*[gid_offset, gid_offset + n_own) on this
@@ -322,9 +332,11 @@ class Integrator:
             self._path, self.products_per_step = "fused", 2
         else:
             self._path, self.products_per_step = "scalar", 1
+        # the kick v = keep v - h d: eta_s v is not in d, except on the matrix path
+        self._keep = 1.0 if self._path == "matrix" else 1.0 - self._h * damping.scale
         self.u, self.v = H.createVecs()
-        self._fr, self._g, self._w = (self.u.duplicate() for _ in range(3))
-        self._q = self.u.duplicate() if self._path != "fused" else None
+        self._nfr, self._d, self._w = (self.u.duplicate() for _ in range(3))
+        self._q = self.u.duplicate() if self._path == "matrix" else None
         self.u.set(0.0)
         self.v.set(0.0)
         self.step_count = 0
@@ -334,32 +346,35 @@ class Integrator:
     # -- the steps
 
     def _draw(self, step):
-        """F^R of random step index ``step`` into self._fr."""
+        """-F^R of random step index ``step`` into self._nfr."""
         z = normal_forces(self.seed, step, self._gid)
         if self.remove_mean_force:
-            z -= _mean_rows(self.comm, z, self.n_total)
-        with self._fr as out:  # written in place; the context marks the Vec changed
-            np.multiply(z.reshape(-1), self._amplitude, out=out)
+            mean = _mean_rows(self.comm, z, self.n_total)
+            for a in range(3):  # per column: broadcasting a (3,) row over (n, 3) is slower
+                z[:, a] -= mean[a]
+        with self._nfr as out:  # written in place; the context marks the Vec changed
+            np.multiply(z.reshape(-1), -self._amplitude, out=out)
 
     def _forces(self, new_u):
-        """g = H u + Gamma v from the current u and v (``new_u``: H u must be recomputed)."""
-        d, u, v, g, w = self.damping, self.u, self.v, self._g, self._w
+        """d = H u + Gamma v - F^R, less eta_s v off the matrix path (``new_u``: u changed)."""
+        u, v, d, w = self.u, self.v, self._d, self._w
         if self._path == "fused":
-            w.waxpy(d.hessian_factor, v, u)  # w = u + (eta_n/k) v
-            self.H.mult(w, g)
-            if d.scale:
-                g.axpy(d.scale, v)
-            return
-        if new_u:
-            self.H.mult(u, self._q)
-        if self._path == "scalar":
-            g.waxpy(d.scale, v, self._q)
+            w.waxpy(self.damping.hessian_factor, v, u)  # w = u + (eta_n/k) v
+            self.H.multAdd(w, self._nfr, d)
+        elif self._path == "scalar":
+            if new_u:
+                self.H.multAdd(u, self._nfr, d)
         else:
-            d.mult(self.H, v, w)
-            g.waxpy(1.0, w, self._q)
+            if new_u:
+                self.H.multAdd(u, self._nfr, self._q)
+            self.damping.mult(self.H, v, w)
+            d.waxpy(1.0, w, self._q)
 
     def _kick(self):
-        self.v.maxpy([self._h, -self._h], [self._fr, self._g])  # v += h (F^R - g)
+        if self._keep == 1.0:
+            self.v.axpy(-self._h, self._d)  # v += h (F^R - H u - Gamma v)
+        else:
+            self.v.axpby(-self._h, self._keep, self._d)
 
     def step(self):
         """One DPD-VV step (collective)."""
@@ -401,12 +416,12 @@ class Integrator:
         it alone; computing it costs one product here).
         """
         return dict(u=self.u.getArray().copy(), v=self.v.getArray().copy(),
-                    f_d=self._damping_force(), f_r=self._fr.getArray().copy(),
+                    f_d=self._damping_force(), f_r=self.random_force(),
                     step=self.step_count)
 
     def random_force(self):
         """A copy of this rank's current random force F^R (for checkpoints)."""
-        return self._fr.getArray().copy()
+        return -self._nfr.getArray()  # a new array
 
     def restore(self, state):
         """Continue from ``state`` (a mapping like :meth:`state` returns; collective).
@@ -446,7 +461,7 @@ class Integrator:
         self.v.setArray(arrays["v"])
         self.step_count = step
         if "f_r" in arrays:
-            self._fr.setArray(arrays["f_r"])
+            self._nfr.setArray(-arrays["f_r"])
         else:
             self._draw(step)
         self._forces(new_u=True)
@@ -472,14 +487,8 @@ class Integrator:
 
     def destroy(self):
         """Destroy the Vecs made here, in a fixed order (collective)."""
-        for name in ("u", "v", "_fr", "_g", "_w", "_q"):
+        for name in ("u", "v", "_nfr", "_d", "_w", "_q"):
             vec = getattr(self, name, None)
             if vec is not None:
                 vec.destroy()
                 setattr(self, name, None)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.destroy()

@@ -325,7 +325,7 @@ SCHEDULERS = ("slurm", "pbs", "mpirun")
 # costs about 1.3 of them (stokes) to 2.4 (normal); an exact sample 82 us a
 # particle (5.2 s at N = 64000, two CG solves); a packing about 5 ms a particle.
 _US_PRODUCT, _US_SAMPLE, _US_PACK = 0.17, 82.0, 5000.0
-_PRODUCTS = dict(stokes=1.3, normal=2.4, mixed=2.4, tangential=3.5)
+_PRODUCTS = dict(stokes=1.05, normal=1.95, mixed=1.95, tangential=3.5)  # docs/benchmarks/md.md
 
 
 def estimate_hours(job, ranks):

@@ -46,7 +46,7 @@ import numpy as np
 from mpi4py import MPI
 
 from .errors import InputError
-from .operators import compatibility_matrix, contact_geometry, contact_laplacian
+from .operators import Destroyable, compatibility_matrix, contact_geometry, contact_laplacian
 from .parallel import allreduce_sum_int, exact_sum, global_max
 
 __all__ = ["BlockAverage", "ModeProjection", "WaveVectors", "VelocityStructure",
@@ -472,7 +472,7 @@ class VelocityStructure:
 
 # ------------------------------------------------------------------ contacts
 
-class Alignment:
+class Alignment(Destroyable):
     """Psi_i of this rank's particles: one product with the contact Laplacian L (collective).
 
     With vhat_i = v_i / |v_i| (0 for v_i = 0), ``Psi_i = (N_i |vhat_i|^2 -
@@ -510,14 +510,8 @@ class Alignment:
                 obj.destroy()
                 setattr(self, name, None)
 
-    def __enter__(self):
-        return self
 
-    def __exit__(self, *exc):
-        self.destroy()
-
-
-class ContactStrain:
+class ContactStrain(Destroyable):
     """Stretch of every contact against its overlap, and the potential energy (collective).
 
     ``sample(u)``: with ``s = A u`` (this rank's contacts), dict(potential =
@@ -575,12 +569,6 @@ class ContactStrain:
             if obj is not None:
                 obj.destroy()
                 setattr(self, name, None)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.destroy()
 
 
 # ------------------------------------------------------------------ the set a run asks for

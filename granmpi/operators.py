@@ -51,7 +51,7 @@ from .contacts import PairList
 from .decomposition import Halo
 from .errors import InputError
 
-__all__ = ["contact_geometry", "assemble_hessian", "compatibility_matrix", "contact_laplacian",
+__all__ = ["Destroyable", "contact_geometry", "assemble_hessian", "compatibility_matrix", "contact_laplacian",
            "translation_nullspace", "translation_vectors", "damping_operator", "Damping", "DAMPING_MODELS",
            "to_dense", "destroying", "DENSE_LIMIT", "floppiness", "require_rigid",
            "cg_solver"]
@@ -245,8 +245,18 @@ def translation_nullspace(mat):
     return nullspace
 
 
+class Destroyable:
+    """``with obj:`` calls ``obj.destroy()`` on leaving (objects that own PETSc objects)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.destroy()
+
+
 @dataclass
-class Damping:
+class Damping(Destroyable):
     """Gamma = scale * I + hessian_factor * H + matrix (matrix: None, or a Mat).
 
     For the tangential model ``matrix`` holds the normal dashpots too, so
@@ -278,12 +288,6 @@ class Damping:
         if self.matrix is not None:
             self.matrix.destroy()
             self.matrix = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.destroy()
 
 
 def damping_operator(model, hessian, packing, eta_s=0.158, eta_n=0.158, eta_t=0.0,

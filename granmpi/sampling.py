@@ -38,7 +38,7 @@ import numpy as np
 
 from .errors import ConvergenceError, InputError
 from .noise import normal_forces
-from .operators import cg_solver, compatibility_matrix
+from .operators import Destroyable, cg_solver, compatibility_matrix
 
 __all__ = ["ExactSampler", "COMMUTING_MODELS", "PREFIX"]
 
@@ -46,7 +46,7 @@ COMMUTING_MODELS = ("stokes", "normal", "mixed")
 PREFIX = "granmpi_sampler_"
 
 
-class ExactSampler:
+class ExactSampler(Destroyable):
     """Independent steady-state (u, v) of a commuting damping model (collective).
 
     ``H`` the unstressed Hessian of ``packing``, ``damping`` a Damping of a
@@ -162,9 +162,3 @@ class ExactSampler:
             if obj is not None:
                 obj.destroy()
                 setattr(self, name, None)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.destroy()

@@ -146,12 +146,16 @@ def test_fifty_steps_match_the_dense_reference(comm, packing, hessian, dense_h, 
 @pytest.mark.parametrize("model", list(MODELS))
 def test_products_per_step_and_callback(packing, hessian, model):
     PETSc.Log.begin()
-    event = PETSc.Log.Event("MatMult")
+    events = [PETSc.Log.Event(name) for name in ("MatMult", "MatMultAdd")]
+
+    def products():  # MatMultAdd is logged alone, not also as a MatMult
+        return sum(event.getPerfInfo()["count"] for event in events)
+
     seen = []
     with _system(packing, hessian, model) as (_, integ):
-        before = event.getPerfInfo()["count"]
+        before = products()
         integ.run(10, callback=lambda step, u, v: seen.append((step, u is integ.u, v is integ.v)))
-        count = event.getPerfInfo()["count"] - before
+        count = products() - before
         assert integ.products_per_step == PRODUCTS[model]
     assert count == 10 * PRODUCTS[model]
     assert seen == [(step, True, True) for step in range(1, 11)]
