@@ -47,7 +47,7 @@ def _add_pack(sub):
 
 # the choices of granmpi.modes.METHODS, spelled out so that building the parser
 # does not import PETSc before the command line's PETSc options reach it
-MODE_METHODS = ("auto", "sinvert", "lobpcg", "davidson", "dense")
+MODE_METHODS = ("auto", "sinvert", "sinvert-cg", "lobpcg", "davidson", "dense")
 
 
 def _add_modes(sub):
@@ -62,7 +62,7 @@ def _add_modes(sub):
     p.add_argument("--nev", default="20",
                    help="number of eigenpairs, or 'all' with --method dense (default 20)")
     p.add_argument("--method", choices=MODE_METHODS, default="auto",
-                   help="auto: dense for 3N <= 3000, sinvert up to 3N = 600000, then lobpcg")
+                   help="auto: dense for 3N <= 3000, sinvert up to 3N = 600000, then sinvert-cg")
     p.add_argument("--tol", type=float, default=1e-10, help="SLEPc relative tolerance (1e-10)")
     p.add_argument("--max-it", type=int, default=None, help="SLEPc iteration limit")
     p.add_argument("--store-vectors", action="store_true",

@@ -34,13 +34,12 @@ import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from mpi4py import MPI
 
 from .errors import ConvergenceError, InputError
 from .io import (check_checkpoint, check_group_free, check_same_config, h5_open,
                  read_modes_for, read_packing, write_group)
-from .log import Progress, WarningRecorder
-from .md import _Signals, _datasets
+from .log import Progress
+from .md import _RunBase, _Signals, _datasets
 from .noise import normal_forces
 from .observables import OBSERVABLES, Observers
 from .operators import (DAMPING_MODELS, assemble_hessian, cg_solver, damping_operator,
@@ -222,7 +221,11 @@ class _DenseSampler:
 
 # ---------------------------------------------------------------- the run
 
-class _Run:
+class _Run(_RunBase):
+    """One exact-sampling run on one file (collective)."""
+
+    OWNED = ("obs", "sampler", "damping", "H")
+
     def __init__(self, comm, path, config, logger, resume, force, checkpoint, command):
         self.comm, self.path, self.config, self.logger = comm, path, config.check(), logger
         self.command = command
@@ -267,14 +270,11 @@ class _Run:
                 if stop_at is not None and self.next == stop_at:
                     signals.caught = signals.caught or "stop_at"
                 now = time.perf_counter()
-                flags = np.zeros(2, dtype=np.int64)
-                due = self.comm.Get_rank() == 0 and now - last > self.checkpoint_every
-                self.comm.Allreduce(np.array([bool(signals.caught), due], np.int64), flags,
-                                    op=MPI.MAX)
-                if flags.any() and self.next < self.config.samples:
+                caught, due = self.vote(signals, last, now)
+                if (caught or due) and self.next < self.config.samples:
                     self._write_checkpoint(self.wall + now - start)
                     last = time.perf_counter()
-                    if flags[0]:
+                    if caught:
                         interrupted = signals.caught or "a signal on another rank"
                         break
                 progress.update(self.next - first)
@@ -324,10 +324,7 @@ class _Run:
         Observers.warn_if_open(self.logger, attrs, 1e-3, c.B)
         attrs["warnings"] = self.warnings.text()
         write_group(self.comm, self.path, self.group, data=data, attrs=attrs, rows=rows)
-        self.comm.Barrier()
-        if self.comm.Get_rank() == 0 and os.path.exists(self.ckpt):
-            os.remove(self.ckpt)
-        self.comm.Barrier()
+        self.remove_checkpoint()
         return dict(data=data, attrs=attrs)
 
     def _expected_kinetic(self):
@@ -356,24 +353,10 @@ class _Run:
             out[g] = acc / (p.n * w.counts[g])
         return out
 
-    def destroy(self):
-        for name in ("obs", "sampler", "damping", "H"):
-            obj = getattr(self, name, None)
-            if obj is not None:
-                obj.destroy()
-                setattr(self, name, None)
 
 
 def run_exact(comm, path, config, logger, resume=False, force=False, checkpoint=None,
               checkpoint_every=600.0, command=None, stop_at=None):
     """Run (or resume) exact sampling on ``path``; the results, or None if interrupted."""
     run = _Run(comm, path, config, logger, resume, force, checkpoint, command)
-    run.checkpoint_every = float(checkpoint_every)
-    try:
-        with WarningRecorder(logger) as run.warnings:
-            run.prepare()
-            if run.loop(stop_at):
-                return None
-            return run.results()
-    finally:
-        run.destroy()
+    return run.drive(checkpoint_every, stop_at)

@@ -52,8 +52,8 @@ DEFAULTS = {
     },
     "modes": {
         "nev": (30, int, _POS, "lowest non-zero modes to compute (when needed)"),
-        "method": ("auto", str, lambda v: v in ("auto", "sinvert", "lobpcg", "davidson",
-                                                "dense"), "SLEPc method"),
+        "method": ("auto", str, lambda v: v in ("auto", "sinvert", "sinvert-cg", "lobpcg",
+                                                "davidson", "dense"), "SLEPc method"),
         "tol": (1e-10, float, lambda v: 0 < v < 1, "relative tolerance"),
     },
     "physics": {

@@ -150,6 +150,50 @@ class _Signals:
             signal.signal(sig, old)
 
 
+class _RunBase:
+    """What md and exact runs share: the stop/checkpoint vote, clean-up, the driver.
+
+    A subclass sets ``OWNED`` (attributes destroyed at the end, in order) and
+    defines ``prepare``, ``loop(stop_at)`` (returns why it stopped early, or
+    None) and ``results``.
+    """
+
+    OWNED = ()
+
+    def vote(self, signals, last_checkpoint, now):
+        """(a signal was caught on some rank, a checkpoint is due) -- the same on all ranks."""
+        due = self.comm.Get_rank() == 0 and now - last_checkpoint > self.checkpoint_every
+        flags = np.zeros(2, dtype=np.int64)
+        self.comm.Allreduce(np.array([bool(signals.caught), due], np.int64), flags, op=MPI.MAX)
+        return bool(flags[0]), bool(flags[1])
+
+    def remove_checkpoint(self):
+        """The results are written: the checkpoint has served (collective)."""
+        self.comm.Barrier()
+        if self.comm.Get_rank() == 0 and os.path.exists(self.ckpt):
+            os.remove(self.ckpt)
+        self.comm.Barrier()
+
+    def destroy(self):
+        for name in self.OWNED:
+            obj = getattr(self, name, None)
+            if obj is not None:
+                obj.destroy()
+                setattr(self, name, None)
+
+    def drive(self, checkpoint_every, stop_at):
+        """prepare, loop, results; None if stopped early (collective)."""
+        self.checkpoint_every = float(checkpoint_every)
+        try:
+            with WarningRecorder(self.logger) as self.warnings:
+                self.prepare()
+                if self.loop(stop_at):
+                    return None
+                return self.results()
+        finally:
+            self.destroy()
+
+
 def _slowest_time(comm, config, packing, eigenvalues, vectors, damping, H, logger):
     """(per-mode relaxation times or None, the slowest, how it was found)."""
     m, k = packing.attrs["mass"], packing.attrs["spring_constant"]
@@ -183,8 +227,10 @@ def _slowest_time(comm, config, packing, eigenvalues, vectors, damping, H, logge
     return taus, slowest, how
 
 
-class _Run:
+class _Run(_RunBase):
     """One md run on one file: set-up, the loop, checkpoints, results (collective)."""
+
+    OWNED = ("obs", "integ", "damping", "H")
 
     def __init__(self, comm, path, config, logger, resume, force, checkpoint, snapshots,
                  command):
@@ -290,15 +336,12 @@ class _Run:
                 if s % CHECK_EVERY == 0 or s == stop_at:
                     inject_fault(self.comm, "md-loop")
                     now = time.perf_counter()
-                    due = self.comm.Get_rank() == 0 and now - last_ckpt > self.checkpoint_every
-                    flags = np.zeros(2, dtype=np.int64)
-                    self.comm.Allreduce(np.array([bool(signals.caught), due], np.int64), flags,
-                                        op=MPI.MAX)
-                    if flags.any() and s < self.total:
+                    caught, due = self.vote(signals, last_ckpt, now)
+                    if (caught or due) and s < self.total:
                         self.wall_now = self.wall + now - start
                         self._write_checkpoint()
                         last_ckpt = time.perf_counter()
-                        if flags[0]:
+                        if caught:
                             interrupted = signals.caught or "a signal on another rank"
                             break
                 progress.update(s - first, f"(step {s} of {self.total}, "
@@ -408,18 +451,8 @@ class _Run:
         if self.snap:
             with h5_open(self.comm, self.snap, "r+") as f:
                 f.attrs["n_written"] = self.n_snap
-        self.comm.Barrier()
-        if self.comm.Get_rank() == 0 and os.path.exists(self.ckpt):
-            os.remove(self.ckpt)
-        self.comm.Barrier()
+        self.remove_checkpoint()
         return dict(data=data, attrs=attrs)
-
-    def destroy(self):
-        for name in ("obs", "integ", "damping", "H"):
-            obj = getattr(self, name, None)
-            if obj is not None:
-                obj.destroy()
-                setattr(self, name, None)
 
 
 def _datasets(group, prefix=""):
@@ -449,13 +482,4 @@ def run_md(comm, path, config, logger, resume=False, force=False, checkpoint=Non
     ``stop_at``: behave as if SIGTERM arrived at that step (for tests).
     """
     run = _Run(comm, path, config, logger, resume, force, checkpoint, snapshots, command)
-    run.checkpoint_every = float(checkpoint_every)
-    try:
-        with WarningRecorder(logger) as run.warnings:
-            run.prepare()
-            interrupted = run.loop(stop_at)
-            if interrupted:
-                return None
-            return run.results()
-    finally:
-        run.destroy()
+    return run.drive(checkpoint_every, stop_at)

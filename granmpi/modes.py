@@ -9,8 +9,14 @@ Methods:
   sigma (so H - sigma I is positive definite despite the zero modes) and a
   sparse Cholesky factorisation, MUMPS when PETSc has it. Fast, memory grows
   faster than N; the default up to 3N = 600000.
-- ``lobpcg``: LOBPCG preconditioned by algebraic multigrid (GAMG); memory
-  linear in N; the default beyond.
+- ``sinvert-cg``: the same Krylov-Schur on (H - sigma I)^-1, each solve by
+  CG preconditioned by algebraic multigrid (GAMG; its default near-null space
+  for block size 3 is the three translations) to a relative residual of
+  ``INNER_RTOL`` instead of a factorisation: memory linear in N; the default
+  beyond 3N = 600000. At N = 8000 (100 modes, 2 ranks) 3 times slower than
+  ``sinvert`` with MUMPS, at half its memory, and 6 times faster than
+  ``lobpcg``.
+- ``lobpcg``: LOBPCG preconditioned by GAMG; memory linear in N.
 - ``davidson``: generalised Davidson with the same preconditioner.
 - ``dense``: LAPACK on the gathered matrix (3N <= 30000): every mode, for
   Fig. 1 of the paper.
@@ -33,10 +39,11 @@ from .errors import ConvergenceError, GranmpiError, InputError
 
 __all__ = ["METHODS", "Modes", "FloppyError", "lowest_modes", "default_method"]
 
-METHODS = ("auto", "sinvert", "lobpcg", "davidson", "dense")
+METHODS = ("auto", "sinvert", "sinvert-cg", "lobpcg", "davidson", "dense")
 DENSE_AUTO = 3000       # dofs up to which 'auto' takes the dense path
 SINVERT_AUTO = 600_000  # dofs up to which 'auto' takes shift-and-invert
 PREFIX = "granmpi_"
+INNER_RTOL = 1e-12      # CG tolerance of the sinvert-cg solves (residuals ~ 1e-11 at tol 1e-10)
 
 
 class FloppyError(GranmpiError):
@@ -57,7 +64,7 @@ class Modes:
 def default_method(n_dofs):
     if n_dofs <= DENSE_AUTO:
         return "dense"
-    return "sinvert" if n_dofs <= SINVERT_AUTO else "lobpcg"
+    return "sinvert" if n_dofs <= SINVERT_AUTO else "sinvert-cg"
 
 
 def _residuals(H, values, vectors):
@@ -145,15 +152,20 @@ def _configure(eps, method, nev, tol, max_it, threshold):
     st = eps.getST()
     ksp = st.getKSP()
     pc = ksp.getPC()
-    if method == "sinvert":
+    if method in ("sinvert", "sinvert-cg"):
         eps.setType(SLEPc.EPS.Type.KRYLOVSCHUR)
         st.setType(SLEPc.ST.Type.SINVERT)
         eps.setTarget(-max(threshold, 1e-12) * 1e3)
         eps.setWhichEigenpairs(SLEPc.EPS.Which.TARGET_MAGNITUDE)
-        ksp.setType(PETSc.KSP.Type.PREONLY)
-        pc.setType(PETSc.PC.Type.CHOLESKY)
-        if PETSc.Sys.hasExternalPackage("mumps"):
-            pc.setFactorSolverType("mumps")
+        if method == "sinvert":
+            ksp.setType(PETSc.KSP.Type.PREONLY)
+            pc.setType(PETSc.PC.Type.CHOLESKY)
+            if PETSc.Sys.hasExternalPackage("mumps"):
+                pc.setFactorSolverType("mumps")
+        else:
+            ksp.setType(PETSc.KSP.Type.CG)
+            pc.setType(PETSc.PC.Type.GAMG)
+            ksp.setTolerances(rtol=INNER_RTOL, atol=0.0, max_it=20_000)
     else:
         eps.setType(SLEPc.EPS.Type.LOBPCG if method == "lobpcg" else SLEPc.EPS.Type.GD)
         eps.setWhichEigenpairs(SLEPc.EPS.Which.SMALLEST_REAL)

@@ -35,7 +35,7 @@ def _dense_spectrum(path):
     return np.linalg.eigh(H)
 
 
-@pytest.mark.parametrize("method", ["sinvert", "lobpcg", "dense"])
+@pytest.mark.parametrize("method", ["sinvert", "sinvert-cg", "lobpcg", "dense"])
 def test_modes_adds_modes_and_elastic(comm, packing_file, method):
     code = main(["modes", packing_file, "--nev", "8", "--method", method, "--store-vectors"])
     assert code == 0

@@ -25,7 +25,7 @@ def system():
     H.destroy()
 
 
-@pytest.mark.parametrize("method", ["sinvert", "lobpcg", "davidson", "dense"])
+@pytest.mark.parametrize("method", ["sinvert", "sinvert-cg", "lobpcg", "davidson", "dense"])
 def test_eigenpairs_against_lapack(comm, system, method):
     p, H, dense = system
     ref = np.linalg.eigvalsh(dense)
@@ -119,3 +119,11 @@ def test_lowest_shell_is_transverse_plane_waves(comm):
     longitudinal = np.einsum("na,nil,ia->l", phase, u, np.eye(3))
     total = np.einsum("na,nil->l", np.abs(phase), np.abs(u) ** 2)
     assert np.all(np.abs(longitudinal) ** 2 / p.n < 0.1 * total)
+
+
+def test_automatic_method_by_size():
+    """dense up to 3N = 3000, MUMPS shift-and-invert to 600000, then linear memory."""
+    from granmpi.modes import default_method
+
+    assert [default_method(n) for n in (3000, 3001, 600_000, 600_001)] == \
+        ["dense", "sinvert", "sinvert", "sinvert-cg"]
