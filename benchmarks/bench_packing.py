@@ -169,7 +169,8 @@ def first_line_of(cmd: list[str]) -> str:
 
 def nproc() -> str:
     try:
-        return subprocess.run(["nproc"], capture_output=True, text=True,
+        # --all: plain nproc honours OMP_NUM_THREADS, which the runs set to 1
+        return subprocess.run(["nproc", "--all"], capture_output=True, text=True,
                               check=True).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return str(os.cpu_count())
@@ -485,7 +486,7 @@ def markdown_report(args, rows, meta) -> str:
     md = ["# Packing benchmark: granmpi vs LAMMPS", ""]
     md += ["Reproduce with:", "", "```sh", reproduce_command(args), "```", ""]
     md += [f"- date: {meta['date']}",
-           f"- `nproc`: {meta['nproc']} ({meta['cpu']})",
+           f"- `nproc --all`: {meta['nproc']} ({meta['cpu']})",
            f"- host: {meta['host']}, {meta['os']}",
            f"- LAMMPS: `{args.lmp}`, {meta['lammps_version']}",
            f"- MPI: {meta['mpi_version']}",
