@@ -18,6 +18,7 @@ import datetime
 import os
 import shlex
 import shutil
+import socket
 import subprocess
 import sys
 from contextlib import contextmanager
@@ -111,7 +112,8 @@ def atomic_h5(comm, path, update=False):
     """
     tmp = None
     if comm.Get_rank() == 0:
-        tmp = f"{path}.tmp-{os.getpid()}"
+        _remove_stale_temporaries(path)
+        tmp = f"{path}.tmp-{socket.gethostname()}-{os.getpid()}"
         if update:
             shutil.copyfile(path, tmp)
     tmp = comm.bcast(tmp, root=0)
@@ -129,6 +131,30 @@ def atomic_h5(comm, path, update=False):
             elif os.path.exists(tmp):
                 os.remove(tmp)
         comm.Barrier()
+
+
+def _remove_stale_temporaries(path):
+    """Delete ``path.tmp-HOST-PID`` files left by killed writers on this host.
+
+    Only this host's files whose process is gone: a temporary of a writer on
+    another node (shared file system) or of a live process is left alone.
+    """
+    host = socket.gethostname()
+    prefix = f"{os.path.basename(path)}.tmp-{host}-"
+    folder = os.path.dirname(os.path.abspath(path))
+    for name in os.listdir(folder):
+        pid = name[len(prefix):]
+        if not name.startswith(prefix) or not pid.isdigit():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            try:
+                os.remove(os.path.join(folder, name))
+            except FileNotFoundError:
+                pass
+        except PermissionError:  # alive, someone else's
+            pass
 
 
 def _land():
