@@ -435,7 +435,15 @@ def _report(logger, packing):
 
 
 def _init_petsc(options):
-    """Hand single-dash options (-granmpi_eps_type lobpcg, -log_view) to PETSc."""
+    """Hand single-dash options (-granmpi_eps_type lobpcg, -log_view) to PETSc.
+
+    With any such option, ``-options_left`` is added (unless given): PETSc then
+    names, at exit, every option that nothing used, so a misspelt one does not
+    pass unnoticed (``-options_left 0`` silences it).
+    """
+    options = list(options)
+    if options and not any(o.startswith("-options_left") for o in options):
+        options.append("-options_left")
     if "petsc4py.PETSc" not in sys.modules:
         import petsc4py
 

@@ -109,13 +109,32 @@ def test_petsc_options_on_the_command_line(comm, packing_file):
                      "-granmpi_st_pc_type", "lu", "-granmpi_eps_tol", "1e-11"]) == 0
     finally:
         opts = PETSc.Options()
-        for name in ("granmpi_st_pc_type", "granmpi_eps_tol"):
+        for name in ("granmpi_st_pc_type", "granmpi_eps_tol", "options_left"):
             if opts.hasName(name):
                 opts.delValue(name)
     with h5py.File(packing_file, "r") as f:
         settings = json.loads(f["modes"].attrs["settings"])
     assert settings["pc_type"] == "lu" and settings["tol"] == 1e-11
     assert settings["options"]["granmpi_st_pc_type"] == "lu"
+
+
+def test_misspelt_petsc_option_is_named_at_exit(comm, packing_file):
+    """PETSc options nothing used (a typo) are listed when granmpi exits."""
+    import subprocess
+    import sys
+
+    if comm.Get_size() > 1:
+        pytest.skip("runs its own serial granmpi process")
+    cmd = [sys.executable, "-m", "granmpi", "modes", packing_file, "--nev", "4", "--method",
+           "sinvert", "--no-elastic", "--force"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    typo = subprocess.run(cmd + ["-granmpi_eps_tpyo", "1e-11"], env=env, capture_output=True,
+                          text=True)
+    assert typo.returncode == 0
+    assert "Option left: name:-granmpi_eps_tpyo" in typo.stdout + typo.stderr
+    used = subprocess.run(cmd + ["-granmpi_eps_tol", "1e-11"], env=env, capture_output=True,
+                          text=True)
+    assert used.returncode == 0 and "Option left" not in used.stdout + used.stderr
 
 
 def test_parser_method_choices_match_the_solver():
