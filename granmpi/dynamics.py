@@ -55,9 +55,11 @@ dashpot matrix) per step:
   next step: its G v_n feeds the first half-kick, which the next G v must
   follow.
 
-MatMultAdd rather than MatMult: besides saving the vector pass that would add
--F^R, with Debian's PETSc 3.18 (seqaij/mpiaij) ``MatMultAdd`` computes the same
-product in 0.6 to 0.8 of the time of ``MatMult`` (docs/benchmarks/md.md).
+MatMultAdd rather than MatMult: it saves the vector pass that would add -F^R;
+besides, with Debian's PETSc 3.18 (seqaij/mpiaij) ``MatMultAdd`` took 0.69 to
+0.77 of the time of ``MatMult`` for the same product in the benchmark's
+interleaved rounds, though not when the two were timed alone in a loop
+(docs/benchmarks/md.md).
 ``Integrator.products_per_step`` holds the number. Step 5 and ``restore``
 compute the forces by the same operations, so a restored run continues
 bitwise.
@@ -295,6 +297,8 @@ class Integrator(Destroyable):
     stay the caller's; :meth:`destroy` (or ``with``) frees the Vecs made here.
     """
 
+    OWNED = ("u", "v", "_nfr", "_d", "_w", "_q")  # the Vecs made here
+
     def __init__(self, H, damping, mass, dt, B, seed, gid_offset, n_own,
                  remove_mean_force=None, *, limit=None):
         self.comm = H.getComm().tompi4py()
@@ -485,10 +489,3 @@ class Integrator(Destroyable):
 
     # -- lifetime
 
-    def destroy(self):
-        """Destroy the Vecs made here, in a fixed order (collective)."""
-        for name in ("u", "v", "_nfr", "_d", "_w", "_q"):
-            vec = getattr(self, name, None)
-            if vec is not None:
-                vec.destroy()
-                setattr(self, name, None)

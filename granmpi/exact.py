@@ -354,7 +354,6 @@ class _Run(_RunBase):
         return out
 
 
-
 def run_exact(comm, path, config, logger, resume=False, force=False, checkpoint=None,
               checkpoint_every=600.0, command=None, stop_at=None):
     """Run (or resume) exact sampling on ``path``; the results, or None if interrupted."""

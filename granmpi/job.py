@@ -322,7 +322,7 @@ def _stages(comm, job, logger, resume, force, folder):
 SCHEDULERS = ("slurm", "pbs", "mpirun")
 # Per-particle costs from this project's benchmarks on one core (docs/benchmarks/):
 # one product with H is 0.17 us a particle (11 ms at N = 64000); a DPD-VV step
-# costs about 1.3 of them (stokes) to 2.4 (normal); an exact sample 82 us a
+# costs about 1.05 of them (stokes) to 1.95 (normal); an exact sample 82 us a
 # particle (5.2 s at N = 64000, two CG solves); a packing about 5 ms a particle.
 _US_PRODUCT, _US_SAMPLE, _US_PACK = 0.17, 82.0, 5000.0
 _PRODUCTS = dict(stokes=1.05, normal=1.95, mixed=1.95, tangential=3.5)  # docs/benchmarks/md.md

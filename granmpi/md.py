@@ -45,7 +45,8 @@ from .io import (atomic_h5, check_checkpoint, check_group_free, check_same_confi
 from .log import Progress, WarningRecorder
 from .parallel import inject_fault
 from .observables import OBSERVABLES, Observers
-from .operators import DAMPING_MODELS, assemble_hessian, damping_operator, require_rigid
+from .operators import (DAMPING_MODELS, Destroyable, assemble_hessian, damping_operator,
+                        require_rigid)
 from .theory import relaxation_time
 
 __all__ = ["MDConfig", "run_md", "OBSERVABLES", "EXIT_INTERRUPTED", "checkpoint_path",
@@ -150,15 +151,13 @@ class _Signals:
             signal.signal(sig, old)
 
 
-class _RunBase:
+class _RunBase(Destroyable):
     """What md and exact runs share: the stop/checkpoint vote, clean-up, the driver.
 
-    A subclass sets ``OWNED`` (attributes destroyed at the end, in order) and
+    A subclass sets ``OWNED`` (what ``destroy`` frees at the end, in order) and
     defines ``prepare``, ``loop(stop_at)`` (returns why it stopped early, or
     None) and ``results``.
     """
-
-    OWNED = ()
 
     def vote(self, signals, last_checkpoint, now):
         """(a signal was caught on some rank, a checkpoint is due) -- the same on all ranks."""
@@ -173,13 +172,6 @@ class _RunBase:
         if self.comm.Get_rank() == 0 and os.path.exists(self.ckpt):
             os.remove(self.ckpt)
         self.comm.Barrier()
-
-    def destroy(self):
-        for name in self.OWNED:
-            obj = getattr(self, name, None)
-            if obj is not None:
-                obj.destroy()
-                setattr(self, name, None)
 
     def drive(self, checkpoint_every, stop_at):
         """prepare, loop, results; None if stopped early (collective)."""

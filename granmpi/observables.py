@@ -480,6 +480,8 @@ class Alignment(Destroyable):
     ``contact_counts`` (N_i) is read from L's diagonal. Destroy it (or use ``with``).
     """
 
+    OWNED = ("_y", "_x", "laplacian")
+
     def __init__(self, packing):
         self.laplacian = contact_laplacian(packing)
         self._x, self._y = self.laplacian.createVecs()
@@ -503,12 +505,6 @@ class Alignment(Destroyable):
                     - (vhat[has] * lv[has]).sum(axis=1)) / count[has]
         return psi
 
-    def destroy(self):
-        for name in ("_y", "_x", "laplacian"):
-            obj = getattr(self, name, None)
-            if obj is not None:
-                obj.destroy()
-                setattr(self, name, None)
 
 
 class ContactStrain(Destroyable):
@@ -520,6 +516,8 @@ class ContactStrain(Destroyable):
     It also marks the contacts that have opened (``ever_opened``) and keeps
     ``max_ratio_seen`` (-inf before the first sample). Destroy it (or use ``with``).
     """
+
+    OWNED = ("_s", "matrix")
 
     def __init__(self, packing):
         if packing.n_contacts >= 2**24:  # exact_sum's limit of terms
@@ -563,12 +561,6 @@ class ContactStrain(Destroyable):
         self.ever_opened = opened.astype(bool)
         self.max_ratio_seen = float(np.asarray(state["max_ratio_seen"]))
 
-    def destroy(self):
-        for name in ("_s", "matrix"):
-            obj = getattr(self, name, None)
-            if obj is not None:
-                obj.destroy()
-                setattr(self, name, None)
 
 
 # ------------------------------------------------------------------ the set a run asks for
@@ -576,7 +568,7 @@ class ContactStrain(Destroyable):
 OBSERVABLES = ("modes", "energy", "sv", "psi")
 
 
-class Observers:
+class Observers(Destroyable):
     """The observables a run asks for, sampled on their own cadences (collective).
 
     ``observe`` is a subset of :data:`OBSERVABLES`; ``vectors`` this rank's
@@ -586,6 +578,8 @@ class Observers:
     asked. The same code path serves ``granmpi md`` and ``granmpi sample``, so
     both write the same datasets (:meth:`summary`).
     """
+
+    OWNED = ("align", "strain")
 
     def __init__(self, comm, packing, vectors, observe, q_max, shells, per_bin, every):
         self.comm, self.packing, self.n = comm, packing, packing.n
@@ -704,9 +698,3 @@ class Observers:
                 attrs["contacts_opened_fraction"],
                 attrs["max_normal_displacement_over_overlap"], threshold, B)
 
-    def destroy(self):
-        for name in ("align", "strain"):
-            obj = getattr(self, name, None)
-            if obj is not None:
-                obj.destroy()
-                setattr(self, name, None)

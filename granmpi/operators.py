@@ -246,7 +246,18 @@ def translation_nullspace(mat):
 
 
 class Destroyable:
-    """``with obj:`` calls ``obj.destroy()`` on leaving (objects that own PETSc objects)."""
+    """Objects that own PETSc objects: ``destroy()`` destroys the attributes named in
+    ``OWNED``, in that order, those not None, and sets them to None (collective, so
+    the order is the same on every rank); ``with obj:`` calls it on leaving."""
+
+    OWNED = ()
+
+    def destroy(self):
+        for name in self.OWNED:
+            obj = getattr(self, name, None)
+            if obj is not None:
+                obj.destroy()
+                setattr(self, name, None)
 
     def __enter__(self):
         return self
@@ -262,6 +273,8 @@ class Damping(Destroyable):
     For the tangential model ``matrix`` holds the normal dashpots too, so
     every model costs at most one MatMult. Destroy it (or use ``with``).
     """
+
+    OWNED = ("matrix",)
 
     model: str
     scale: float
@@ -283,11 +296,6 @@ class Damping(Destroyable):
             out.axpby(self.scale, self.hessian_factor, v)  # out = scale v + factor H v
         else:
             out.axpby(self.scale, 0.0, v)  # beta = 0: out is not read
-
-    def destroy(self):
-        if self.matrix is not None:
-            self.matrix.destroy()
-            self.matrix = None
 
 
 def damping_operator(model, hessian, packing, eta_s=0.158, eta_n=0.158, eta_t=0.0,

@@ -54,6 +54,8 @@ class ExactSampler(Destroyable):
     ``self.v`` (PETSc Vecs in the H layout) with sample number ``index``.
     """
 
+    OWNED = ("_hksp", "_gksp", "_gamma", "A", "u", "v", "_x", "_y", "_z")
+
     def __init__(self, packing, H, damping, B, seed, rtol=1e-10):
         if damping.model not in COMMUTING_MODELS:
             raise InputError(f"exact sampling needs Gamma to commute with H (models "
@@ -156,9 +158,3 @@ class ExactSampler(Destroyable):
             self._solve(self._hksp, y, u, "H")
             u.scale(math.sqrt(B))
 
-    def destroy(self):
-        for name in ("_hksp", "_gksp", "_gamma", "A", "u", "v", "_x", "_y", "_z"):
-            obj = getattr(self, name, None)
-            if obj is not None:
-                obj.destroy()
-                setattr(self, name, None)
