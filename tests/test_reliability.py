@@ -201,11 +201,11 @@ def test_sigkill_at_many_points_leaves_the_file_intact(stored, folder):
             assert len(k) == len(first) and np.all(np.isfinite(k))
             assert "seed" in g.attrs and "sv_expected" in g
     # the killed writers' temporaries are cleared by the next write on this host
-    folder = os.path.dirname(path)
-    stale = os.path.join(folder, f"kill.h5.tmp-{socket.gethostname()}-999999999")
+    beside = os.path.dirname(path)
+    stale = os.path.join(beside, f"kill.h5.tmp-{socket.gethostname()}-999999999")
     open(stale, "w").close()  # no process has this PID
     assert subprocess.run(cmd, env=env, capture_output=True).returncode == 0
-    assert [n for n in os.listdir(folder) if n.startswith("kill.h5.tmp-")] == []
+    assert [n for n in os.listdir(beside) if n.startswith("kill.h5.tmp-")] == []
 
 
 def test_roundoff_of_sums_at_512000_particles(comm):
