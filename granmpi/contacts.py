@@ -19,8 +19,8 @@ of the domain decomposition.
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.spatial import cKDTree
 
+from . import kernels
 from .decomposition import wrap
 
 __all__ = ["PairList", "brute_force"]
@@ -31,36 +31,12 @@ class PairList:
 
     def __init__(self, x, gid, n_own, box, cutoff):
         box = np.asarray(box, dtype=np.float64)
-        xw = wrap(x, box)
-        if len(xw):
-            pairs = cKDTree(xw, boxsize=box).query_pairs(cutoff, output_type="ndarray")
-        else:
-            pairs = np.zeros((0, 2), dtype=np.int64)
-        a, b = pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64)
-        keep = (a < n_own) | (b < n_own)
-        a, b = a[keep], b[keep]
-        swap = gid[a] > gid[b]
-        a, b = np.where(swap, b, a), np.where(swap, a, b)
-        order = np.argsort(gid[a] * (int(gid.max(initial=0)) + 1) + gid[b])
-        self.a, self.b = a[order], b[order]
+        self.a, self.b = kernels.pair_list(wrap(x, box), gid, n_own, box, cutoff)
         self.n_own, self.n_local = n_own, len(x)
         self.box = box
-        d = x[self.a] - x[self.b]
-        self.shift = -box * np.rint(d / box)
-        self._shift_t = np.ascontiguousarray(self.shift.T)
-        n_pairs = len(self.a)
-        pair = np.arange(n_pairs)
-        # own rows of D^T: for each particle, its pairs as first partner (by the
-        # second's global index), then as second partner (by the first's)
-        rows = np.concatenate([self.a, self.b])
-        cols = np.concatenate([pair, pair])
-        vals = np.concatenate([np.ones(n_pairs), -np.ones(n_pairs)])
-        own = rows < n_own
-        rows, cols, vals = rows[own], cols[own], vals[own]
-        order = np.argsort(rows, kind="stable")
-        indptr = np.zeros(n_own + 1, dtype=np.int64)
-        np.cumsum(np.bincount(rows, minlength=n_own), out=indptr[1:])
-        self.Dt = sp.csr_matrix((vals[order], cols[order], indptr), shape=(n_own, n_pairs))
+        self._shift_t = kernels.image_shifts(x, self.a, self.b, box)
+        indptr, cols, vals = kernels.incidence_csr(self.a, self.b, n_own)
+        self.Dt = sp.csr_matrix((vals, cols, indptr), shape=(n_own, len(self.a)), copy=False)
         self.gid_a, self.gid_b = gid[self.a], gid[self.b]
 
     def __len__(self):
@@ -84,17 +60,7 @@ class PairList:
 
     def forces(self, x, sigma=1.0, k=1.0):
         """Forces (n_own, 3) on the owned particles."""
-        d, r = self._components(x)
-        s = sigma - r
-        np.maximum(s, 0.0, out=s)
-        np.divide(s, r, out=s, where=r > 0)
-        if k != 1.0:
-            s *= k
-        f = np.empty((self.n_own, 3))
-        for c in range(3):
-            d[c] *= s
-            f[:, c] = self.Dt @ d[c]
-        return f
+        return kernels.pair_forces(x, self.a, self.b, self._shift_t, self.Dt, sigma, k)
 
     def contacts(self, x, sigma=1.0):
         """Mask of the pairs in contact (r < sigma), their separations and distances."""

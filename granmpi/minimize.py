@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import kernels
 from .contacts import PairList
 from .decomposition import Halo, wrap
 from .errors import ConvergenceError
@@ -94,11 +95,13 @@ class LocalForces:
         self.x_local[len(x):] = self.halo.exchange(x)
         return self.x_local
 
-    def needs_rebuild(self, x):
+    def needs_rebuild(self, local_max2):
+        """Whether some particle moved more than half the skin since the build.
+
+        ``local_max2`` is this rank's largest squared displacement.
+        """
         self.steps_since += 1
-        d = x - self.x_built
-        local = np.max(d[:, 0] ** 2 + d[:, 1] ** 2 + d[:, 2] ** 2) if len(x) else 0.0
-        return global_max(self.comm, [local])[0] > (0.5 * self.skin) ** 2
+        return global_max(self.comm, [local_max2])[0] > (0.5 * self.skin) ** 2
 
     def __call__(self, x):
         return self.pairs.forces(self.local_positions(x), self.sigma, self.k)
@@ -122,10 +125,7 @@ def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=1_000_000
     progress = Progress(logger, "FIRE iteration") if logger else None
     fmax = np.inf
     for it in range(max_iter + 1):
-        fv = (f * v).sum(axis=1)
-        vv = (v * v).sum(axis=1)
-        ff = (f * f).sum(axis=1)
-        (p, vnorm2, fnorm2), gmax = exact_sum(comm, np.stack([fv, vv, ff], axis=1), return_max=True)
+        (p, vnorm2, fnorm2), gmax = exact_sum(comm, kernels.fire_terms(f, v), return_max=True)
         fmax = np.sqrt(gmax[2])
         if fmax < ftol:
             break
@@ -150,12 +150,9 @@ def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=1_000_000
         # |v + dt F/m|^2 from the reduced sums, so no further reduction is needed
         c = dt / mass
         vnew2 = max(vnorm2 + 2.0 * c * p + c * c * fnorm2, 0.0)
-        v += c * f
-        if fnorm2 > 0:
-            v *= 1.0 - alpha
-            v += (alpha * np.sqrt(vnew2 / fnorm2)) * f
-        x += dt * v
-        if forces.needs_rebuild(x):
+        beta = alpha * np.sqrt(vnew2 / fnorm2) if fnorm2 > 0 else 0.0
+        moved2 = kernels.fire_move(x, v, f, c, fnorm2 > 0, 1.0 - alpha, beta, dt, forces.x_built)
+        if forces.needs_rebuild(moved2):
             x = forces.rebuild(x)
         f = forces(x)
     seconds = time.perf_counter() - start

@@ -16,6 +16,8 @@ from contextlib import contextmanager
 import numpy as np
 from mpi4py import MPI
 
+from . import kernels
+
 __all__ = ["exact_sum", "global_max", "allreduce_sum_int", "exscan_int", "abort_on_error",
            "inject_fault"]
 
@@ -46,7 +48,7 @@ def exact_sum(comm, terms, return_max=False):
     if terms.ndim == 1:
         terms = terms[:, None]
     k = terms.shape[1]
-    local_max = np.abs(terms).max(axis=0) if terms.shape[0] else np.zeros(k)
+    local_max = kernels.column_absmax(terms)
     gmax = global_max(comm, local_max)
     usable = np.isfinite(gmax) & (gmax > 0)
     exps = np.array([_MANTISSA - math.frexp(g)[1] if u else 0 for g, u in zip(gmax, usable)], dtype=np.int64)
@@ -54,7 +56,7 @@ def exact_sum(comm, terms, return_max=False):
     scale = np.where(usable, np.ldexp(1.0, exps), 0.0)
     if not np.all(usable):
         terms = np.where(usable, terms, 0.0)
-    local = np.rint(terms * scale).astype(np.int64).sum(axis=0) if terms.shape[0] else np.zeros(k, np.int64)
+    local = kernels.scaled_int_sum(terms, scale)
     total = np.empty_like(local)
     comm.Allreduce(np.ascontiguousarray(local), total, op=MPI.SUM)
     result = np.ldexp(total.astype(np.float64), -exps)

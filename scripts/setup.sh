@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # Idempotent set-up on Debian 12 (as root): the system's PETSc, SLEPc, MPI and
-# parallel HDF5 Python packages, a .venv that sees them, granmpi in editable mode.
+# parallel HDF5 Python packages (and numba, which compiles the packing's inner
+# loops), a .venv that sees them, granmpi in editable mode.
 # Cluster users with their own PETSc skip this: see README.md.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 DEBS="python3-petsc4py python3-slepc4py python3-mpi4py python3-h5py-mpi openmpi-bin
-      python3-numpy python3-scipy python3-matplotlib python3-pytest python3-venv"
+      python3-numpy python3-scipy python3-matplotlib python3-numba python3-pytest python3-venv"
 missing=""
 for p in $DEBS; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing="$missing $p"

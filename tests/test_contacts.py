@@ -36,7 +36,8 @@ def test_forces_after_moves_without_rebuild(comm):
     forces = LocalForces(comm, np.arange(lo, hi), x[lo:hi], box, 1.0, 1.0, skin=0.4)
     step = rng.uniform(-0.1, 0.1, (n, 3))  # |step| < skin / 2
     moved = forces.x_built + step[lo:hi]
-    assert not forces.needs_rebuild(moved)
+    d = moved - forces.x_built
+    assert not forces.needs_rebuild(float(np.max((d * d).sum(axis=1))))
     f = gather_rows(comm, forces(moved))
     ref, _ = brute_force(gather_rows(comm, moved), box)
     assert np.abs(f - ref).max() < 1e-12 * np.abs(ref).max()

@@ -1,0 +1,542 @@
+"""Compiled inner loops of the packing minimisation, each with a numpy twin.
+
+The FIRE minimisation spends its time in a few passes over pairs and
+particles: building the Verlet pair list, summing pair forces, the power and
+norm sums, and the velocity and position update. When numba is importable
+(Debian's ``python3-numba``, or ``pip install numba`` on a cluster) these run
+as compiled loops; otherwise, or with ``GRANMPI_JIT=0`` in the environment,
+the numpy versions run.
+
+Both versions perform the same floating-point operations in the same order
+(no reassociation, no fused multiply-add), so a packing is bitwise the same
+with or without numba, and on any number of ranks. ``tests/test_kernels.py``
+checks each pair of twins against the other.
+"""
+
+import os
+
+import numpy as np
+
+try:
+    if os.environ.get("GRANMPI_JIT", "1") == "0":
+        raise ImportError("disabled by GRANMPI_JIT=0")
+    import numba
+except ImportError:
+    numba = None
+
+__all__ = ["JIT", "pair_list", "image_shifts", "incidence_csr", "pair_forces", "fire_terms",
+           "column_absmax", "scaled_int_sum", "fire_move"]
+
+#: True when the compiled versions are in use.
+JIT = numba is not None
+
+
+def _compiled(fn):
+    return numba.njit(cache=True, nogil=True)(fn) if JIT else None
+
+
+# ---------------------------------------------------------------- pair list
+
+def _pair_list_py(xw, gid, n_own, box, cutoff):
+    from scipy.spatial import cKDTree
+
+    if len(xw):
+        pairs = cKDTree(xw, boxsize=box).query_pairs(cutoff, output_type="ndarray")
+    else:
+        pairs = np.zeros((0, 2), dtype=np.int64)
+    a, b = pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64)
+    keep = (a < n_own) | (b < n_own)
+    a, b = a[keep], b[keep]
+    swap = gid[a] > gid[b]
+    a, b = np.where(swap, b, a), np.where(swap, a, b)
+    order = np.argsort(gid[a] * (int(gid.max(initial=0)) + 1) + gid[b])
+    return a[order], b[order]
+
+
+@_compiled
+def _cells(xw, box, cutoff):
+    """Cell of each point (cells of side >= cutoff) and the points by cell."""
+    n = xw.shape[0]
+    nc = np.empty(3, np.int64)
+    for c in range(3):
+        nc[c] = max(1, int(np.floor(box[c] / cutoff)))
+    cell = np.empty(n, np.int64)
+    for i in range(n):
+        cx = min(int(np.floor(xw[i, 0] / box[0] * nc[0])), nc[0] - 1)
+        cy = min(int(np.floor(xw[i, 1] / box[1] * nc[1])), nc[1] - 1)
+        cz = min(int(np.floor(xw[i, 2] / box[2] * nc[2])), nc[2] - 1)
+        cell[i] = (cx * nc[1] + cy) * nc[2] + cz
+    n_cells = nc[0] * nc[1] * nc[2]
+    start = np.zeros(n_cells + 1, np.int64)
+    for i in range(n):
+        start[cell[i] + 1] += 1
+    for c in range(n_cells):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    members = np.empty(n, np.int64)
+    for i in range(n):
+        members[fill[cell[i]]] = i
+        fill[cell[i]] += 1
+    return nc, cell, start, members
+
+
+@_compiled
+def _neighbour_cells(cell, nc):
+    """The distinct cells adjacent to ``cell`` (itself included)."""
+    cz = cell % nc[2]
+    cy = (cell // nc[2]) % nc[1]
+    cx = cell // (nc[1] * nc[2])
+    own = (cx, cy, cz)
+    lists = np.empty((3, 3), np.int64)
+    counts = np.zeros(3, np.int64)
+    for c in range(3):
+        for off in (-1, 0, 1):
+            v = (own[c] + off) % nc[c]
+            seen = False
+            for q in range(counts[c]):
+                if lists[c, q] == v:
+                    seen = True
+            if not seen:
+                lists[c, counts[c]] = v
+                counts[c] += 1
+    out = np.empty(27, np.int64)
+    m = 0
+    for p in range(counts[0]):
+        for q in range(counts[1]):
+            for s in range(counts[2]):
+                out[m] = (lists[0, p] * nc[1] + lists[1, q]) * nc[2] + lists[2, s]
+                m += 1
+    return out[:m]
+
+
+@_compiled
+def _pair_list_full(xw, gid, n_own, box, cutoff):
+    """Any number of cells: each i visits its distinct neighbour cells."""
+    n = xw.shape[0]
+    nc, cell, start, members = _cells(xw, box, cutoff)
+    c2 = cutoff * cutoff
+    b0, b1, b2 = box[0], box[1], box[2]
+    h0, h1, h2 = 0.5 * b0, 0.5 * b1, 0.5 * b2
+    buf = np.empty(8 * n + 16, np.int64)
+    seg = np.empty(n, np.int64)
+    cnt = np.zeros(n, np.int64)
+    k = 0
+    # cell by cell; for each i its partners j with gid[j] > gid[i], at least
+    # one of the two owned, within the cutoff (minimum image of wrapped x)
+    for cid in range(start.shape[0] - 1):
+        if start[cid] == start[cid + 1]:
+            continue
+        nbc = _neighbour_cells(cid, nc)
+        for mi in range(start[cid], start[cid + 1]):
+            i = members[mi]
+            gi = gid[i]
+            ghost_i = i >= n_own
+            x0, x1, x2 = xw[i, 0], xw[i, 1], xw[i, 2]
+            seg[i] = k
+            for q in range(nbc.shape[0]):
+                for m in range(start[nbc[q]], start[nbc[q] + 1]):
+                    j = members[m]
+                    if gid[j] <= gi or (ghost_i and j >= n_own):
+                        continue
+                    d0 = xw[j, 0] - x0
+                    if d0 > h0:
+                        d0 -= b0
+                    elif d0 < -h0:
+                        d0 += b0
+                    d1 = xw[j, 1] - x1
+                    if d1 > h1:
+                        d1 -= b1
+                    elif d1 < -h1:
+                        d1 += b1
+                    d2 = xw[j, 2] - x2
+                    if d2 > h2:
+                        d2 -= b2
+                    elif d2 < -h2:
+                        d2 += b2
+                    if d0 * d0 + d1 * d1 + d2 * d2 <= c2:
+                        if k == buf.shape[0]:
+                            grown = np.empty(2 * k, np.int64)
+                            grown[:k] = buf
+                            buf = grown
+                        buf[k] = j
+                        k += 1
+            lo = seg[i]
+            cnt[i] = k - lo
+            for p in range(lo + 1, k):  # insertion sort by gid: a dozen partners at most
+                v = buf[p]
+                r = p - 1
+                while r >= lo and gid[buf[r]] > gid[v]:
+                    buf[r + 1] = buf[r]
+                    r -= 1
+                buf[r + 1] = v
+    # lay the segments out in the order of the first partner's global index
+    a = np.empty(k, np.int64)
+    b = np.empty(k, np.int64)
+    t = 0
+    for i in np.argsort(gid):
+        for p in range(seg[i], seg[i] + cnt[i]):
+            a[t] = i
+            b[t] = buf[p]
+            t += 1
+    return a, b
+
+
+_HALF_SHELL = np.array([(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
+                        if (dx, dy, dz) > (0, 0, 0)], dtype=np.int64)
+
+
+@_compiled
+def _pair_list_half(xw, gid, n_own, box, cutoff, half_shell):
+    """At least 3 cells per side: each unordered pair is visited once."""
+    n = xw.shape[0]
+    nc, cell, start, members = _cells(xw, box, cutoff)
+    occupancy = 0
+    for c in range(start.shape[0] - 1):
+        occupancy = max(occupancy, start[c + 1] - start[c])
+    c2 = cutoff * cutoff
+    b0, b1, b2 = box[0], box[1], box[2]
+    h0, h1, h2 = 0.5 * b0, 0.5 * b1, 0.5 * b2
+    cap = 8 * n + 16
+    pa = np.empty(cap, np.int64)
+    pb = np.empty(cap, np.int64)
+    k = 0
+    for cid in range(start.shape[0] - 1):
+        lo, hi = start[cid], start[cid + 1]
+        if lo == hi:
+            continue
+        need = k + (hi - lo) * 14 * occupancy
+        if need > cap:  # candidates are written before the distance test
+            cap = 2 * need
+            grown = np.empty(cap, np.int64)
+            grown[:k] = pa[:k]
+            pa = grown
+            grown = np.empty(cap, np.int64)
+            grown[:k] = pb[:k]
+            pb = grown
+        cz = cid % nc[2]
+        cy = (cid // nc[2]) % nc[1]
+        cx = cid // (nc[1] * nc[2])
+        for mi in range(lo, hi):
+            i = members[mi]
+            ghost_i = i >= n_own
+            x0, x1, x2 = xw[i, 0], xw[i, 1], xw[i, 2]
+            for q in range(14):
+                if q == 0:  # own cell: later members only
+                    first, last = mi + 1, hi
+                else:
+                    o = half_shell[q - 1]
+                    nb = (((cx + o[0]) % nc[0]) * nc[1] + (cy + o[1]) % nc[1]) * nc[2] + (cz + o[2]) % nc[2]
+                    first, last = start[nb], start[nb + 1]
+                for m in range(first, last):
+                    j = members[m]
+                    if ghost_i and j >= n_own:
+                        continue
+                    d0 = xw[j, 0] - x0
+                    if d0 > h0:
+                        d0 -= b0
+                    elif d0 < -h0:
+                        d0 += b0
+                    d1 = xw[j, 1] - x1
+                    if d1 > h1:
+                        d1 -= b1
+                    elif d1 < -h1:
+                        d1 += b1
+                    d2 = xw[j, 2] - x2
+                    if d2 > h2:
+                        d2 -= b2
+                    elif d2 < -h2:
+                        d2 += b2
+                    pa[k] = i
+                    pb[k] = j
+                    k += d0 * d0 + d1 * d1 + d2 * d2 <= c2
+    # orient by global index, then order by (gid[a], gid[b]): a counting sort
+    # on the rank of gid[a], then an insertion sort within each segment
+    rank = np.empty(n, np.int64)
+    by_gid = np.argsort(gid)
+    for t in range(n):
+        rank[by_gid[t]] = t
+    first_count = np.zeros(n + 1, np.int64)
+    for p in range(k):
+        if gid[pa[p]] > gid[pb[p]]:
+            pa[p], pb[p] = pb[p], pa[p]
+        first_count[rank[pa[p]] + 1] += 1
+    for t in range(n):
+        first_count[t + 1] += first_count[t]
+    fill = first_count[:-1].copy()
+    a = np.empty(k, np.int64)
+    b = np.empty(k, np.int64)
+    for p in range(k):
+        r = rank[pa[p]]
+        a[fill[r]] = pa[p]
+        b[fill[r]] = pb[p]
+        fill[r] += 1
+    for t in range(n):
+        lo = first_count[t]
+        for p in range(lo + 1, first_count[t + 1]):
+            v = b[p]
+            r = p - 1
+            while r >= lo and gid[b[r]] > gid[v]:
+                b[r + 1] = b[r]
+                r -= 1
+            b[r + 1] = v
+    return a, b
+
+
+def pair_list(xw, gid, n_own, box, cutoff):
+    """Local index pairs (a, b) within ``cutoff`` (minimum image).
+
+    ``xw`` are wrapped local positions, own particles first; a pair is kept if
+    either partner is owned. ``gid[a] < gid[b]``, and the pairs are sorted by
+    ``(gid[a], gid[b])``, so the list does not depend on the decomposition.
+    Pairs at a distance equal to the cutoff to within rounding may or may not
+    be listed; they carry no force.
+    """
+    gid = np.ascontiguousarray(gid, dtype=np.int64)
+    box = np.ascontiguousarray(box, dtype=np.float64)
+    if JIT and len(xw):
+        xw = np.ascontiguousarray(xw, dtype=np.float64)
+        if np.all(np.floor(box / cutoff) >= 3):
+            return _pair_list_half(xw, gid, int(n_own), box, float(cutoff), _HALF_SHELL)
+        return _pair_list_full(xw, gid, int(n_own), box, float(cutoff))
+    return _pair_list_py(xw, gid, n_own, box, cutoff)
+
+
+def _image_shifts_py(x, a, b, box):
+    d = x[a] - x[b]
+    return np.ascontiguousarray((-box * np.rint(d / box)).T)
+
+
+@_compiled
+def _image_shifts_jit(x, a, b, box):
+    out = np.empty((3, a.shape[0]))
+    for p in range(a.shape[0]):
+        for c in range(3):
+            out[c, p] = -box[c] * np.rint((x[a[p], c] - x[b[p], c]) / box[c])
+    return out
+
+
+def image_shifts(x, a, b, box):
+    """Periodic shifts (3, P) that make ``x[a] - x[b] + shift`` the minimum image."""
+    if JIT:
+        return _image_shifts_jit(np.ascontiguousarray(x, np.float64), a, b, box)
+    return _image_shifts_py(x, a, b, box)
+
+
+# ------------------------------------------------- incidence (own rows of D^T)
+
+def _incidence_py(a, b, n_own):
+    n_pairs = len(a)
+    pair = np.arange(n_pairs)
+    rows = np.concatenate([b, a])
+    cols = np.concatenate([pair, pair])
+    vals = np.concatenate([-np.ones(n_pairs), np.ones(n_pairs)])
+    own = rows < n_own
+    rows, cols, vals = rows[own], cols[own], vals[own]
+    order = np.argsort(rows, kind="stable")
+    indptr = np.zeros(n_own + 1, dtype=np.int64)
+    np.cumsum(np.bincount(rows, minlength=n_own), out=indptr[1:])
+    return indptr, cols[order].astype(np.int64), vals[order]
+
+
+@_compiled
+def _incidence_jit(a, b, n_own):
+    n_pairs = a.shape[0]
+    indptr = np.zeros(n_own + 1, np.int64)
+    for p in range(n_pairs):
+        if a[p] < n_own:
+            indptr[a[p] + 1] += 1
+        if b[p] < n_own:
+            indptr[b[p] + 1] += 1
+    for i in range(n_own):
+        indptr[i + 1] += indptr[i]
+    fill = indptr[:-1].copy()
+    cols = np.empty(indptr[n_own], np.int64)
+    vals = np.empty(indptr[n_own], np.float64)
+    for p in range(n_pairs):  # second partner: -1, in pair order
+        if b[p] < n_own:
+            cols[fill[b[p]]] = p
+            vals[fill[b[p]]] = -1.0
+            fill[b[p]] += 1
+    for p in range(n_pairs):  # then first partner: +1, in pair order
+        if a[p] < n_own:
+            cols[fill[a[p]]] = p
+            vals[fill[a[p]]] = 1.0
+            fill[a[p]] += 1
+    return indptr, cols, vals
+
+
+def incidence_csr(a, b, n_own):
+    """CSR arrays (indptr, indices, data) of the own rows of D^T.
+
+    Row i lists the pairs where i is the second partner (-1), then those where
+    it is the first (+1), each in pair order: with pairs sorted by
+    ``(gid[a], gid[b])`` that is the order of the partners' global indices.
+    """
+    if JIT:
+        return _incidence_jit(np.ascontiguousarray(a, np.int64), np.ascontiguousarray(b, np.int64), int(n_own))
+    return _incidence_py(a, b, n_own)
+
+
+# ---------------------------------------------------------------- forces
+
+def _pair_forces_py(x, a, b, shift_t, Dt, sigma, k):
+    xt = np.ascontiguousarray(x.T)
+    d = np.empty((3, len(a)))
+    for c in range(3):
+        np.take(xt[c], a, out=d[c])
+        d[c] -= xt[c].take(b)
+        d[c] += shift_t[c]
+    r = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+    s = sigma - r
+    np.maximum(s, 0.0, out=s)
+    np.divide(s, r, out=s, where=r > 0)
+    if k != 1.0:
+        s *= k
+    f = np.empty((Dt.shape[0], 3))
+    for c in range(3):
+        d[c] *= s
+        f[:, c] = Dt @ d[c]
+    return f
+
+
+@_compiled
+def _pair_forces_jit(x, a, b, shift_t, n_own, sigma, k):
+    # scattering in pair order adds each particle's pair forces in the order
+    # of its partners' global indices, the order of the rows of D^T
+    # a pair out of contact adds +-0, which changes no sum that starts at +0,
+    # so it can be skipped (the margin keeps every pair with sqrt(r2) < sigma)
+    f = np.zeros((n_own, 3))
+    sigma2 = (sigma * (1.0 + 1e-14)) ** 2
+    for p in range(a.shape[0]):
+        i, j = a[p], b[p]
+        d0 = (x[i, 0] - x[j, 0]) + shift_t[0, p]
+        d1 = (x[i, 1] - x[j, 1]) + shift_t[1, p]
+        d2 = (x[i, 2] - x[j, 2]) + shift_t[2, p]
+        r2 = d0 * d0 + d1 * d1 + d2 * d2
+        if r2 >= sigma2:
+            continue
+        r = np.sqrt(r2)
+        s = sigma - r
+        if s < 0.0:
+            s = 0.0
+        if r > 0.0:
+            s = s / r
+        if k != 1.0:
+            s = s * k
+        w0, w1, w2 = d0 * s, d1 * s, d2 * s
+        if i < n_own:
+            f[i, 0] += w0
+            f[i, 1] += w1
+            f[i, 2] += w2
+        if j < n_own:
+            f[j, 0] -= w0
+            f[j, 1] -= w1
+            f[j, 2] -= w2
+    return f
+
+
+def pair_forces(x, a, b, shift_t, Dt, sigma, k):
+    """Harmonic forces (n_own, 3) from local positions and a pair list.
+
+    ``shift_t`` (3, P) is each pair's periodic image shift, ``Dt`` the scipy
+    CSR own rows of D^T from :func:`incidence_csr`.
+    """
+    if JIT:
+        return _pair_forces_jit(np.ascontiguousarray(x), a, b, shift_t, Dt.shape[0], float(sigma), float(k))
+    return _pair_forces_py(x, a, b, shift_t, Dt, sigma, k)
+
+
+# ------------------------------------------------------------ FIRE per step
+
+@_compiled
+def _fire_terms_jit(f, v):
+    n = f.shape[0]
+    out = np.empty((n, 3))
+    for i in range(n):
+        out[i, 0] = (f[i, 0] * v[i, 0] + f[i, 1] * v[i, 1]) + f[i, 2] * v[i, 2]
+        out[i, 1] = (v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1]) + v[i, 2] * v[i, 2]
+        out[i, 2] = (f[i, 0] * f[i, 0] + f[i, 1] * f[i, 1]) + f[i, 2] * f[i, 2]
+    return out
+
+
+def fire_terms(f, v):
+    """Per-particle F.v, v.v and F.F as an (n, 3) array."""
+    if JIT:
+        return _fire_terms_jit(f, v)
+    return np.stack([(f * v).sum(axis=1), (v * v).sum(axis=1), (f * f).sum(axis=1)], axis=1)
+
+
+@_compiled
+def _column_absmax_jit(terms):
+    out = np.zeros(terms.shape[1])
+    for i in range(terms.shape[0]):
+        for c in range(terms.shape[1]):
+            t = abs(terms[i, c])
+            if t != t or t > out[c]:  # a NaN sticks: NaN > t is False
+                out[c] = t
+    return out
+
+
+def column_absmax(terms):
+    """Largest |term| of each column of a 2-D array (NaN if any is NaN)."""
+    if JIT and terms.shape[0]:
+        return _column_absmax_jit(np.ascontiguousarray(terms))
+    return np.abs(terms).max(axis=0) if terms.shape[0] else np.zeros(terms.shape[1])
+
+
+@_compiled
+def _scaled_int_sum_jit(terms, scale):
+    out = np.zeros(terms.shape[1], np.int64)
+    for i in range(terms.shape[0]):
+        for c in range(terms.shape[1]):
+            out[c] += np.int64(np.rint(terms[i, c] * scale[c]))
+    return out
+
+
+def scaled_int_sum(terms, scale):
+    """Column sums of rint(terms * scale) as int64 (exact, order-free)."""
+    if JIT and terms.shape[0]:
+        return _scaled_int_sum_jit(np.ascontiguousarray(terms), scale)
+    if not terms.shape[0]:
+        return np.zeros(terms.shape[1], np.int64)
+    return np.rint(terms * scale).astype(np.int64).sum(axis=0)
+
+
+@_compiled
+def _fire_move_jit(x, v, f, c, mix, keep, beta, dt, x_built):
+    worst = 0.0
+    for i in range(x.shape[0]):
+        r2 = 0.0
+        for q in range(3):
+            w = v[i, q] + c * f[i, q]
+            if mix:
+                w = w * keep
+                w = w + beta * f[i, q]
+            v[i, q] = w
+            x[i, q] = x[i, q] + dt * w
+            d = x[i, q] - x_built[i, q]
+            if q == 0:
+                r2 = d * d
+            else:
+                r2 = r2 + d * d
+        if r2 > worst:
+            worst = r2
+    return worst
+
+
+def fire_move(x, v, f, c, mix, keep, beta, dt, x_built):
+    """FIRE velocity and position update in place; returns max |x - x_built|^2.
+
+    ``v += c f``; if ``mix``: ``v = keep v + beta f``; then ``x += dt v``.
+    """
+    if JIT and len(x):
+        return _fire_move_jit(x, v, f, float(c), bool(mix), float(keep), float(beta), float(dt), x_built)
+    v += c * f
+    if mix:
+        v *= keep
+        v += beta * f
+    x += dt * v
+    if not len(x):
+        return 0.0
+    d = x - x_built
+    return float(np.max(d[:, 0] ** 2 + d[:, 1] ** 2 + d[:, 2] ** 2))

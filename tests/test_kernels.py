@@ -1,0 +1,126 @@
+"""Compiled kernels against their numpy twins and against brute force.
+
+The numpy twin of each kernel is the reference: a packing must be bitwise the
+same with or without numba. The pair list is also checked against an O(N^2)
+search, and the forces against the O(N^2) sum of ``contacts.brute_force``.
+"""
+
+import numpy as np
+import pytest
+
+from granmpi import kernels
+from granmpi.contacts import PairList, brute_force
+from granmpi.decomposition import wrap
+from granmpi.packing import make_packing
+
+jit = pytest.mark.skipif(not kernels.JIT, reason="numba is not installed")
+
+
+def _cloud(n, phi, seed, n_own=None, box_aspect=(1.0, 1.1, 0.9)):
+    rng = np.random.default_rng(seed)
+    box = np.array(box_aspect) * (n * np.pi / (6 * phi)) ** (1 / 3)
+    x = rng.random((n, 3)) * box
+    gid = rng.permutation(n) * 3 + 7  # global indices: not 0..n-1, not sorted
+    return x, gid, (n if n_own is None else n_own), box
+
+
+def _brute_pairs(x, gid, n_own, box, cutoff):
+    d = x[:, None, :] - x[None, :, :]
+    d -= box * np.rint(d / box)
+    r = np.sqrt((d * d).sum(-1))
+    a, b = np.nonzero((r <= cutoff) & (gid[:, None] < gid[None, :]))
+    keep = (a < n_own) | (b < n_own)
+    a, b = a[keep], b[keep]
+    order = np.lexsort((gid[b], gid[a]))
+    return a[order], b[order]
+
+
+def _numpy_twin(monkeypatch):
+    monkeypatch.setattr(kernels, "JIT", False)
+
+
+@jit
+@pytest.mark.parametrize("n,phi,cutoff,n_own", [
+    (600, 0.7, 1.3, None),   # at least 3 cells per side: half-shell search
+    (600, 0.7, 1.6, 400),    # with 200 ghosts: no ghost-ghost pairs
+    (40, 0.6, 1.3, 30),      # fewer than 3 cells per side: full search
+    (12, 0.3, 1.5, None),    # a single cell in some direction
+])
+def test_pair_list_matches_brute_force_and_numpy(monkeypatch, n, phi, cutoff, n_own):
+    x, gid, n_own, box = _cloud(n, phi, n + 1, n_own)
+    xw = wrap(x, box)
+    a, b = kernels.pair_list(xw, gid, n_own, box, cutoff)
+    ra, rb = _brute_pairs(xw, gid, n_own, box, cutoff)
+    assert np.array_equal(a, ra) and np.array_equal(b, rb)
+    _numpy_twin(monkeypatch)
+    na, nb = kernels.pair_list(xw, gid, n_own, box, cutoff)
+    assert np.array_equal(a, na) and np.array_equal(b, nb)
+
+
+@jit
+@pytest.mark.parametrize("n_own", [500, 350])
+def test_incidence_and_forces_equal_numpy_bitwise(monkeypatch, n_own):
+    x, gid, n_own, box = _cloud(500, 0.8, 5, n_own)
+    x = x + np.random.default_rng(6).uniform(-0.05, 0.05, x.shape)  # not wrapped
+    sigma, k = 1.1, 2.5
+    pl = PairList(x, gid, n_own, box, sigma + 0.3)
+    f_jit = pl.forces(x, sigma, k)
+    csr_jit = (pl.Dt.indptr.copy(), pl.Dt.indices.copy(), pl.Dt.data.copy())
+    shift_jit = pl._shift_t.copy()
+    _numpy_twin(monkeypatch)
+    ref = PairList(x, gid, n_own, box, sigma + 0.3)
+    assert np.array_equal(shift_jit, ref._shift_t)
+    for got, want in zip(csr_jit, (ref.Dt.indptr, ref.Dt.indices, ref.Dt.data)):
+        assert np.array_equal(got, want)
+    assert np.array_equal(f_jit, ref.forces(x, sigma, k))
+    if n_own == len(x):  # no ghosts: all forces are there, check the physics
+        f_bf, _ = brute_force(wrap(x, box), box, sigma, k)
+        assert np.abs(f_jit - f_bf).max() < 1e-12 * np.abs(f_bf).max()
+
+
+@jit
+def test_fire_step_kernels_equal_numpy_bitwise(monkeypatch):
+    rng = np.random.default_rng(11)
+    f, v = rng.standard_normal((2, 1000, 3))
+    f[3] = 0.0
+    x0 = rng.random((1000, 3)) * 10.0
+    built = x0 + rng.uniform(-0.1, 0.1, x0.shape)
+    terms = rng.standard_normal((1000, 3)) * 1e-3
+    scale = np.ldexp(1.0, np.array([50, 52, 47]))
+    results = []
+    for use_jit in (True, False):
+        monkeypatch.setattr(kernels, "JIT", use_jit)
+        out = {"terms": kernels.fire_terms(f, v), "absmax": kernels.column_absmax(terms),
+               "sum": kernels.scaled_int_sum(terms, scale)}
+        for mix in (True, False):
+            x, vv = x0.copy(), v.copy()
+            out[f"moved{mix}"] = kernels.fire_move(x, vv, f, 0.07, mix, 0.9, 0.013, 0.11, built)
+            out[f"x{mix}"], out[f"v{mix}"] = x, vv
+        results.append(out)
+    for key in results[0]:
+        assert np.array_equal(results[0][key], results[1][key]), key
+    # and against the formulas written out
+    assert np.array_equal(results[0]["absmax"], np.abs(terms).max(axis=0))
+    assert np.array_equal(results[0]["sum"], np.rint(terms * scale).astype(np.int64).sum(axis=0))
+    d = results[0]["xTrue"] - built
+    assert results[0]["movedTrue"] == np.max((d * d).sum(axis=1))
+
+
+@jit
+def test_column_absmax_propagates_nan():
+    terms = np.ones((5, 2))
+    terms[2, 1] = np.nan
+    got = kernels.column_absmax(terms)
+    assert got[0] == 1.0 and np.isnan(got[1])
+
+
+@jit
+def test_packing_is_bitwise_the_same_without_numba(comm, monkeypatch):
+    with_jit = make_packing(comm, 250, 0.74, 3)
+    _numpy_twin(monkeypatch)
+    without = make_packing(comm, 250, 0.74, 3)
+    for attrs in (with_jit.attrs, without.attrs):
+        attrs.pop("minimization_seconds")
+    assert with_jit.attrs == without.attrs  # iterations, energy, z, max force, ...
+    assert np.array_equal(with_jit.positions, without.positions)
+    assert np.array_equal(with_jit.contacts, without.contacts)
