@@ -14,6 +14,8 @@ ranks within a cutoff of its own, refreshed with one ``Alltoallv``.
 import numpy as np
 from mpi4py import MPI
 
+from . import kernels
+
 __all__ = [
     "ownership_range",
     "morton_keys",
@@ -162,29 +164,7 @@ class Halo:
         owner = np.repeat(np.arange(size), counts)
         srt = np.argsort(all_cells, kind="stable")
         all_cells, owner = all_cells[srt], owner[srt]
-        # the 27 neighbour cells of each of my cells
-        mc = np.stack(np.unravel_index(mine, tuple(ncell)), axis=1)
-        off = np.array([(a, b, d) for a in (-1, 0, 1) for b in (-1, 0, 1) for d in (-1, 0, 1)])
-        nb = (mc[:, None, :] + off[None, :, :]) % ncell
-        nb_id = (nb[..., 0] * ncell[1] + nb[..., 1]) * ncell[2] + nb[..., 2]
-        src = np.repeat(mine, 27)
-        nb_id = nb_id.ravel()
-        lo = np.searchsorted(all_cells, nb_id, side="left")
-        hi = np.searchsorted(all_cells, nb_id, side="right")
-        reps = hi - lo
-        idx = np.repeat(lo - np.cumsum(np.r_[0, reps[:-1]]), reps) + np.arange(int(reps.sum()))
-        pair_cell = np.repeat(src, reps)
-        pair_rank = owner[idx]
-        sel = pair_rank != rank
-        n_cells = int(np.prod(ncell))
-        wanted = np.unique(pair_rank[sel] * n_cells + pair_cell[sel])  # (rank, cell), sorted
-        send = []
-        for r in np.unique(wanted // n_cells):
-            cells_r = wanted[wanted // n_cells == r] % n_cells
-            idx_r = np.flatnonzero(np.isin(cid, cells_r, assume_unique=False))
-            self.scounts[r] = len(idx_r)
-            send.append(idx_r)
-        self.send_index = np.concatenate(send).astype(np.int64) if send else np.zeros(0, np.int64)
+        self.send_index, self.scounts = kernels.halo_sends(cid, mine, all_cells, owner, ncell, rank, size)
 
     def exchange(self, own_values):
         """Ghost values (n_ghost, ...) of per-particle ``own_values`` (n_own, ...)."""

@@ -24,7 +24,7 @@ try:
 except ImportError:
     numba = None
 
-__all__ = ["JIT", "pair_list", "image_shifts", "incidence_csr", "pair_forces", "fire_terms",
+__all__ = ["JIT", "pair_list", "image_shifts", "halo_sends", "incidence_csr", "pair_forces", "fire_terms",
            "column_absmax", "scaled_int_sum", "fire_move"]
 
 #: True when the compiled versions are in use.
@@ -375,6 +375,88 @@ def incidence_csr(a, b, n_own):
     if JIT:
         return _incidence_jit(np.ascontiguousarray(a, np.int64), np.ascontiguousarray(b, np.int64), int(n_own))
     return _incidence_py(a, b, n_own)
+
+
+# ---------------------------------------------------------------- ghosts
+
+def _halo_sends_py(cid, mine, all_cells, owner, ncell, rank, size):
+    mc = np.stack(np.unravel_index(mine, tuple(ncell)), axis=1)
+    off = np.array([(a, b, d) for a in (-1, 0, 1) for b in (-1, 0, 1) for d in (-1, 0, 1)])
+    nb = (mc[:, None, :] + off[None, :, :]) % ncell
+    nb_id = ((nb[..., 0] * ncell[1] + nb[..., 1]) * ncell[2] + nb[..., 2]).ravel()
+    src = np.repeat(mine, 27)
+    lo = np.searchsorted(all_cells, nb_id, side="left")
+    hi = np.searchsorted(all_cells, nb_id, side="right")
+    reps = hi - lo
+    idx = np.repeat(lo - np.cumsum(np.r_[0, reps[:-1]]), reps) + np.arange(int(reps.sum()))
+    pair_cell = np.repeat(src, reps)
+    pair_rank = owner[idx]
+    sel = pair_rank != rank
+    n_cells = int(np.prod(ncell))
+    wanted = np.unique(pair_rank[sel] * n_cells + pair_cell[sel])  # (rank, cell), sorted
+    scounts = np.zeros(size, dtype=np.int64)
+    send = []
+    for r in np.unique(wanted // n_cells):
+        cells_r = wanted[wanted // n_cells == r] % n_cells
+        idx_r = np.flatnonzero(np.isin(cid, cells_r))
+        scounts[r] = len(idx_r)
+        send.append(idx_r)
+    send_index = np.concatenate(send).astype(np.int64) if send else np.zeros(0, np.int64)
+    return send_index, scounts
+
+
+@_compiled
+def _halo_sends_jit(cid, mine, all_cells, owner, ncell, rank, size):
+    n_cells = ncell[0] * ncell[1] * ncell[2]
+    ptr = np.zeros(n_cells + 1, np.int64)  # owners of each cell, CSR over cells
+    for c in all_cells:
+        ptr[c + 1] += 1
+    for c in range(n_cells):
+        ptr[c + 1] += ptr[c]
+    slot = np.full(n_cells, -1, np.int64)
+    for t in range(mine.shape[0]):
+        slot[mine[t]] = t
+    want = np.zeros((mine.shape[0], size), np.bool_)
+    active = np.zeros(size, np.bool_)
+    for t in range(mine.shape[0]):
+        nbc = _neighbour_cells(mine[t], ncell)
+        for q in range(nbc.shape[0]):
+            for m in range(ptr[nbc[q]], ptr[nbc[q] + 1]):
+                r = owner[m]
+                if r != rank:
+                    want[t, r] = True
+                    active[r] = True
+    scounts = np.zeros(size, np.int64)
+    for r in range(size):
+        if active[r]:
+            for i in range(cid.shape[0]):
+                if want[slot[cid[i]], r]:
+                    scounts[r] += 1
+    send_index = np.empty(scounts.sum(), np.int64)
+    k = 0
+    for r in range(size):
+        if active[r]:
+            for i in range(cid.shape[0]):
+                if want[slot[cid[i]], r]:
+                    send_index[k] = i
+                    k += 1
+    return send_index, scounts
+
+
+def halo_sends(cid, mine, all_cells, owner, ncell, rank, size):
+    """Own particles to send to each rank as ghosts: (send_index, counts).
+
+    ``cid`` is the cell of each own particle, ``mine`` the sorted distinct
+    cells of this rank, ``all_cells``/``owner`` every rank's cells sorted by
+    cell. A particle goes to every other rank that owns a particle in its
+    cell or a neighbouring one; ``send_index`` lists them by rank, then by
+    local index.
+    """
+    if JIT:
+        return _halo_sends_jit(np.ascontiguousarray(cid, np.int64), np.ascontiguousarray(mine, np.int64),
+                               np.ascontiguousarray(all_cells, np.int64), np.ascontiguousarray(owner, np.int64),
+                               np.ascontiguousarray(ncell, np.int64), int(rank), int(size))
+    return _halo_sends_py(cid, mine, all_cells, owner, ncell, rank, size)
 
 
 # ---------------------------------------------------------------- forces

@@ -47,7 +47,6 @@ def exact_sum(comm, terms, return_max=False):
     terms = np.asarray(terms, dtype=np.float64)
     if terms.ndim == 1:
         terms = terms[:, None]
-    k = terms.shape[1]
     local_max = kernels.column_absmax(terms)
     gmax = global_max(comm, local_max)
     usable = np.isfinite(gmax) & (gmax > 0)

@@ -124,3 +124,38 @@ def test_packing_is_bitwise_the_same_without_numba(comm, monkeypatch):
     assert with_jit.attrs == without.attrs  # iterations, energy, z, max force, ...
     assert np.array_equal(with_jit.positions, without.positions)
     assert np.array_equal(with_jit.contacts, without.contacts)
+
+
+@jit
+@pytest.mark.parametrize("size,n,cutoff", [(4, 800, 1.4), (3, 60, 1.3), (5, 2000, 1.6)])
+def test_halo_sends_equal_numpy_and_cover_every_close_pair(monkeypatch, size, n, cutoff):
+    """Simulate ``size`` ranks owning SFC ranges; each ghost set must hold every
+    other-rank particle within the cutoff of an own one (O(N^2) check)."""
+    from granmpi.decomposition import ownership_range, sfc_order
+
+    x, _, _, box = _cloud(n, 0.7, size)
+    x = wrap(x[sfc_order(x, box, np.arange(n))], box)
+    ncell = np.maximum(1, np.floor(box / cutoff)).astype(np.int64)
+    c = np.minimum(np.floor(x / box * ncell).astype(np.int64), ncell - 1)
+    cid = (c[:, 0] * ncell[1] + c[:, 1]) * ncell[2] + c[:, 2]
+    ranges = [ownership_range(n, size, r) for r in range(size)]
+    mines = [np.unique(cid[lo:hi]) for lo, hi in ranges]
+    all_cells = np.concatenate(mines)
+    owner = np.repeat(np.arange(size), [len(m) for m in mines])
+    srt = np.argsort(all_cells, kind="stable")
+    all_cells, owner = all_cells[srt], owner[srt]
+    received = [set() for _ in range(size)]
+    for r, (lo, hi) in enumerate(ranges):
+        monkeypatch.setattr(kernels, "JIT", True)
+        send, counts = kernels.halo_sends(cid[lo:hi], mines[r], all_cells, owner, ncell, r, size)
+        monkeypatch.setattr(kernels, "JIT", False)
+        ref_send, ref_counts = kernels.halo_sends(cid[lo:hi], mines[r], all_cells, owner, ncell, r, size)
+        assert np.array_equal(send, ref_send) and np.array_equal(counts, ref_counts)
+        for dest, part in zip(range(size), np.split(send, np.cumsum(counts)[:-1])):
+            received[dest].update((lo + part).tolist())
+    d = x[:, None, :] - x[None, :, :]
+    d -= box * np.rint(d / box)
+    close = np.sqrt((d * d).sum(-1)) < cutoff
+    for s, (lo, hi) in enumerate(ranges):
+        needed = set(np.flatnonzero(close[lo:hi].any(axis=0)).tolist()) - set(range(lo, hi))
+        assert needed <= received[s]
