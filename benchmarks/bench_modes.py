@@ -77,6 +77,9 @@ def main():
     ap.add_argument("--ranks", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--method", default="sinvert")
     ap.add_argument("--skip-scipy", action="store_true")
+    ap.add_argument("--scipy-timeout-factor", type=float, default=None,
+                    help="stop scipy after this many times granmpi's wall time on the most ranks; "
+                         "a stopped run shows a speed-up of at least this factor there")
     ap.add_argument("--out", default=os.path.join(ROOT, "docs", "benchmarks", "modes.md"))
     args = ap.parse_args()
     import h5py
@@ -106,7 +109,7 @@ def main():
             res = float(f["modes/residuals"][...].max())
         rows.append((f"granmpi {args.method}", p, "ok", wall, peak_mib(rss), res))
         print(f"[bench_modes]   -> {wall:.1f} s, residual {res:.2e}", flush=True)
-    scipy_values = None
+    scipy_values, scipy_stopped = None, None
     if not args.skip_scipy:
         rss = os.path.join(work, "scipy.rss")
         child = os.path.join(work, "scipy_child.py")
@@ -114,22 +117,38 @@ def main():
             f.write(SCIPY_CHILD)
         cmd = ["/usr/bin/time", "-a", "-o", rss, "-f", "MAXRSS %M", py, child, args.packing,
                str(args.nev)]
-        print("[bench_modes]", " ".join(cmd), flush=True)
+        timeout = None
+        # the reference is granmpi on the most ranks, the run the goal is about
+        widest = max((r for r in rows if r[2] == "ok"), key=lambda r: r[1], default=None)
+        if args.scipy_timeout_factor and widest:
+            timeout = args.scipy_timeout_factor * widest[3]
+        print("[bench_modes]", " ".join(cmd), f"(timeout {timeout:.0f} s)" if timeout else "", flush=True)
         start = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV)
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+        try:
+            stdout, stderr = proc.communicate(timeout=timeout)
+            stopped = False
+        except subprocess.TimeoutExpired:
+            # kill the child of /usr/bin/time, so that time still reports its peak memory
+            subprocess.run(["pkill", "-KILL", "-P", str(proc.pid)])
+            stdout, stderr = proc.communicate()
+            stopped = True
         wall = time.perf_counter() - start
-        if proc.returncode == 0:
+        name = "scipy eigsh shift-invert (SuperLU)"
+        if stopped:
+            rows.append((name, 1, f"stopped unfinished at {wall:.0f} s", wall, peak_mib(rss), float("nan")))
+            scipy_stopped = wall
+            print(f"[bench_modes]   -> stopped after {wall:.1f} s", flush=True)
+        elif proc.returncode == 0:
             import json
 
-            out = json.loads(proc.stdout.strip().splitlines()[-1])
+            out = json.loads(stdout.strip().splitlines()[-1])
             scipy_values = np.array(out["eigenvalues"])
-            rows.append(("scipy eigsh shift-invert (SuperLU)", 1, "ok", wall, peak_mib(rss),
-                         out["residual"]))
+            rows.append((name, 1, "ok", wall, peak_mib(rss), out["residual"]))
             print(f"[bench_modes]   -> {wall:.1f} s", flush=True)
         else:
-            rows.append(("scipy eigsh shift-invert (SuperLU)", 1, "failed", wall, peak_mib(rss),
-                         float("nan")))
-            print(proc.stderr[-2000:], file=sys.stderr)
+            rows.append((name, 1, "failed", wall, peak_mib(rss), float("nan")))
+            print(stderr[-2000:], file=sys.stderr)
     base = next((r[3] for r in rows if r[0].startswith("scipy") and r[2] == "ok"), None)
     lines = [
         "# Eigenmode benchmark: granmpi (SLEPc) against scipy",
@@ -148,8 +167,14 @@ def main():
         "| solver | ranks | status | wall time [s] | peak RSS per rank [MiB] | largest residual | speed-up over scipy |",
         "|---|---:|---|---:|---:|---:|---:|",
     ]
+    if scipy_stopped:
+        lines[-2:-2] = [f"scipy was stopped unfinished after {scipy_stopped:.0f} s "
+                        f"({args.scipy_timeout_factor:g} times granmpi's wall time on the most ranks): "
+                        "its speed-up column is a lower bound.", ""]
     for name, p, status, wall, mem, res in rows:
         speed = f"{base / wall:.2f}" if base and status == "ok" else "—"
+        if scipy_stopped and status == "ok" and name.startswith("granmpi"):
+            speed = f">= {scipy_stopped / wall:.2f}"
         lines.append(f"| {name} | {p} | {status} | {wall:.2f} | {mem:.0f} | {res:.2e} | {speed} |")
     if scipy_values is not None:
         for p, vals in granmpi_values.items():
@@ -161,7 +186,7 @@ def main():
         f.write("\n".join(lines) + "\n")
     print("\n".join(lines))
     shutil.rmtree(work, ignore_errors=True)
-    return 1 if any(r[2] != "ok" for r in rows) else 0
+    return 1 if any(r[2] not in ("ok",) and not r[2].startswith("stopped") for r in rows) else 0
 
 
 if __name__ == "__main__":
