@@ -110,13 +110,42 @@ def _neighbour_cells(cell, nc):
 
 
 @_compiled
+def _image(d, side):
+    """Minimum image of a difference of two wrapped coordinates."""
+    if d > 0.5 * side:
+        return d - side
+    if d < -0.5 * side:
+        return d + side
+    return d
+
+
+@_compiled
+def _image_r2(xw, j, x0, x1, x2, box):
+    """Squared minimum-image distance from (x0, x1, x2) to wrapped point j."""
+    d0 = _image(xw[j, 0] - x0, box[0])
+    d1 = _image(xw[j, 1] - x1, box[1])
+    d2 = _image(xw[j, 2] - x2, box[2])
+    return d0 * d0 + d1 * d1 + d2 * d2
+
+
+@_compiled
+def _sort_by_gid(idx, lo, hi, gid):
+    """Insertion sort of idx[lo:hi] by gid[idx]: a dozen partners at most."""
+    for p in range(lo + 1, hi):
+        v = idx[p]
+        r = p - 1
+        while r >= lo and gid[idx[r]] > gid[v]:
+            idx[r + 1] = idx[r]
+            r -= 1
+        idx[r + 1] = v
+
+
+@_compiled
 def _pair_list_full(xw, gid, n_own, box, cutoff):
     """Any number of cells: each i visits its distinct neighbour cells."""
     n = xw.shape[0]
     nc, cell, start, members = _cells(xw, box, cutoff)
     c2 = cutoff * cutoff
-    b0, b1, b2 = box[0], box[1], box[2]
-    h0, h1, h2 = 0.5 * b0, 0.5 * b1, 0.5 * b2
     buf = np.empty(8 * n + 16, np.int64)
     seg = np.empty(n, np.int64)
     cnt = np.zeros(n, np.int64)
@@ -138,37 +167,15 @@ def _pair_list_full(xw, gid, n_own, box, cutoff):
                     j = members[m]
                     if gid[j] <= gi or (ghost_i and j >= n_own):
                         continue
-                    d0 = xw[j, 0] - x0
-                    if d0 > h0:
-                        d0 -= b0
-                    elif d0 < -h0:
-                        d0 += b0
-                    d1 = xw[j, 1] - x1
-                    if d1 > h1:
-                        d1 -= b1
-                    elif d1 < -h1:
-                        d1 += b1
-                    d2 = xw[j, 2] - x2
-                    if d2 > h2:
-                        d2 -= b2
-                    elif d2 < -h2:
-                        d2 += b2
-                    if d0 * d0 + d1 * d1 + d2 * d2 <= c2:
+                    if _image_r2(xw, j, x0, x1, x2, box) <= c2:
                         if k == buf.shape[0]:
                             grown = np.empty(2 * k, np.int64)
                             grown[:k] = buf
                             buf = grown
                         buf[k] = j
                         k += 1
-            lo = seg[i]
-            cnt[i] = k - lo
-            for p in range(lo + 1, k):  # insertion sort by gid: a dozen partners at most
-                v = buf[p]
-                r = p - 1
-                while r >= lo and gid[buf[r]] > gid[v]:
-                    buf[r + 1] = buf[r]
-                    r -= 1
-                buf[r + 1] = v
+            cnt[i] = k - seg[i]
+            _sort_by_gid(buf, seg[i], k, gid)
     # lay the segments out in the order of the first partner's global index
     a = np.empty(k, np.int64)
     b = np.empty(k, np.int64)
@@ -194,8 +201,6 @@ def _pair_list_half(xw, gid, n_own, box, cutoff, half_shell):
     for c in range(start.shape[0] - 1):
         occupancy = max(occupancy, start[c + 1] - start[c])
     c2 = cutoff * cutoff
-    b0, b1, b2 = box[0], box[1], box[2]
-    h0, h1, h2 = 0.5 * b0, 0.5 * b1, 0.5 * b2
     cap = 8 * n + 16
     pa = np.empty(cap, np.int64)
     pb = np.empty(cap, np.int64)
@@ -231,24 +236,9 @@ def _pair_list_half(xw, gid, n_own, box, cutoff, half_shell):
                     j = members[m]
                     if ghost_i and j >= n_own:
                         continue
-                    d0 = xw[j, 0] - x0
-                    if d0 > h0:
-                        d0 -= b0
-                    elif d0 < -h0:
-                        d0 += b0
-                    d1 = xw[j, 1] - x1
-                    if d1 > h1:
-                        d1 -= b1
-                    elif d1 < -h1:
-                        d1 += b1
-                    d2 = xw[j, 2] - x2
-                    if d2 > h2:
-                        d2 -= b2
-                    elif d2 < -h2:
-                        d2 += b2
                     pa[k] = i
                     pb[k] = j
-                    k += d0 * d0 + d1 * d1 + d2 * d2 <= c2
+                    k += _image_r2(xw, j, x0, x1, x2, box) <= c2
     # orient by global index, then order by (gid[a], gid[b]): a counting sort
     # on the rank of gid[a], then an insertion sort within each segment
     rank = np.empty(n, np.int64)
@@ -271,14 +261,7 @@ def _pair_list_half(xw, gid, n_own, box, cutoff, half_shell):
         b[fill[r]] = pb[p]
         fill[r] += 1
     for t in range(n):
-        lo = first_count[t]
-        for p in range(lo + 1, first_count[t + 1]):
-            v = b[p]
-            r = p - 1
-            while r >= lo and gid[b[r]] > gid[v]:
-                b[r + 1] = b[r]
-                r -= 1
-            b[r + 1] = v
+        _sort_by_gid(b, first_count[t], first_count[t + 1], gid)
     return a, b
 
 
