@@ -42,20 +42,9 @@ class PairList:
     def __len__(self):
         return len(self.a)
 
-    def _components(self, x):
-        """Separation components (3, P), contiguous, and distances."""
-        xt = np.ascontiguousarray(x.T)
-        d = np.empty((3, len(self.a)))
-        for c in range(3):
-            np.take(xt[c], self.a, out=d[c])
-            d[c] -= xt[c].take(self.b)
-            d[c] += self._shift_t[c]
-        r = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
-        return d, r
-
     def separations(self, x):
         """Separation vectors x_a - x_b (P, 3), minimum image, and distances."""
-        d, r = self._components(x)
+        d, r = kernels.separations(x, self.a, self.b, self._shift_t)
         return np.ascontiguousarray(d.T), r
 
     def forces(self, x, sigma=1.0, k=1.0):

@@ -24,7 +24,7 @@ try:
 except ImportError:
     numba = None
 
-__all__ = ["JIT", "pair_list", "image_shifts", "halo_sends", "incidence_csr", "pair_forces", "fire_terms",
+__all__ = ["JIT", "pair_list", "image_shifts", "separations", "halo_sends", "incidence_csr", "pair_forces", "fire_terms",
            "column_absmax", "scaled_int_sum", "fire_move"]
 
 #: True when the compiled versions are in use.
@@ -444,14 +444,19 @@ def halo_sends(cid, mine, all_cells, owner, ncell, rank, size):
 
 # ---------------------------------------------------------------- forces
 
-def _pair_forces_py(x, a, b, shift_t, Dt, sigma, k):
+def separations(x, a, b, shift_t):
+    """Separation components ``x[a] - x[b] + shift`` (3, P), contiguous, and distances."""
     xt = np.ascontiguousarray(x.T)
     d = np.empty((3, len(a)))
     for c in range(3):
         np.take(xt[c], a, out=d[c])
         d[c] -= xt[c].take(b)
         d[c] += shift_t[c]
-    r = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+    return d, np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+
+
+def _pair_forces_py(x, a, b, shift_t, Dt, sigma, k):
+    d, r = separations(x, a, b, shift_t)
     s = sigma - r
     np.maximum(s, 0.0, out=s)
     np.divide(s, r, out=s, where=r > 0)
