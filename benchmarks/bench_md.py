@@ -26,6 +26,9 @@ reported:
 - ``hmult``: one bare ``H.mult``; ``hmultadd``: one bare ``H.multAdd(x, 0, y)``
   (the same product, faster with this PETSc);
 - ``step_stokes``, ``step_normal``: one ``Integrator.step``;
+- ``cmult``, ``cmultadd``, ``cstep_stokes``, ``cstep_normal``: the same with
+  the matrix-free ``operators.contact_hessian`` (what ``granmpi md`` uses by
+  default) in place of the assembled H;
 - ``parts_stokes``, ``parts_normal``: the same step, the integrator's own
   methods called in the order of ``step()`` on a twin integrator, with a clock
   between them and timers around ``H.mult``, ``normal_forces`` and the mean
@@ -354,7 +357,7 @@ def cmd_run(args):
     from granmpi import dynamics
     from granmpi.io import read_packing
     from granmpi.noise import normal_forces
-    from granmpi.operators import assemble_hessian, damping_operator
+    from granmpi.operators import assemble_hessian, contact_hessian, damping_operator
 
     comm = MPI.COMM_WORLD
     rank, size = comm.Get_rank(), comm.Get_size()
@@ -374,6 +377,10 @@ def cmd_run(args):
         dampings[model] = d
         integs[model] = dynamics.Integrator(H, d, MASS, DT, B, SEED, packing.offset,
                                             len(packing.positions), limit=limits[model])
+    C = contact_hessian(packing)  # md's default: the matrix-free H
+    cdampings = {m: damping_operator(m, C, packing, eta_s=ETA, eta_n=ETA) for m in MODELS}
+    cintegs = {m: dynamics.Integrator(C, cdampings[m], MASS, DT, B, SEED, packing.offset,
+                                      len(packing.positions), limit=limits[m]) for m in MODELS}
     say(f"lambda_max = {lam:.6g}; stability limits " +
         ", ".join(f"{m} {limits[m]:.4g}" for m in MODELS))
     gid = packing.gid
@@ -401,6 +408,10 @@ def cmd_run(args):
         "hmultadd": lambda: H.multAdd(x, zero, y),
         "step_stokes": integs["stokes"].step,
         "step_normal": integs["normal"].step,
+        "cmult": lambda: C.mult(x, y),
+        "cmultadd": lambda: C.multAdd(x, zero, y),
+        "cstep_stokes": cintegs["stokes"].step,
+        "cstep_normal": cintegs["normal"].step,
         "noise": lambda: normal_forces(SEED, next(step_index), gid),
         "maxpy": lambda: v.maxpy([h, -h], [fr, g]),
         "axpby": lambda: v.axpby(-h, 1.0 - h * ETA, g),
@@ -491,6 +502,12 @@ def cmd_run(args):
             dv = np.abs(integs[m].v.getArray() - ref[m].v).max() / np.abs(ref[m].v).max()
             validation[m] = max(du, dv)
             say(f"{m}: granmpi vs scipy after 20 steps, largest relative difference {validation[m]:.2e}")
+            for _ in range(20):  # the matrix-free H, from rest, against the same 20 steps
+                cintegs[m].step()
+            du = np.abs(cintegs[m].u.getArray() - ref[m].u).max() / np.abs(ref[m].u).max()
+            dv = np.abs(cintegs[m].v.getArray() - ref[m].v).max() / np.abs(ref[m].v).max()
+            validation["contacts_" + m] = max(du, dv)
+            say(f"{m}, contact H: granmpi vs scipy after 20 steps, {validation['contacts_' + m]:.2e}")
         xs = normal_forces(7, 1, gid).ravel()
         ops["scipy_step_stokes"] = ref["stokes"].step
         ops["scipy_step_normal"] = ref["normal"].step
@@ -553,8 +570,9 @@ def cmd_run(args):
     for m in MODELS:
         if m in twins:
             twins[m].destroy()
-        integs[m].destroy()
-        dampings[m].destroy()
+        for obj in (integs[m], dampings[m], cintegs[m], cdampings[m]):
+            obj.destroy()
+    C.destroy()
     for vec in (x, y, fr, g, q, v):
         vec.destroy()
     H.destroy()
@@ -621,6 +639,34 @@ def cmd_report(args):
             verdict += (f"; {up_s:.2f} (stokes) and {up_n:.2f} (normal) times faster than serial "
                         f"scipy (goal >= 3: {'met' if min(up_s, up_n) >= 3 else 'missed'})")
         verdicts.append(verdict)
+    # the matrix-free contact Hessian (granmpi md's default)
+    contact = ["| N | ranks | assembled H.mult [ms] | contact H.mult [ms] | assembled / contact "
+               "| stokes step [ms] | / contact mult | / assembled mult | speed-up over scipy "
+               "| normal step [ms] | / contact mult | / assembled mult | speed-up over scipy |",
+               "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    cverdicts = []
+    for r in runs:
+        m = r["median_ms"]
+        if "cmult" not in m:
+            continue
+        ref = r if "scipy_step_stokes" in m else serial_for(r)
+        cells, ups = [], []
+        for model in MODELS:
+            st = m["cstep_" + model]
+            up = ref["median_ms"]["scipy_step_" + model] / st if ref else None
+            ups.append(up)
+            cells.append(f"{st:.2f} | {st / m['cmult']:.3f} | {st / m['hmult']:.3f} | {_fmt(up)}")
+        contact.append(f"| {r['n']} | {r['ranks']} | {m['hmult']:.2f} | {m['cmult']:.2f} "
+                       f"| {m['hmult'] / m['cmult']:.2f} | " + " | ".join(cells) + " |")
+        rs, rn = m["cstep_stokes"] / m["hmult"], m["cstep_normal"] / m["hmult"]
+        v = (f"- N = {r['n']}, {r['ranks']} rank(s), contact H: stokes step {rs:.3f} assembled "
+             f"H.mult (goal <= 1.2: {'met' if rs <= 1.2 else 'missed'}), normal {rn:.3f} (goal "
+             f"<= 2.4: {'met' if rn <= 2.4 else 'missed'}); in contact products "
+             f"{m['cstep_stokes'] / m['cmult']:.3f} and {m['cstep_normal'] / m['cmult']:.3f}")
+        if r["ranks"] == 2 and ups[0]:
+            v += (f"; {ups[0]:.2f} (stokes) and {ups[1]:.2f} (normal) times faster than serial "
+                  f"scipy (goal >= 3: {'met' if min(ups) >= 3 else 'missed'})")
+        cverdicts.append(v)
     # a step, operation by operation, inside the step
     groups = [("2 kicks", ("kick", "maxpy", "maxpy_2")), ("axpy", ("axpy",)),
               ("noise", ("noise",)), ("mean removal", ("mean", "exact_mean", "subtract")),
@@ -653,6 +699,11 @@ def cmd_report(args):
            "Speed-up: serial scipy step (on 2 ranks: from the 1-rank run of the same N nearest "
            "in time) / granmpi step.",
            ""] + lines + ["", "Goals, as measured:", ""] + verdicts + [
+           "", "### The matrix-free contact Hessian (`granmpi md`'s default)", "",
+           "`operators.contact_hessian`: products straight from each particle's contacts "
+           "(a PETSc 'python' Mat), the same rounds as above. 'stokes/normal step': "
+           "`Integrator.step` with it; speed-up: the serial scipy step (CSR) / this step.", ""
+           ] + contact + ["", "Goals, as measured with the contact H:", ""] + cverdicts + [
            "", "### A step, operation by operation", "",
            "The integrator's own methods called in the order of `Integrator.step` on a twin "
            "integrator (checked bitwise against `Integrator.step`), a clock between them and "

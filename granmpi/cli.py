@@ -173,6 +173,9 @@ def _add_md(sub):
     p.add_argument("--snapshots", help="snapshot file (default FILE-stem.<model>-md.snapshots.h5)")
     p.add_argument("--open-threshold", type=float, default=1e-3,
                    help="warn above this fraction of opened contacts (default 1e-3)")
+    p.add_argument("--hessian", choices=("contacts", "assembled"), default="contacts",
+                   help="products with H straight from the contacts (matrix-free, the "
+                        "default: faster, less memory) or with the assembled PETSc matrix")
     p.add_argument("--raw-noise", action="store_true",
                    help="keep the net random force in the normal/tangential models (the "
                         "centre of mass then random-walks); default: remove it each step")
@@ -349,7 +352,8 @@ def _run_md(args, comm, logger):
                       psi_every=args.psi_every, observe=observe, q_max=args.q_max,
                       sv_shells=args.sv_shells, sv_per_bin=args.sv_per_bin,
                       snapshot_every=args.snapshot_every, open_threshold=args.open_threshold,
-                      remove_mean_force=False if args.raw_noise else None)
+                      remove_mean_force=False if args.raw_noise else None,
+                      hessian=args.hessian)
     result = run_md(comm, args.file, config, logger, resume=args.resume, force=args.force,
                     checkpoint=args.checkpoint, snapshots=args.snapshots,
                     checkpoint_every=args.checkpoint_every, command=args.command_line)

@@ -25,6 +25,10 @@ from the last checkpoint (after SIGKILL too) and ends bitwise equal to an
 uninterrupted run on the same rank count (on another rank count, equal to
 rounding). The checkpoint is removed when the results are written.
 
+The products with H are matrix-free by default
+(:func:`~granmpi.operators.contact_hessian`, ``hessian="contacts"``): the
+assembled matrix is not needed for time stepping, and is not built.
+
 Results: ``/results/<model>/md/`` of the packing file (see ``docs/schema.md``).
 """
 
@@ -45,17 +49,21 @@ from .io import (atomic_h5, check_checkpoint, check_group_free, check_same_confi
 from .log import Progress, WarningRecorder
 from .parallel import inject_fault
 from .observables import OBSERVABLES, Observers
-from .operators import (DAMPING_MODELS, Destroyable, assemble_hessian, damping_operator,
-                        require_rigid)
+from .operators import (DAMPING_MODELS, Destroyable, assemble_hessian, contact_hessian,
+                        damping_operator, require_rigid)
 from .theory import relaxation_time
 
-__all__ = ["MDConfig", "run_md", "OBSERVABLES", "EXIT_INTERRUPTED", "checkpoint_path",
+__all__ = ["MDConfig", "run_md", "OBSERVABLES", "HESSIANS", "EXIT_INTERRUPTED", "checkpoint_path",
            "snapshot_path"]
 
 EXIT_INTERRUPTED = 3
 CHECK_EVERY = 100          # steps between collective checks for signals and checkpoint time
 EQUIL_TAUS, WARN_TAUS = 5.0, 3.0
 INACCURATE_OMEGA_DT = 0.5  # warn above this omega_max dt
+# "contacts": operators.contact_hessian, products straight from the contacts
+# (1.7 to 2.1 times faster than the assembled matrix, a third of its memory);
+# "assembled": the PETSc aij matrix of operators.assemble_hessian
+HESSIANS = ("contacts", "assembled")
 
 
 @dataclass(frozen=True)
@@ -81,11 +89,15 @@ class MDConfig:
     snapshot_every: int = 0       # 0: no snapshots
     open_threshold: float = 1e-3  # warn above this fraction of opened contacts
     remove_mean_force: object = None
+    hessian: str = "contacts"     # the H of the time steps: matrix-free, or "assembled"
 
     def check(self):
         if self.model not in DAMPING_MODELS:
             raise InputError(f"unknown model {self.model!r}: choose one of "
                              f"{', '.join(DAMPING_MODELS)}")
+        if self.hessian not in HESSIANS:
+            raise InputError(f"unknown --hessian {self.hessian!r}: choose one of "
+                             f"{', '.join(HESSIANS)}")
         for name in ("dt", "q_max"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -255,7 +267,7 @@ class _Run(_RunBase):
     def prepare(self):
         c, p, log = self.config, self.packing, self.logger
         m = p.attrs["mass"]
-        self.H = assemble_hessian(p)
+        self.H = (contact_hessian if c.hessian == "contacts" else assemble_hessian)(p)
         self.damping = damping_operator(c.model, self.H, p, eta_s=c.eta_s, eta_n=c.eta_n,
                                         eta_t=c.eta_t)
         lam_max = max(largest_eigenvalue(self.H, "granmpi_stability_hessian_"), 0.0)

@@ -47,11 +47,12 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
 
+from . import kernels
 from .contacts import PairList
 from .decomposition import Halo
 from .errors import InputError
 
-__all__ = ["Destroyable", "contact_geometry", "assemble_hessian", "compatibility_matrix", "contact_laplacian",
+__all__ = ["Destroyable", "contact_geometry", "assemble_hessian", "contact_hessian", "compatibility_matrix", "contact_laplacian",
            "translation_nullspace", "translation_vectors", "damping_operator", "Damping", "DAMPING_MODELS",
            "to_dense", "destroying", "DENSE_LIMIT", "floppiness", "require_rigid",
            "cg_solver"]
@@ -119,23 +120,32 @@ def _kind(mat, prefix, allowed=("sbaij", "baij", "aij")):
     raise InputError(f"-{prefix}mat_type {kind} is not supported: use one of {', '.join(allowed)}")
 
 
+def _incidences(packing):
+    """Each contact once per owned end: (p, q, n, r), p the owned particle, q its
+    partner (global indices), sorted by (p, q), so every row lists its partners
+    in the order of their global indices (collective)."""
+    i, j, n, r, own_i = _touching(packing)
+    lo, hi = packing.offset, packing.offset + len(packing.positions)
+    own_j = (j >= lo) & (j < hi)
+    p = np.concatenate([i[own_i], j[own_j]])
+    q = np.concatenate([j[own_i], i[own_j]])
+    order = np.lexsort((q, p))
+    n = np.concatenate([n[own_i], n[own_j]])[order]
+    r = np.concatenate([r[own_i], r[own_j]])[order]
+    return p[order], q[order], n, r
+
+
 def _pair_operator(packing, prefix, normal, transverse):
     """Sum over contacts of blocks -(normal n n^T + transverse (I - n n^T)).
 
     ``normal`` and ``transverse`` map the contact distances r to per-contact
     coefficients. Diagonal blocks are minus the sum of the row's others.
     """
-    i, j, n, r, own_i = _touching(packing)
+    p, q, n, r = _incidences(packing)
     lo, n_own = packing.offset, len(packing.positions)
     hi = lo + n_own
     nn = n[:, :, None] * n[:, None, :]
     b = -(normal(r)[:, None, None] * nn + transverse(r)[:, None, None] * (np.eye(3) - nn))
-    own_j = (j >= lo) & (j < hi)
-    p = np.concatenate([i[own_i], j[own_j]])  # each contact once per owned end
-    q = np.concatenate([j[own_i], i[own_j]])
-    b = np.concatenate([b[own_i], b[own_j]])
-    order = np.lexsort((q, p))
-    p, q, b = p[order], q[order], b[order]
     diag = np.zeros((n_own, 3, 3))
     np.subtract.at(diag, p - lo, b)  # sequential, in partner order
     rows = np.concatenate([p, np.arange(lo, hi)])
@@ -190,6 +200,110 @@ def assemble_hessian(packing, stressed=False, prefix="granmpi_hessian_"):
     mat = _pair_operator(packing, prefix, lambda r: np.full_like(r, k), transverse)
     if not stressed and mat.getType() != PETSc.Mat.Type.MPIBAIJ:  # 3.18 MPIBAIJ refuses MAT_SPD
         mat.setOption(_Opt.SPD, True)
+    mat.setAttr("granmpi_stressed", bool(stressed))
+    return mat
+
+
+class _ContactProduct:
+    """The PETSc 'python' Mat context of :func:`contact_hessian`.
+
+    Rows are computed by :func:`granmpi.kernels.contact_product` from this
+    rank's incidences; the partners' positions on other ranks arrive by one
+    PETSc scatter per product, overlapped with the rows that need none.
+    """
+
+    def __init__(self, comm, lo, n_own, p, q, n, k, b):
+        ghosts = np.unique(q[(q < lo) | (q >= lo + n_own)])
+        owned = (q >= lo) & (q < lo + n_own)
+        partner = np.where(owned, q - lo, n_own + np.searchsorted(ghosts, q))
+        self.partner = partner.astype(np.int32 if n_own + len(ghosts) < 2**31 else np.int64)
+        self.indptr = np.zeros(n_own + 1, dtype=np.int64)
+        np.cumsum(np.bincount(p - lo, minlength=n_own), out=self.indptr[1:])
+        self.nrm = np.ascontiguousarray(n, dtype=np.float64)
+        self.k = float(k)
+        self.b = np.ascontiguousarray(b, dtype=np.float64)
+        far = np.zeros(n_own, dtype=bool)
+        far[p[~owned] - lo] = True
+        self.interior = np.flatnonzero(~far)  # rows whose partners are all owned
+        self.boundary = np.flatnonzero(far)
+        self.n_own = n_own
+        self.ghost = PETSc.Vec().createSeq(3 * len(ghosts), comm=PETSc.COMM_SELF)
+        self._x_ghost = self.ghost.getArray(readonly=True).reshape(-1, 3)
+        template = PETSc.Vec().createMPI((3 * n_own, PETSc.DECIDE), comm=comm)
+        index = PETSc.IS().createBlock(3, ghosts.astype(PETSc.IntType), comm=PETSc.COMM_SELF)
+        self.scatter = PETSc.Scatter().create(template, index, self.ghost, None)
+        index.destroy()
+        template.destroy()
+
+    def _apply(self, x, w, y):
+        forward = PETSc.ScatterMode.FORWARD
+        self.scatter.begin(x, self.ghost, PETSc.InsertMode.INSERT_VALUES, forward)
+        xa = x.getArray(readonly=True).reshape(-1, 3)
+        same = w is not None and w.handle == y.handle
+        add = None if w is None or same else w.getArray(readonly=True).reshape(-1, 3)
+        with y as ya:
+            out = ya.reshape(-1, 3)
+            if same:
+                add = out
+            args = (self.indptr, self.partner, self.nrm, self.k, self.b, xa, self._x_ghost, add)
+            kernels.contact_product(*args, self.interior, out)
+            self.scatter.end(x, self.ghost, PETSc.InsertMode.INSERT_VALUES, forward)
+            kernels.contact_product(*args, self.boundary, out)
+
+    def mult(self, mat, x, y):
+        self._apply(x, None, y)
+
+    def multAdd(self, mat, x, w, y):
+        self._apply(x, w, y)
+
+    multTranspose = mult  # symmetric
+
+    def getDiagonal(self, mat, d):
+        rows = np.repeat(np.arange(self.n_own), np.diff(self.indptr))
+        nn = self.nrm * self.nrm
+        vals = self.k * nn + (self.b[:, None] * (1.0 - nn) if len(self.b) else 0.0)
+        diag = np.zeros((self.n_own, 3))
+        np.add.at(diag, rows, vals)
+        with d as da:
+            da[:] = diag.ravel()
+
+    def destroy(self, mat):
+        if PETSc.Sys.isFinalized():  # collected at exit, after PETSc finalised
+            return
+        for obj in (self.scatter, self.ghost):
+            obj.destroy()
+
+
+def contact_hessian(packing, stressed=False):
+    """H (or the stressed K) as a matrix-free PETSc Mat: products from the contacts.
+
+    The same operator as :func:`assemble_hessian` (to rounding), of type
+    'python': a product ``H x`` is a loop over each owned particle's contacts,
+    ``sum_j k n_ij (n_ij . (x_i - x_j))`` (plus the transverse term for K), in
+    the order of the partners' global indices, so it is bitwise the same on
+    any number of ranks. It stores 28 bytes per contact end against about 110
+    for the 3 x 3 blocks of the assembled matrix, and is that much less memory
+    traffic: the fast operator for time stepping (``docs/benchmarks/md.md``).
+    It supports mult, multAdd, multTranspose and getDiagonal, not
+    factorisation or GAMG (use the assembled matrix for modes and solves).
+    Same sizes, attributes and null space as :func:`assemble_hessian`;
+    collective; the caller destroys it.
+    """
+    k, sigma = packing.attrs["spring_constant"], packing.attrs["diameter"]
+    p, q, n, r = _incidences(packing)
+    lo, n_own = packing.offset, len(packing.positions)
+    # blocks -(k n n^T + b (I - n n^T)), b = -k (sigma - r) / r for K
+    b = -k * (sigma - r) / r if stressed else np.zeros(0)
+    comm = packing.comm
+    n_total = comm.allreduce(n_own)
+    ctx = _ContactProduct(comm, lo, n_own, p, q, n, k, b)
+    mat = PETSc.Mat().createPython(((3 * n_own, 3 * n_total), (3 * n_own, 3 * n_total)),
+                                   ctx, comm=comm)
+    mat.setUp()
+    mat.setOption(_Opt.SYMMETRIC, True)
+    nullspace = translation_nullspace(mat)
+    mat.setNullSpace(nullspace)
+    nullspace.destroy()
     mat.setAttr("granmpi_stressed", bool(stressed))
     return mat
 

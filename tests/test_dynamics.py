@@ -18,7 +18,8 @@ from granmpi.dynamics import (Integrator, largest_eigenvalue, limit_from_spectru
                               mode_stability_limit, mode_stable, stability_limit)
 from granmpi.errors import InputError
 from granmpi.noise import normal_forces
-from granmpi.operators import assemble_hessian, damping_operator, destroying, to_dense
+from granmpi.operators import (assemble_hessian, contact_hessian, damping_operator, destroying,
+                               to_dense)
 from granmpi.packing import Packing, make_packing
 
 from conftest import gather_rows
@@ -34,6 +35,21 @@ UNDAMPED_TRANSLATIONS = ("normal", "tangential")
 @pytest.fixture(scope="module")
 def packing():
     return make_packing(MPI.COMM_WORLD, N, PHI, seed=SEED)
+
+
+@pytest.fixture(scope="module", params=["assembled", "contacts"])
+def hessian(request, packing):
+    """Every test runs with the assembled H and with the matrix-free contact H."""
+    build = assemble_hessian if request.param == "assembled" else contact_hessian
+    with destroying(build(packing)) as h:
+        yield h
+
+
+@pytest.fixture(scope="module")
+def dense_h(packing):
+    """The reference: the assembled H, dense (checked against brute force in test_operators)."""
+    with destroying(assemble_hessian(packing)) as h:
+        return to_dense(h)
 
 
 @contextmanager

@@ -159,3 +159,44 @@ def test_halo_sends_equal_numpy_and_cover_every_close_pair(monkeypatch, size, n,
     for s, (lo, hi) in enumerate(ranges):
         needed = set(np.flatnonzero(close[lo:hi].any(axis=0)).tolist()) - set(range(lo, hi))
         assert needed <= received[s]
+
+
+@jit
+@pytest.mark.parametrize("transverse", [False, True])
+@pytest.mark.parametrize("add", ["none", "other", "same"])
+def test_contact_product_equals_numpy_bitwise_and_dense(monkeypatch, transverse, add):
+    """Rows of H x from incidences, with ghost partners: compiled = twin, = dense blocks."""
+    rng = np.random.default_rng(11)
+    n_own, n_ghost, k = 50, 20, 1.7
+    p = np.repeat(np.arange(n_own), rng.integers(0, 9, n_own))  # rows, some empty
+    q = rng.integers(0, n_own + n_ghost, len(p))
+    order = np.lexsort((q, p))
+    p, q = p[order], q[order]
+    nrm = rng.normal(size=(len(p), 3))
+    nrm /= np.linalg.norm(nrm, axis=1)[:, None]
+    b = rng.normal(size=len(p)) if transverse else np.zeros(0)
+    indptr = np.zeros(n_own + 1, np.int64)
+    np.cumsum(np.bincount(p, minlength=n_own), out=indptr[1:])
+    partner = q.astype(np.int32)
+    x = rng.normal(size=(n_own + n_ghost, 3))
+    w = rng.normal(size=(n_own, 3))
+    # dense reference: blocks -(k n n^T + b (I - n n^T)) at (p, q), minus them at (p, p)
+    ref = np.zeros((n_own, 3))
+    for e in range(len(p)):
+        nn = np.outer(nrm[e], nrm[e])
+        blk = -(k * nn + (b[e] * (np.eye(3) - nn) if transverse else 0.0))
+        ref[p[e]] += blk @ x[q[e]] - blk @ x[p[e]]
+    if add != "none":
+        ref += w
+    rows_all = np.arange(n_own)
+    results = []
+    for compiled in (True, False):
+        monkeypatch.setattr(kernels, "JIT", compiled)
+        out = w.copy() if add == "same" else np.full((n_own, 3), np.nan)
+        extra = {"none": None, "other": w, "same": out}[add]
+        for rows in (rows_all[::2], rows_all[1::2]):  # in two passes, as the operator does
+            kernels.contact_product(indptr, partner, nrm, k, b, x[:n_own], x[n_own:],
+                                    extra, rows, out)
+        results.append(out)
+    assert np.array_equal(results[0], results[1])
+    assert np.abs(results[0] - ref).max() <= 1e-13 * np.abs(ref).max()

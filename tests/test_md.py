@@ -233,8 +233,28 @@ def test_no_stored_vectors_stops_before_running(base, folder, capsys):
     assert os.path.getmtime(path) == before
 
 
+def test_assembled_and_matrix_free_hessian_give_the_same_run(base, folder):
+    """--hessian assembled (the PETSc aij H) and the default contact H: equal to rounding."""
+    runs = {}
+    for hessian in ("contacts", "assembled"):
+        path = _copy(base, folder, f"hessian-{hessian}.h5")
+        assert main(["md", path, "--model", "normal", "--steps", "600", "--equil", "100",
+                     "--sv-every", "200", "--psi-every", "200", "--q-max", "3",
+                     "--hessian", hessian]) == 0
+        runs[hessian] = _read(path, "results/normal/md")
+    data, attrs = runs["contacts"]
+    assert attrs["hessian"] == "contacts" and runs["assembled"][1]["hessian"] == "assembled"
+    assert set(data) == set(runs["assembled"][0])
+    for key, value in data.items():
+        other = runs["assembled"][0][key]
+        assert np.allclose(value, other, rtol=1e-9, atol=1e-14 * np.abs(other).max(),
+                           equal_nan=True), key
+    assert np.abs(data["kinetic_energy"]).max() > 0
+
+
 @pytest.mark.parametrize("args, message", [
     (["--observe", "modes,velocity"], "unknown observables velocity"),
+    (["--hessian", "dense"], "--hessian"),
     (["--sample-every", "0"], "--sample-every"),
     (["--sv-every", "2000"], "--sv-every must lie in [1, --steps = 1000]"),
     (["--dt", "-1"], "--dt must be positive"),

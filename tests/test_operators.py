@@ -14,7 +14,7 @@ from petsc4py import PETSc
 
 from granmpi.contacts import brute_force
 from granmpi.errors import InputError
-from granmpi.operators import (DAMPING_MODELS, Damping, assemble_hessian,
+from granmpi.operators import (DAMPING_MODELS, Damping, assemble_hessian, contact_hessian,
                                compatibility_matrix, contact_geometry,
                                damping_operator, destroying, to_dense)
 from granmpi.packing import Packing, make_packing
@@ -300,3 +300,48 @@ def test_same_hessian_on_any_rank_count(packing, stressed):
     assert drift <= 1e-9
     assert np.abs(dense - dense_serial).max() <= 1e-12 + 100 * drift
     assert np.array_equal(dense, dense_same)
+
+
+# ------------------------------------------------------------- matrix-free H
+
+@pytest.mark.parametrize("stressed", [False, True])
+def test_contact_hessian_matches_dense_reference(packing, ref, stressed):
+    """mult, multAdd (also in place), multTranspose and the diagonal against the dense H/K."""
+    dense = ref["K" if stressed else "H"]
+    rng = np.random.default_rng(5)
+    xs, ws = rng.normal(size=(2, 3, dense.shape[0]))
+    with destroying(contact_hessian(packing, stressed)) as mat:
+        assert mat.getSize() == (3 * packing.n, 3 * packing.n)
+        assert mat.getOwnershipRange() == (3 * packing.offset, 3 * (packing.offset + len(packing.positions)))
+        assert mat.getAttr("granmpi_stressed") is stressed
+        assert _annihilates(mat)
+        for x, w in zip(xs, ws):
+            with destroying(_vec(mat, x, packing.offset), _vec(mat, w, packing.offset),
+                            mat.createVecs("left")) as (xv, wv, yv):
+                want = dense @ x
+                mat.mult(xv, yv)
+                assert _close(gather_rows(packing.comm, yv.getArray()), want, 1e-13)
+                mat.multTranspose(xv, yv)
+                assert _close(gather_rows(packing.comm, yv.getArray()), want, 1e-13)
+                mat.multAdd(xv, wv, yv)
+                assert _close(gather_rows(packing.comm, yv.getArray()), want + w, 1e-13)
+                mat.multAdd(xv, wv, wv)  # y = w + H x in place
+                assert _close(gather_rows(packing.comm, wv.getArray()), want + w, 1e-13)
+        with destroying(mat.getDiagonal()) as d:
+            assert _close(gather_rows(packing.comm, d.getArray()), np.diag(dense), 1e-14)
+
+
+@pytest.mark.invariance
+def test_contact_hessian_is_bitwise_the_same_on_any_rank_count(packing):
+    """Each row sums its partners in global order: the product does not depend on the split."""
+    x = gather_rows(packing.comm, packing.positions)
+    contacts = gather_rows(packing.comm, packing.contacts)
+    same = Packing(MPI.COMM_SELF, packing.box, x, 0, packing.n, contacts,
+                   packing.n_contacts, dict(packing.attrs))
+    v = np.random.default_rng(8).normal(size=3 * packing.n)
+    with destroying(contact_hessian(packing), contact_hessian(same)) as (mat, serial):
+        with destroying(_vec(mat, v, packing.offset), mat.createVecs("left"),
+                        _vec(serial, v, 0), serial.createVecs("left")) as (xv, yv, xs, ys):
+            mat.mult(xv, yv)
+            serial.mult(xs, ys)
+            assert np.array_equal(gather_rows(packing.comm, yv.getArray()), ys.getArray())
