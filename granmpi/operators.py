@@ -281,9 +281,9 @@ def contact_hessian(packing, stressed=False):
     'python': a product ``H x`` is a loop over each owned particle's contacts,
     ``sum_j k n_ij (n_ij . (x_i - x_j))`` (plus the transverse term for K), in
     the order of the partners' global indices, so it is bitwise the same on
-    any number of ranks. It stores 28 bytes per contact end against about 110
-    for the 3 x 3 blocks of the assembled matrix, and is that much less memory
-    traffic: the fast operator for time stepping (``docs/benchmarks/md.md``).
+    any number of ranks. It stores 28 bytes per contact end against more than
+    108 for the 3 x 3 blocks of the assembled matrix, and is that much less
+    memory traffic: the fast operator for time stepping (``docs/benchmarks/md.md``).
     It supports mult, multAdd, multTranspose and getDiagonal, not
     factorisation or GAMG (use the assembled matrix for modes and solves).
     Same sizes, attributes and null space as :func:`assemble_hessian`;
