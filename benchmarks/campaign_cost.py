@@ -21,8 +21,11 @@ EQUIL_TAUS = 5.0
 
 # lambda_1 at two sizes (docs/benchmarks/speed-error.md): lambda_1 ~ N^-0.637
 LAMBDA_1 = {2000: 0.0523, 16000: 0.0139}
-# one exact sample with the observables: 1.005 s at N = 16000 on 2 ranks
-EXACT_CORE_US_PER_PARTICLE = 1.005 * 2 / 16000 * 1e6
+# one exact sample of the normal model with every observable (K_l of 50
+# modes, energy, S_v to q 0.3, Psi): 23.1 s at N = 511999 on 2 ranks
+# (docs/benchmarks/scale-512000.md; 1.005 s at N = 16000, 126 core-us per
+# particle, docs/benchmarks/speed-error.md: the cost is linear in N)
+EXACT_CORE_US_PER_PARTICLE = 23.1 * 2 / 511999 * 1e6
 # wall seconds on 2 ranks for one packing (docs/benchmarks/packing.md,
 # packing-512000.md) and for its lowest modes (modes-64000.md: 100 modes by
 # MUMPS shift-and-invert at 8000 and 64000; scale-512000.md: 50 modes by
