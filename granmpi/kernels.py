@@ -641,6 +641,8 @@ def _contact_product_py(indptr, partner, nrm, k, b, x_own, x_ghost, add, rows, o
     out[rows] = s if add is None else add[rows] + s
 
 
+# Two loops, with and without the transverse term, rather than one with a
+# branch per entry: the unstressed one is the hot loop of every DPD-VV step.
 @_compiled
 def _contact_rows_normal(indptr, partner, nrm, k, x_own, x_ghost, add, has_add, rows, out):
     n_own = x_own.shape[0]
