@@ -632,48 +632,18 @@ def _contact_product_py(indptr, partner, nrm, k, b, x_own, x_ghost, add, rows, o
     d = x_own[rows[row_of]] - y
     n = nrm[ent]
     t = n[:, 0] * d[:, 0] + n[:, 1] * d[:, 1] + n[:, 2] * d[:, 2]
+    terms = (k * t)[:, None] * n
     if len(b):
-        terms = (k * t)[:, None] * n + b[ent][:, None] * (d - t[:, None] * n)
-    else:
-        terms = (k * (n[:, 0] * d[:, 0] + n[:, 1] * d[:, 1] + n[:, 2] * d[:, 2]))[:, None] * n
+        terms += b[ent][:, None] * (d - t[:, None] * n)
     s = np.zeros((len(rows), 3))
     np.add.at(s, row_of, terms)  # sequential: each row summed in entry order from +0
     out[rows] = s if add is None else add[rows] + s
 
 
-# Two loops, with and without the transverse term, rather than one with a
-# branch per entry: the unstressed one is the hot loop of every DPD-VV step.
 @_compiled
-def _contact_rows_normal(indptr, partner, nrm, k, x_own, x_ghost, add, has_add, rows, out):
+def _contact_rows_jit(indptr, partner, nrm, k, b, x_own, x_ghost, add, has_add, rows, out):
     n_own = x_own.shape[0]
-    for r in range(rows.shape[0]):
-        p = rows[r]
-        x0, x1, x2 = x_own[p, 0], x_own[p, 1], x_own[p, 2]
-        s0 = 0.0
-        s1 = 0.0
-        s2 = 0.0
-        for e in range(indptr[p], indptr[p + 1]):
-            q = partner[e]
-            if q < n_own:
-                d0, d1, d2 = x0 - x_own[q, 0], x1 - x_own[q, 1], x2 - x_own[q, 2]
-            else:
-                g = q - n_own
-                d0, d1, d2 = x0 - x_ghost[g, 0], x1 - x_ghost[g, 1], x2 - x_ghost[g, 2]
-            n0, n1, n2 = nrm[e, 0], nrm[e, 1], nrm[e, 2]
-            at = k * (n0 * d0 + n1 * d1 + n2 * d2)
-            s0 += at * n0
-            s1 += at * n1
-            s2 += at * n2
-        if has_add:
-            s0, s1, s2 = add[p, 0] + s0, add[p, 1] + s1, add[p, 2] + s2
-        out[p, 0] = s0
-        out[p, 1] = s1
-        out[p, 2] = s2
-
-
-@_compiled
-def _contact_rows_transverse(indptr, partner, nrm, k, b, x_own, x_ghost, add, has_add, rows, out):
-    n_own = x_own.shape[0]
+    transverse = b.shape[0] > 0  # loop-invariant: no measurable cost against two loops
     for r in range(rows.shape[0]):
         p = rows[r]
         x0, x1, x2 = x_own[p, 0], x_own[p, 1], x_own[p, 2]
@@ -690,10 +660,15 @@ def _contact_rows_transverse(indptr, partner, nrm, k, b, x_own, x_ghost, add, ha
             n0, n1, n2 = nrm[e, 0], nrm[e, 1], nrm[e, 2]
             t = n0 * d0 + n1 * d1 + n2 * d2
             at = k * t
-            be = b[e]
-            s0 += at * n0 + be * (d0 - t * n0)
-            s1 += at * n1 + be * (d1 - t * n1)
-            s2 += at * n2 + be * (d2 - t * n2)
+            if transverse:
+                be = b[e]
+                s0 += at * n0 + be * (d0 - t * n0)
+                s1 += at * n1 + be * (d1 - t * n1)
+                s2 += at * n2 + be * (d2 - t * n2)
+            else:
+                s0 += at * n0
+                s1 += at * n1
+                s2 += at * n2
         if has_add:
             s0, s1, s2 = add[p, 0] + s0, add[p, 1] + s1, add[p, 2] + s2
         out[p, 0] = s0
@@ -713,11 +688,8 @@ def contact_product(indptr, partner, nrm, k, b, x_own, x_ghost, add, rows, out):
     transverse part) or one per entry. ``add`` is None or (n_own, 3);
     ``out`` (n_own, 3) may be ``add``.
     """
-    if not JIT:
-        _contact_product_py(indptr, partner, nrm, k, b, x_own, x_ghost, add, rows, out)
-    elif len(b):
-        _contact_rows_transverse(indptr, partner, nrm, float(k), b, x_own, x_ghost,
-                                 out if add is None else add, add is not None, rows, out)
+    if JIT:
+        _contact_rows_jit(indptr, partner, nrm, float(k), b, x_own, x_ghost,
+                          out if add is None else add, add is not None, rows, out)
     else:
-        _contact_rows_normal(indptr, partner, nrm, float(k), x_own, x_ghost,
-                             out if add is None else add, add is not None, rows, out)
+        _contact_product_py(indptr, partner, nrm, k, b, x_own, x_ghost, add, rows, out)
