@@ -494,20 +494,19 @@ def cmd_run(args):
         Hs = sp.csr_matrix((vals, cols, indptr), shape=H.getSize())
         say(f"scipy CSR from H.getValuesCSR(): {Hs.nnz} nonzeros, {time.perf_counter() - t1:.1f} s")
         ref = {m: ScipyDPDVV(Hs, m, ETA, MASS, DT, B, SEED, k) for m in MODELS}
-        for m in MODELS:  # 20 steps from rest, both codes
+        def differs(integ, r):  # largest relative difference of u and v
+            return max(np.abs(integ.u.getArray() - r.u).max() / np.abs(r.u).max(),
+                       np.abs(integ.v.getArray() - r.v).max() / np.abs(r.v).max())
+
+        for m in MODELS:  # 20 steps from rest: scipy, granmpi with each H
             for _ in range(20):
-                integs[m].step()
                 ref[m].step()
-            du = np.abs(integs[m].u.getArray() - ref[m].u).max() / np.abs(ref[m].u).max()
-            dv = np.abs(integs[m].v.getArray() - ref[m].v).max() / np.abs(ref[m].v).max()
-            validation[m] = max(du, dv)
-            say(f"{m}: granmpi vs scipy after 20 steps, largest relative difference {validation[m]:.2e}")
-            for _ in range(20):  # the matrix-free H, from rest, against the same 20 steps
+                integs[m].step()
                 cintegs[m].step()
-            du = np.abs(cintegs[m].u.getArray() - ref[m].u).max() / np.abs(ref[m].u).max()
-            dv = np.abs(cintegs[m].v.getArray() - ref[m].v).max() / np.abs(ref[m].v).max()
-            validation["contacts_" + m] = max(du, dv)
-            say(f"{m}, contact H: granmpi vs scipy after 20 steps, {validation['contacts_' + m]:.2e}")
+            validation[m] = differs(integs[m], ref[m])
+            validation["contacts_" + m] = differs(cintegs[m], ref[m])
+            say(f"{m}: granmpi vs scipy after 20 steps, largest relative difference "
+                f"{validation[m]:.2e} (assembled H), {validation['contacts_' + m]:.2e} (contact H)")
         xs = normal_forces(7, 1, gid).ravel()
         ops["scipy_step_stokes"] = ref["stokes"].step
         ops["scipy_step_normal"] = ref["normal"].step

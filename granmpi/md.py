@@ -61,8 +61,8 @@ CHECK_EVERY = 100          # steps between collective checks for signals and che
 EQUIL_TAUS, WARN_TAUS = 5.0, 3.0
 INACCURATE_OMEGA_DT = 0.5  # warn above this omega_max dt
 # "contacts": operators.contact_hessian, products straight from the contacts
-# (1.7 to 2.1 times faster than the assembled matrix, a third of its memory);
-# "assembled": the PETSc aij matrix of operators.assemble_hessian
+# (2.0 to 2.7 times faster per product than the assembled matrix,
+# docs/benchmarks/md.md); "assembled": the aij matrix of operators.assemble_hessian
 HESSIANS = ("contacts", "assembled")
 
 

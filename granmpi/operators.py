@@ -213,8 +213,8 @@ class _ContactProduct:
     """
 
     def __init__(self, comm, lo, n_own, p, q, n, k, b):
-        ghosts = np.unique(q[(q < lo) | (q >= lo + n_own)])
         owned = (q >= lo) & (q < lo + n_own)
+        ghosts = np.unique(q[~owned])
         partner = np.where(owned, q - lo, n_own + np.searchsorted(ghosts, q))
         self.partner = partner.astype(np.int32 if n_own + len(ghosts) < 2**31 else np.int64)
         self.indptr = np.zeros(n_own + 1, dtype=np.int64)
