@@ -1,5 +1,6 @@
 # make demo   -- set up (if needed) and run the built-in default job
 # make test   -- set up (if needed) and run the whole suite on 1, 2 and 3 ranks
+# make mini-campaign -- the paper's protocol at N = 1000..64000 here (~30 min), figures
 PY      := .venv/bin/python
 export OMPI_ALLOW_RUN_AS_ROOT := 1
 export OMPI_ALLOW_RUN_AS_ROOT_CONFIRM := 1
@@ -7,7 +8,7 @@ export OMP_NUM_THREADS := 1
 MPIRUN  := mpirun --oversubscribe
 DEMO_RANKS ?= 2
 
-.PHONY: setup demo test test-serial test-mpi2 test-mpi3 bench clean
+.PHONY: setup demo test test-serial test-mpi2 test-mpi3 bench clean mini-campaign
 
 setup:
 	@bash scripts/setup.sh
@@ -33,6 +34,9 @@ test-mpi2:
 
 test-mpi3:
 	$(MPIRUN) -n 3 $(RANK0) $(PYTEST) -m invariance tests
+
+mini-campaign: setup
+	bash jobs/mini/campaign.sh out/mini
 
 bench: setup
 	$(PY) benchmarks/bench_packing.py

@@ -1,124 +1,448 @@
 #!/usr/bin/env python3
-"""Average granmpi results over samples (files) into one summary file.
+"""Average granmpi result files over packings, per size, into one summary file.
 
     python analysis/aggregate.py results/*.h5 -o summary.h5 [--bins 30]
 
-For every (model, method) found (``/results/<model>/<md|exact>``): K_l of all
-samples binned by frequency omega_l = sqrt(lambda_l / m) (logarithmic bins
-over the range of all samples), S_v(q) by shell (the same |q| in every file
-of one size), the energies and Psi; each as the mean over samples with its
-standard error (std / sqrt(samples), samples being independent packings and
-noise). Exact expected values are averaged alike. Needs h5py and numpy only.
-The summary has ``/<model>/<method>/`` groups with ``omega``, ``k_mean``,
-``k_sem``, ``k_count`` (and ``k_expected_mean``), ``sv_q``, ``sv_mean``,
-``sv_sem`` (and ``sv_expected_mean``), attributes ``n_samples``, ``files``,
-``psi_mean``, ``psi_sem``, ``kinetic_energy_per_particle_mean`` and ``_sem``.
+Files of any mix of sizes, damping models and methods are grouped by (N,
+model, method), N being the packing's nominal size (``n_initial``, before
+rattler removal), model one of ``/results/<model>/`` and method ``md`` or
+``exact``. Within a group every file is one independent packing (with its
+own noise); every quantity is first reduced per file, then averaged over
+the files with its standard error (std / sqrt(packings)):
+
+- S_v(q) on each file's own q grid, matched across the group's files by exact
+  shell (the integer |n|^2 of ``q = 2 pi n / L``) and, above the shells, by
+  bin (``round(q L / 2 pi - 1/2)``, bins of width 2 pi / L): no common grid
+  across sizes is needed;
+- K_l in logarithmic frequency bins (omega_l = sqrt(lambda_l / m)) over the
+  group's range; beside it every mode of the group's first file, for Fig. 1;
+- the mean instantaneous Psi (``psi_mean``: the particle average of eq. 16 at
+  a sample, averaged over samples) and the histogram of the instantaneous
+  Psi_i summed over the group (``psi_hist``);
+- energies, moduli and sound speeds (``/elastic``);
+- the theory on the same grids: Stokes K_l = B / (2 eta_s) and S_v = 3 B / (m
+  eta_s); normal K_l = B k / (2 eta_n m omega^2) and the low-q law S_v = B k /
+  (m^2 eta_n q^2) (1/c_L^2 + 2/c_T^2) from the group's mean sound speeds;
+- the collapse check of the normal model: per packing, S_v at the lowest
+  shell |n|^2 = 1 over the no-fit low-q law of that packing's own c_L, c_T,
+  then its mean and standard error over packings (and the same for the exact
+  expected S_v where the exact sampler stored it), printed and stored in
+  ``/collapse/<model>/<method>``.
+
+Files that do not belong together are refused, by name: another schema or
+schema version, a file without results, a truncated file, and files of one
+damping model whose physics (B, eta_s, eta_n, eta_t, phi, m, k) differ (the
+figures draw every size against one theory). A file that lacks a group the
+others have is named on stderr and left out of that group only.
+
+The summary's layout is ``docs/schema.md`` ("Summary files"). Needs h5py and
+numpy only (no MPI); ``read_summary`` gives back what ``summarise`` returns.
 """
 
 import argparse
 import glob
+import json
+import math
 import os
 import sys
+import warnings
+from datetime import datetime, timezone
 
 import h5py
 import numpy as np
 
 SCHEMA, VERSION = "granmpi", 1
+SUMMARY_SCHEMA, SUMMARY_VERSION = "granmpi-summary", 2
+# physics that must agree between the files of one damping model
+PHYSICS = ("B", "eta_s", "eta_n", "eta_t", "mass", "spring_constant")
+
+
+class AggregateError(ValueError):
+    """Files that cannot be aggregated; the message names them."""
+
+
+# ------------------------------------------------------------------ reading
+
+def _read_file(path):
+    """[run dict] of one result file, one per (model, method)."""
+    try:
+        f = h5py.File(path, "r")
+    except FileNotFoundError:
+        raise AggregateError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise AggregateError(f"{path}: not a readable HDF5 file (truncated?): {exc}") from None
+    runs = []
+    with f:
+        if f.attrs.get("schema") != SCHEMA:
+            raise AggregateError(f"{path}: not a granmpi result file (schema "
+                                 f"{f.attrs.get('schema')!r})")
+        version = int(f.attrs.get("schema_version", -1))
+        if version != VERSION:
+            raise AggregateError(f"{path}: granmpi schema version {version}, this script "
+                                 f"reads version {VERSION}; aggregate the versions apart")
+        if "packing" not in f:
+            raise AggregateError(f"{path}: no /packing group")
+        pa = f["packing"].attrs
+        box = f["packing/box"][()]
+        n_total = len(f["packing/positions"])
+        elastic = dict(f["elastic"].attrs) if "elastic" in f else {}
+        if "results" not in f or not len(f["results"]):
+            raise AggregateError(f"{path}: a packing file without results (run granmpi "
+                                 "sample or md on it first)")
+        for model, group in f["results"].items():
+            for method, g in group.items():
+                try:
+                    data = {k: g[k][()] for k in g if isinstance(g[k], h5py.Dataset)}
+                except OSError as exc:
+                    raise AggregateError(f"{path}: /results/{model}/{method} is unreadable "
+                                         f"(truncated?): {exc}") from None
+                attrs = dict(g.attrs)
+                runs.append(dict(path=path, model=model, method=method, data=data, attrs=attrs,
+                                 N=int(pa.get("n_initial", n_total)), n=n_total,
+                                 phi=float(pa.get("phi", math.nan)), box=box,
+                                 mass=float(pa.get("mass", 1.0)),
+                                 k=float(pa.get("spring_constant", 1.0)), elastic=elastic))
+    return runs
 
 
 def collect(paths):
-    """{(model, method): [dict(data, attrs, mass)]} over the readable files."""
-    found = {}
-    for path in paths:
-        with h5py.File(path, "r") as f:
-            if f.attrs.get("schema") != SCHEMA or int(f.attrs.get("schema_version", -1)) != VERSION:
-                raise ValueError(f"{path}: not a granmpi schema {VERSION} file")
-            mass = float(f["packing"].attrs.get("mass", 1.0))
-            for model, group in f.get("results", {}).items():
-                for method, g in group.items():
-                    d = {k: g[k][()] for k in g}
-                    found.setdefault((model, method), []).append(
-                        dict(data=d, attrs=dict(g.attrs), mass=mass, path=path))
-    return found
+    """{(model, method, N): [run]} over ``paths``; AggregateError names any misfit."""
+    if not paths:
+        raise AggregateError("no result files given")
+    runs = [r for path in paths for r in _read_file(path)]
+    _check_physics(runs)
+    groups = {}
+    for r in runs:
+        groups.setdefault((r["model"], r["method"], r["N"]), []).append(r)
+    for (model, method, n), members in groups.items():
+        ref = members[0]
+        for r in members[1:]:
+            if not np.allclose(r["box"], ref["box"], rtol=1e-9):
+                raise AggregateError(f"N = {n}: {r['path']} and {ref['path']} have different "
+                                     f"boxes ({r['box']} and {ref['box']})")
+    _report_missing(groups, paths)
+    return groups
 
 
-def _sem(values):
-    """Mean, standard error and count over axis 0, ignoring nan (empty bins give nan)."""
-    import warnings
+def _physics(run):
+    """The parameters that must agree between the files of one damping model."""
+    a = run["attrs"]
+    out = {key: float(a.get(key, math.nan)) for key in ("B", "eta_s", "eta_n", "eta_t")}
+    if run["model"] != "tangential":
+        del out["eta_t"]  # unused by the other models
+    out.update(mass=run["mass"], spring_constant=run["k"], phi=run["phi"])
+    return out
 
+
+def _check_physics(runs):
+    first = {}
+    for r in runs:
+        ref = first.setdefault(r["model"], r)
+        a, b = _physics(ref), _physics(r)
+        for key in a:
+            if not (a[key] == b[key] or math.isclose(a[key], b[key], rel_tol=1e-12)
+                    or (math.isnan(a[key]) and math.isnan(b[key]))):
+                raise AggregateError(
+                    f"{r['model']}: {r['path']} has {key} = {b[key]!r} but {ref['path']} has "
+                    f"{key} = {a[key]!r}; files of different {key} do not belong in one "
+                    "summary (aggregate them apart)")
+
+
+def _report_missing(groups, paths):
+    by_n = {}
+    for (model, method, n), members in groups.items():
+        by_n.setdefault(n, {})[(model, method)] = {r["path"] for r in members}
+    for n, found in sorted(by_n.items()):
+        files = set().union(*found.values())
+        for (model, method), have in sorted(found.items()):
+            for path in sorted(files - have):
+                print(f"aggregate: note: {path} (N = {n}) has no /results/{model}/{method}; "
+                      f"left out of that group", file=sys.stderr)
+
+
+# ------------------------------------------------------------------ reducing
+
+def _mean_sem(values):
+    """Mean, standard error and count over axis 0, ignoring nan (nan where empty)."""
     values = np.asarray(values, dtype=np.float64)
     n = np.sum(np.isfinite(values), axis=0)
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # bins empty in every sample
+        warnings.simplefilter("ignore", RuntimeWarning)
         mean = np.nanmean(values, axis=0)
-        std = np.nanstd(values, axis=0, ddof=1)
+        std = np.nanstd(values, axis=0, ddof=1) if values.shape[0] > 1 else np.full_like(
+            mean, np.nan)
     return mean, std / np.sqrt(np.maximum(n, 1)), n
 
 
-def bin_modes(runs, bins):
-    """K_l (and its expected value) of every sample, binned in log omega, averaged per bin."""
+def sv_keys(q, exact, box):
+    """Per S_v group: (kind, index): ('shell', |n|^2) or ('bin', round(q L / 2 pi - 1/2))."""
+    step = 2.0 * np.pi / float(np.min(box))
+    x = np.asarray(q, dtype=np.float64) / step
+    return [("shell", int(round(v * v))) if e else ("bin", int(round(v - 0.5)))
+            for v, e in zip(x, np.asarray(exact, dtype=bool))]
+
+
+def reduce_sv(runs):
+    """S_v matched by shell and bin across the runs' own grids; mean and sem over runs."""
+    keyed = []
+    for r in runs:
+        d = r["data"]
+        exact = d.get("sv_exact_shell", np.zeros(len(d["sv_q"]), dtype=bool))
+        keyed.append(dict(zip(sv_keys(d["sv_q"], exact, r["box"]), range(len(d["sv_q"])))))
+    keys = sorted(set().union(*keyed), key=lambda kv: (kv[0] != "shell", kv[1]))
+    # order by q: shells first by |n|^2 then bins, which lie above the shells
+    out = {}
+    names = [("sv", "sv")] + ([("sv_expected", "sv_expected")]
+                              if all("sv_expected" in r["data"] for r in runs) else [])
+    q = np.full((len(runs), len(keys)), np.nan)
+    for i, (r, kmap) in enumerate(zip(runs, keyed)):
+        for j, key in enumerate(keys):
+            if key in kmap:
+                q[i, j] = r["data"]["sv_q"][kmap[key]]
+    for name, out_name in names:
+        table = np.full((len(runs), len(keys)), np.nan)
+        for i, (r, kmap) in enumerate(zip(runs, keyed)):
+            for j, key in enumerate(keys):
+                if key in kmap:
+                    table[i, j] = r["data"][name][kmap[key]]
+        mean, sem, count = _mean_sem(table)
+        out[f"{out_name}_mean"], out[f"{out_name}_sem"] = mean, sem
+        if name == "sv":
+            out["sv_packings"] = count
+    out["sv_q"] = np.nanmean(q, axis=0)
+    out["sv_exact_shell"] = np.array([k == "shell" for k, _ in keys])
+    out["sv_index"] = np.array([i for _, i in keys], dtype=np.int64)
+    order = np.argsort(out["sv_q"], kind="stable")
+    return {k: v[order] for k, v in out.items()}
+
+
+def reduce_modes(runs, bins):
+    """K_l of every run, binned in log omega; mean and sem over runs; the first run's modes."""
     omegas = [np.sqrt(r["data"]["mode_eigenvalues"] / r["mass"]) for r in runs]
     lo, hi = min(o.min() for o in omegas), max(o.max() for o in omegas)
-    edges = np.geomspace(lo, hi * (1 + 1e-12), bins + 1)
-    out = dict(omega_edges=edges)
+    edges = np.geomspace(lo, hi * (1 + 1e-12), bins + 1) if hi > lo else \
+        np.array([lo * (1 - 1e-9), hi * (1 + 1e-9)])
+    out = dict(omega_edges=edges, omega=np.sqrt(edges[:-1] * edges[1:]))
     for key, name in (("kinetic_energy", "k"), ("kinetic_energy_expected", "k_expected")):
         if not all(key in r["data"] for r in runs):
             continue
-        per_sample = np.full((len(runs), bins), np.nan)
-        for s, (r, om) in enumerate(zip(runs, omegas)):
-            idx = np.clip(np.searchsorted(edges, om, side="right") - 1, 0, bins - 1)
-            for b in np.unique(idx):
-                per_sample[s, b] = r["data"][key][idx == b].mean()
-        mean, sem, count = _sem(per_sample)
+        table = np.full((len(runs), len(edges) - 1), np.nan)
+        for i, (r, om) in enumerate(zip(runs, omegas)):
+            idx = np.clip(np.searchsorted(edges, om, side="right") - 1, 0, len(edges) - 2)
+            sums = np.bincount(idx, weights=r["data"][key], minlength=len(edges) - 1)
+            counts = np.bincount(idx, minlength=len(edges) - 1)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                table[i] = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
+        mean, sem, count = _mean_sem(table)
         out.update({f"{name}_mean": mean, f"{name}_sem": sem, f"{name}_count": count})
-    out["omega"] = np.sqrt(edges[:-1] * edges[1:])
+    first = runs[0]
+    out["modes_omega"] = omegas[0]
+    if "kinetic_energy" in first["data"]:
+        out["modes_k"] = first["data"]["kinetic_energy"]
     return out
 
 
-def average_sv(runs):
-    """S_v(q) averaged over samples, on the first sample's grid (checked to be shared)."""
-    q = runs[0]["data"]["sv_q"]
-    for r in runs:
-        if len(r["data"]["sv_q"]) != len(q) or not np.allclose(r["data"]["sv_q"], q,
-                                                                 rtol=1e-6):
-            raise ValueError(f"{r['path']}: its S_v wave-vector grid differs (another box?)")
-    out = dict(sv_q=q)
-    for key, name in (("sv", "sv"), ("sv_expected", "sv_expected")):
-        if all(key in r["data"] for r in runs):
-            mean, sem, _ = _sem([r["data"][key] for r in runs])
-            out.update({f"{name}_mean": mean, f"{name}_sem": sem})
+def theory(model, attrs, data):
+    """Theory curves on the group's grids (Stokes and normal; none for other models)."""
+    B, m, k = attrs["B"], attrs["mass"], attrs["spring_constant"]
+    out = {}
+    if model == "stokes":
+        if "omega" in data:
+            out["k_theory"] = np.full(len(data["omega"]), B / (2 * attrs["eta_s"]))
+        if "sv_q" in data:
+            out["sv_theory"] = np.full(len(data["sv_q"]), 3 * B / (m * attrs["eta_s"]))
+    elif model == "normal":
+        if "omega" in data:
+            w = data["omega"]
+            out["k_theory"] = B * k / (2 * attrs["eta_n"] * m * w * w)
+        if "sv_q" in data and "c_L_mean" in attrs:
+            q = data["sv_q"]
+            out["sv_theory"] = sv_low_q_law(q, attrs["c_L_mean"], attrs["c_T_mean"], B, m,
+                                            attrs["eta_n"], k)
     return out
+
+
+def sv_low_q_law(q, c_L, c_T, B, m, eta_n, k):
+    """B k / (m^2 eta_n q^2) (1/c_L^2 + 2/c_T^2) (as granmpi.theory.sv_low_q; numpy only)."""
+    q = np.asarray(q, dtype=np.float64)
+    return B * k / (m * m * eta_n * q * q) * (1.0 / c_L**2 + 2.0 / c_T**2)
+
+
+def collapse(runs):
+    """Per packing S_v q^2 at |n|^2 = 1 over the low-q law of its own moduli; mean, sem."""
+    out = {}
+    for name in ("sv", "sv_expected"):
+        ratios = []
+        for r in runs:
+            d, a, e = r["data"], r["attrs"], r["elastic"]
+            if name not in d or "c_L" not in e:
+                break
+            exact = d.get("sv_exact_shell", np.zeros(len(d["sv_q"]), dtype=bool))
+            keys = sv_keys(d["sv_q"], exact, r["box"])
+            if ("shell", 1) not in keys:
+                break
+            j = keys.index(("shell", 1))
+            law = sv_low_q_law(d["sv_q"][j], e["c_L"], e["c_T"], a["B"], a["mass"], a["eta_n"],
+                               a["spring_constant"])
+            ratios.append(d[name][j] / law)
+            out["q"] = float(d["sv_q"][j])
+        else:
+            if ratios:
+                mean, sem, count = _mean_sem(np.array(ratios)[:, None])
+                tag = "ratio" if name == "sv" else "expected_ratio"
+                out[tag], out[f"{tag}_sem"] = float(mean[0]), float(sem[0])
+                out["n_packings"] = int(count[0])
+    return out
+
+
+def _group_summary(model, method, n, runs, bins):
+    first = runs[0]
+    attrs = dict(N=n, model=model, method=method, n_packings=len(runs),
+                 n_samples=int(sum(int(r["attrs"].get("n_samples", 0)) for r in runs)),
+                 n_particles_mean=float(np.mean([r["n"] for r in runs])),
+                 phi=first["phi"], box_side=float(np.min(first["box"])),
+                 files="\n".join(r["path"] for r in runs))
+    for key in PHYSICS:
+        if key in first["attrs"]:
+            attrs[key] = float(first["attrs"][key])
+    attrs.setdefault("mass", first["mass"])
+    attrs.setdefault("spring_constant", first["k"])
+    for key in ("psi_mean", "kinetic_energy_per_particle", "potential_energy_per_particle",
+                "contacts_open_fraction_mean", "contacts_opened_fraction"):
+        if all(key in r["attrs"] for r in runs):
+            mean, sem, _ = _mean_sem([float(r["attrs"][key]) for r in runs])
+            attrs[f"{key}_mean" if key != "psi_mean" else "psi_mean"] = float(mean)
+            attrs[f"{key}_sem" if key != "psi_mean" else "psi_sem"] = float(sem)
+    for key in ("bulk_modulus", "shear_modulus", "c_L", "c_T"):
+        if all(key in r["elastic"] for r in runs):
+            mean, sem, _ = _mean_sem([float(r["elastic"][key]) for r in runs])
+            attrs[f"{key}_mean"], attrs[f"{key}_sem"] = float(mean), float(sem)
+    data = {}
+    if all("mode_eigenvalues" in r["data"] for r in runs):
+        data.update(reduce_modes(runs, bins))
+    if all("sv" in r["data"] for r in runs):
+        data.update(reduce_sv(runs))
+    if all("psi_hist" in r["data"] for r in runs):
+        counts = np.sum([r["data"]["psi_hist"] for r in runs], axis=0)
+        data["psi_hist_edges"] = first["data"]["psi_hist_edges"]
+        data["psi_hist_counts"] = counts
+        width = np.diff(data["psi_hist_edges"])
+        data["psi_hist"] = counts / max(counts.sum(), 1) / width
+    data.update(theory(model, attrs, data))
+    snap = next((r for r in runs if "psi_snapshot" in r["data"]), None)
+    if snap is not None:
+        with h5py.File(snap["path"], "r") as f:
+            data["snapshot_positions"] = f["packing/positions"][()]
+        data["snapshot_psi"] = snap["data"]["psi_snapshot"]
+        if "psi" in snap["data"]:
+            data["snapshot_psi_average"] = snap["data"]["psi"]
+        attrs["snapshot_file"] = snap["path"]
+        attrs["snapshot_box"] = snap["box"]
+    cl = collapse(runs) if model == "normal" else {}
+    return data, attrs, cl
 
 
 def summarise(paths, bins=30):
-    found = collect(paths)
-    summary = {}
-    for (model, method), runs in sorted(found.items()):
-        s, attrs = {}, dict(n_samples=len(runs), files="\n".join(r["path"] for r in runs))
-        if all("mode_eigenvalues" in r["data"] for r in runs):
-            s.update(bin_modes(runs, bins))
-        if all("sv" in r["data"] for r in runs):
-            s.update(average_sv(runs))
-        for key in ("psi_mean", "kinetic_energy_per_particle", "potential_energy_per_particle"):
-            if all(key in r["attrs"] for r in runs):
-                mean, sem, _ = _sem([r["attrs"][key] for r in runs])
-                attrs[f"{key}_mean" if key != "psi_mean" else "psi_mean"] = float(mean)
-                attrs[f"{key}_sem" if key != "psi_mean" else "psi_sem"] = float(sem)
-        summary[(model, method)] = (s, attrs)
-    return summary
+    """dict(groups={(model, method, N): (data, attrs)}, collapse={(model, method): table})."""
+    groups = collect(paths)
+    summary, table = {}, {}
+    for (model, method, n), runs in sorted(groups.items()):
+        data, attrs, cl = _group_summary(model, method, n, runs, bins)
+        summary[(model, method, n)] = (data, attrs)
+        if cl:
+            table.setdefault((model, method), []).append(dict(N=n, **cl))
+    collapse_table = {}
+    for key, rows in table.items():
+        cols = sorted(set().union(*rows))
+        collapse_table[key] = {c: np.array([row.get(c, np.nan) for row in rows]) for c in cols}
+    return dict(groups=summary, collapse=collapse_table, files=list(paths))
 
 
-def write(summary, out):
-    tmp = out + ".tmp"
-    with h5py.File(tmp, "w") as f:
-        f.attrs["schema"] = "granmpi-summary"
-        for (model, method), (data, attrs) in summary.items():
-            g = f.create_group(f"{model}/{method}")
-            for k, v in data.items():
-                g.create_dataset(k, data=v)
-            for k, v in attrs.items():
-                g.attrs[k] = v
-    os.replace(tmp, out)
+# ------------------------------------------------------------------ writing and reading
+
+def write(summary, out, command=""):
+    """Write the summary atomically (a temporary beside ``out``, then a rename)."""
+    tmp = f"{out}.tmp-{os.getpid()}"
+    try:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["schema"] = SUMMARY_SCHEMA
+            f.attrs["schema_version"] = SUMMARY_VERSION
+            f.attrs["created"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+            f.attrs["command"] = command
+            f.attrs["files"] = json.dumps(summary["files"])
+            for (model, method, n), (data, attrs) in summary["groups"].items():
+                g = f.create_group(f"{model}/{method}/N{n}")
+                for k, v in data.items():
+                    g.create_dataset(k, data=v)
+                for k, v in attrs.items():
+                    g.attrs[k] = v
+            for (model, method), cols in summary["collapse"].items():
+                g = f.create_group(f"collapse/{model}/{method}")
+                for k, v in cols.items():
+                    g.create_dataset(k, data=v)
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def is_summary(path):
+    try:
+        with h5py.File(path, "r") as f:
+            return f.attrs.get("schema") == SUMMARY_SCHEMA
+    except OSError:
+        return False
+
+
+def read_summary(path):
+    """The summary written by :func:`write`, as :func:`summarise` returns it."""
+    with h5py.File(path, "r") as f:
+        if f.attrs.get("schema") != SUMMARY_SCHEMA or \
+                int(f.attrs.get("schema_version", -1)) != SUMMARY_VERSION:
+            raise AggregateError(f"{path}: not a granmpi summary of version {SUMMARY_VERSION}")
+        groups, table = {}, {}
+        for model, mg in f.items():
+            if model == "collapse":
+                for m2, g2 in mg.items():
+                    for method, g in g2.items():
+                        table[(m2, method)] = {k: g[k][()] for k in g}
+                continue
+            for method, g2 in mg.items():
+                for name, g in g2.items():
+                    data = {k: g[k][()] for k in g}
+                    attrs = {k: (v.decode() if isinstance(v, bytes) else v)
+                             for k, v in g.attrs.items()}
+                    groups[(model, method, int(g.attrs["N"]))] = (data, attrs)
+        files = json.loads(f.attrs.get("files", "[]"))
+    return dict(groups=groups, collapse=table, files=files)
+
+
+def collapse_lines(summary):
+    """The collapse table as text lines (one per N)."""
+    lines = []
+    for (model, method), t in sorted(summary["collapse"].items()):
+        lines.append(f"collapse ({model}, {method}): S_v q^2 at |n|^2 = 1 over "
+                     "B k / (m^2 eta_n) (1/c_L^2 + 2/c_T^2)")
+        lines.append("        N   q sigma   packings   sampled ratio        exact ratio")
+        for i, n in enumerate(t["N"]):
+            def cell(tag):
+                if tag not in t or not np.isfinite(t[tag][i]):
+                    return "        -         "
+                return f"{t[tag][i]:.4f} +- {t[f'{tag}_sem'][i]:.4f}"
+            lines.append(f"  {int(n):7d}   {t['q'][i]:.4f}   {int(t['n_packings'][i]):8d}   "
+                         f"{cell('ratio')}   {cell('expected_ratio')}")
+    return lines
+
+
+def expand(patterns):
+    """Paths from the command line: globs expanded, order kept, duplicates dropped."""
+    seen, out = set(), []
+    for pat in patterns:
+        for p in sorted(glob.glob(pat)) or [pat]:
+            if p not in seen:
+                seen.add(p)
+                out.append(p)
+    return out
 
 
 def main(argv=None):
@@ -127,18 +451,22 @@ def main(argv=None):
     parser.add_argument("-o", "--output", required=True, help="summary file to write")
     parser.add_argument("--bins", type=int, default=30, help="frequency bins for K_l")
     args = parser.parse_args(argv)
-    paths = sorted({p for pat in args.files for p in (glob.glob(pat) or [pat])})
+    if args.bins < 1:
+        parser.error("--bins must be at least 1")
+    paths = expand(args.files)
     try:
         summary = summarise(paths, args.bins)
-    except (OSError, ValueError, KeyError) as exc:
+    except AggregateError as exc:
         print(f"aggregate: {exc}", file=sys.stderr)
         return 1
-    if not summary:
-        print("aggregate: no results in the files", file=sys.stderr)
-        return 1
-    write(summary, args.output)
-    for (model, method), (_, attrs) in summary.items():
-        print(f"{model} {method}: {attrs['n_samples']} samples")
+    write(summary, args.output, command=" ".join(sys.argv if argv is None else
+                                                 ["aggregate.py", *argv]))
+    for (model, method, n), (_, attrs) in summary["groups"].items():
+        psi = f", Psi = {attrs['psi_mean']:.4f}" if "psi_mean" in attrs else ""
+        print(f"N = {n:7d} {model:10s} {method:5s}: {attrs['n_packings']} packings, "
+              f"{attrs['n_samples']} samples{psi}")
+    for line in collapse_lines(summary):
+        print(line)
     print(f"wrote {args.output}")
     return 0
 

@@ -1,155 +1,249 @@
 #!/usr/bin/env python3
-"""The paper's three figures from granmpi result files (PNG and PDF).
+"""The paper's figures from a summary (``aggregate.py``) or from result files.
 
-    python analysis/paper_figures.py results/*.h5 --out figures/ [--method exact]
+    python analysis/paper_figures.py summary.h5 --out figures/ [--method exact]
+    python analysis/paper_figures.py results/*.h5 --out figures/   # aggregated on the fly
 
-- fig1: K_l against omega_l for the Stokes and normal models (averaged over
-  the files, binned in frequency, with standard errors) and the theory lines
-  B / (2 eta_s) and B k / (2 eta_n m omega^2);
-- fig2: the packing of the first file, each particle coloured by its time- or
-  sample-averaged Psi_i, Stokes beside normal, with a colour bar;
-- fig3: S_v(q) for both models on log axes with the low-q theory
-  (B k / (m^2 eta_n q^2)) (1/c_L^2 + 2/c_T^2) from the stored sound speeds (no
-  fit) and the Stokes constant 3 B / (m eta_s);
-- overview.png: figs. 1 and 3 side by side, small.
+Every size in the summary is drawn, coloured by N (PNG and PDF, sized for a
+paper column):
 
-``--method`` picks md or exact results (default: exact where present, else md).
-Needs h5py, numpy, matplotlib (Agg) and granmpi.theory (numpy only).
+- fig1_kinetic_energy: K_l against omega_l, Stokes and normal panels: every
+  mode of one packing at each size that stored all its modes (small dots),
+  the binned mean over packings with standard errors at every size (the
+  larger sizes give the low-omega end), and the theory lines B / (2 eta_s) and
+  B k / (2 eta_n m omega^2);
+- fig2_alignment: the instantaneous Psi_i (eq. 16) of one stored snapshot per
+  model at the size nearest N = 16000 (``--snapshot-n``), a slab of thickness
+  ``--slab`` sigma seen along z, one colour scale for both panels as in the
+  paper; fig2_alignment_average: the time- or sample-averaged Psi_i of the
+  same packing; fig2_psi_distribution: the distribution of the instantaneous
+  Psi_i at every size;
+- fig3_structure_factor: S_v(q) of every size, one panel per model, with the
+  Stokes constant 3 B / (m eta_s) and the normal model's no-fit low-q law
+  (B k / (m^2 eta_n q^2)) (1/c_L^2 + 2/c_T^2) from the largest size's sound
+  speeds;
+- fig3_collapse: S_v q^2 at the lowest shell over that law, against N, sampled
+  and exact (the collapse table, which is also printed).
+
+Needs h5py, numpy and matplotlib (Agg); no MPI.
 """
 
 import argparse
-import glob
 import os
 import sys
 
-import h5py
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import aggregate  # noqa: E402
 
 MODELS = ("stokes", "normal")
-COLOURS = dict(stokes="tab:blue", normal="tab:red")
+COLUMN = 3.4  # inches, one column of a two-column paper
+STYLE = {"font.size": 7, "axes.titlesize": 7, "axes.labelsize": 7, "legend.fontsize": 5.5,
+         "xtick.labelsize": 6, "ytick.labelsize": 6, "lines.markersize": 2.5,
+         "savefig.bbox": "tight", "savefig.pad_inches": 0.02}
 
 
-def _pick(summary, model, method):
+def _groups(summary, model, method):
+    """{N: (data, attrs)} of one model, for ``method`` (default exact, else md)."""
     for m in ([method] if method else ["exact", "md"]):
-        if (model, m) in summary:
-            return m, summary[(model, m)]
-    return None, None
+        found = {n: v for (mo, me, n), v in summary["groups"].items() if mo == model and me == m}
+        if found:
+            return m, dict(sorted(found.items()))
+    return None, {}
 
 
-def _plain_log_ticks(ax):
-    """No crowded minor labels on log axes that span more than a decade."""
-    from matplotlib.ticker import NullFormatter
+def _colours(plt, sizes):
+    cmap = plt.get_cmap("viridis")
+    sizes = sorted(sizes)
+    if len(sizes) == 1:
+        return {sizes[0]: cmap(0.2)}
+    lo, hi = np.log(sizes[0]), np.log(sizes[-1])
+    return {n: cmap(0.9 * (np.log(n) - lo) / (hi - lo)) for n in sizes}
 
-    for axis, (lo, hi) in ((ax.xaxis, ax.get_xlim()), (ax.yaxis, ax.get_ylim())):
-        if lo > 0 and hi / lo > 10:
-            axis.set_minor_formatter(NullFormatter())
+
+def _all_sizes(summary, method):
+    return sorted({n for model in MODELS for n in _groups(summary, model, method)[1]})
 
 
 def _save(fig, out, name):
-    for ax in fig.axes:
-        if ax.get_xscale() == "log":
-            _plain_log_ticks(ax)
+    from matplotlib.ticker import NullFormatter
+
+    for ax in fig.axes:  # no crowded minor labels on log axes spanning over a decade
+        for axis, scale, (lo, hi) in ((ax.xaxis, ax.get_xscale(), ax.get_xlim()),
+                                      (ax.yaxis, ax.get_yscale(), ax.get_ylim())):
+            if scale == "log" and lo > 0 and hi / lo > 10:
+                axis.set_minor_formatter(NullFormatter())
     paths = []
     for ext in ("png", "pdf"):
         path = os.path.join(out, f"{name}.{ext}")
-        fig.savefig(path, dpi=110)
+        fig.savefig(path, dpi=300 if ext == "png" else None)
         paths.append(path)
     return paths
 
 
-def fig1(plt, summary, params, method, out, ax=None):
-    fig, ax = plt.subplots(figsize=(5, 4)) if ax is None else (None, ax)
-    for model in MODELS:
-        used, entry = _pick(summary, model, method)
-        if entry is None or "k_mean" not in entry[0]:
+def fig1(plt, summary, method, out):
+    sizes = _all_sizes(summary, method)
+    colour = _colours(plt, sizes)
+    fig, axes = plt.subplots(1, 2, figsize=(2 * COLUMN, 0.75 * COLUMN), sharey=True)
+    drawn = False
+    for ax, model in zip(axes, MODELS):
+        used, groups = _groups(summary, model, method)
+        lo, hi = np.inf, 0.0
+        for n, (d, a) in groups.items():
+            if "k_mean" not in d:
+                continue
+            if "modes_k" in d and len(d["modes_k"]) >= 3 * a["n_particles_mean"] - 10:
+                ax.plot(d["modes_omega"], d["modes_k"], ".", ms=0.8, alpha=0.35,
+                        color=colour[n], rasterized=True)
+            ok = np.isfinite(d["k_mean"])
+            ax.errorbar(d["omega"][ok], d["k_mean"][ok], np.nan_to_num(d["k_sem"][ok]),
+                        fmt="o", ms=2.2, lw=0.6, color=colour[n], label=f"N = {n}")
+            lo, hi = min(lo, d["omega"][ok].min()), max(hi, d["omega"][ok].max())
+            drawn = True
+        if not groups or hi == 0:
             continue
-        d = entry[0]
-        ok = np.isfinite(d["k_mean"])
-        ax.errorbar(d["omega"][ok], d["k_mean"][ok], d["k_sem"][ok], fmt="o", ms=3,
-                    color=COLOURS[model], label=f"{model} ({used})")
-        w = d["omega"][ok]
-        p = params[model]
-        theory = (np.full_like(w, p["B"] / (2 * p["eta_s"])) if model == "stokes"
-                  else p["B"] * p["k"] / (2 * p["eta_n"] * p["m"] * w * w))
-        ax.plot(w, theory, "-", color=COLOURS[model], lw=1)
-    ax.set(xscale="log", yscale="log", xlabel=r"$\omega_l$", ylabel=r"$K_l$",
-           title="kinetic energy per mode")
-    ax.legend()
-    if fig is None:
+        a = next(iter(groups.values()))[1]
+        w = np.geomspace(lo, hi, 100)
+        if model == "stokes":
+            ax.plot(w, np.full_like(w, a["B"] / (2 * a["eta_s"])), "k-", lw=0.8,
+                    label=r"$B/2\eta_s$")
+        else:
+            ax.plot(w, a["B"] * a["spring_constant"] / (2 * a["eta_n"] * a["mass"] * w * w),
+                    "k-", lw=0.8, label=r"$Bk/2\eta_n m\omega^2$")
+        ax.set(xscale="log", yscale="log", xlabel=r"$\omega_l$", title=f"{model} ({used})")
+        ax.legend(ncol=2, frameon=False)
+    axes[0].set_ylabel(r"$\mathcal{K}_l$")
+    if not drawn:
+        plt.close(fig)
         return []
     fig.tight_layout()
     return _save(fig, out, "fig1_kinetic_energy")
 
 
-def fig2(plt, path, method, out):
-    with h5py.File(path, "r") as f:
-        x = f["packing/positions"][()]
-        psi = {}
-        for model in MODELS:
-            for m in ([method] if method else ["exact", "md"]):
-                key = f"results/{model}/{m}/psi"
-                if key in f:
-                    psi[model] = f[key][()]
-                    break
-    if not psi:
-        return []
-    fig = plt.figure(figsize=(5 * len(psi) + 1, 4.5))
-    vmin, vmax = min(p.min() for p in psi.values()), max(p.max() for p in psi.values())
-    for i, (model, values) in enumerate(psi.items()):
-        ax = fig.add_subplot(1, len(psi), i + 1, projection="3d")
-        sc = ax.scatter(x[:, 0], x[:, 1], x[:, 2], c=values, s=4, cmap="coolwarm",
-                        vmin=vmin, vmax=vmax)
-        ax.set_title(f"{model}: mean Psi = {values.mean():.3f}")
-        ax.set_axis_off()
-    fig.colorbar(sc, ax=fig.axes, shrink=0.7, label=r"$\Psi_i$")
-    written = _save(fig, out, "fig2_alignment")
-    small = os.path.join(out, "fig2_alignment_small.png")
-    fig.savefig(small, dpi=45)  # for a README
-    return written + [small]
-
-
-def fig3(plt, summary, params, elastic, method, out, ax=None):
-    from granmpi.theory import sv_low_q, sv_stokes
-
-    fig, ax = plt.subplots(figsize=(5, 4)) if ax is None else (None, ax)
+def _snapshot_groups(summary, method, target):
+    """{model: (N, data, attrs)} at the size with snapshots nearest ``target``."""
+    found = {}
     for model in MODELS:
-        used, entry = _pick(summary, model, method)
-        if entry is None or "sv_mean" not in entry[0]:
+        _, groups = _groups(summary, model, method)
+        have = [n for n, (d, _) in groups.items() if "snapshot_psi" in d]
+        if have:
+            n = min(have, key=lambda x: (abs(np.log(x / target)), -x))
+            found[model] = (n, *groups[n])
+    return found
+
+
+def _slab(ax, d, a, key, slab, vmin, vmax):
+    x, psi = d["snapshot_positions"], d[key]
+    box = np.asarray(a["snapshot_box"], dtype=np.float64)
+    z0 = 0.5 * box[2]
+    keep = np.abs(x[:, 2] - z0) < 0.5 * slab
+    bbox = ax.get_position()
+    width = bbox.width * ax.figure.get_figwidth() * 72.0  # axes width in points
+    size = (0.9 * width / box[0]) ** 2  # marker area, points^2: about a sphere of diameter sigma
+    sc = ax.scatter(x[keep, 0], x[keep, 1], c=psi[keep], s=size, cmap="coolwarm", vmin=vmin,
+                    vmax=vmax, linewidths=0, rasterized=True)
+    ax.set(xlim=(0, box[0]), ylim=(0, box[1]), aspect="equal", xticks=[], yticks=[])
+    return sc
+
+
+def fig2(plt, summary, method, out, target=16000, slab=2.0):
+    snaps = _snapshot_groups(summary, method, target)
+    if not snaps:
+        return []
+    written = []
+    for key, name, title in (("snapshot_psi", "fig2_alignment", "instantaneous"),
+                             ("snapshot_psi_average", "fig2_alignment_average", "averaged")):
+        panels = {m: s for m, s in snaps.items() if key in s[1]}
+        if not panels:
             continue
-        d, p = entry[0], params[model]
-        ax.errorbar(d["sv_q"], d["sv_mean"], d["sv_sem"], fmt="o", ms=3,
-                    color=COLOURS[model], label=f"{model} ({used})")
-        q = d["sv_q"]
+        values = np.concatenate([s[1][key] for s in panels.values()])
+        vmax = float(np.quantile(np.abs(values), 0.99)) or 1.0
+        fig, axes = plt.subplots(1, len(panels), figsize=(COLUMN * 0.55 * len(panels) + 0.5,
+                                                          COLUMN * 0.6), squeeze=False)
+        for ax, (model, (n, d, a)) in zip(axes[0], panels.items()):
+            sc = _slab(ax, d, a, key, slab, -vmax, vmax)
+            ax.set_title(f"({'ab'[MODELS.index(model)]}) {model}, N = {n}\n"
+                         f"mean $\\Psi$ = {np.mean(d[key]):.3f}")
+        fig.colorbar(sc, ax=list(axes[0]), shrink=0.85,
+                     label=rf"$\Psi_i$ ({title}, slab {slab:g}$\sigma$)")
+        written += _save(fig, out, name)
+        plt.close(fig)
+    sizes = _all_sizes(summary, method)
+    colour = _colours(plt, sizes)
+    fig, axes = plt.subplots(1, 2, figsize=(2 * COLUMN, 0.7 * COLUMN), sharey=True)
+    for ax, model in zip(axes, MODELS):
+        used, groups = _groups(summary, model, method)
+        for n, (d, a) in groups.items():
+            if "psi_hist" in d:
+                e = d["psi_hist_edges"]
+                ax.step(0.5 * (e[:-1] + e[1:]), d["psi_hist"], where="mid", lw=0.7,
+                        color=colour[n], label=f"N = {n}")
+        ax.set(xlabel=r"instantaneous $\Psi_i$", title=f"{model} ({used})")
+        ax.legend(frameon=False, ncol=2)
+    axes[0].set_ylabel("probability density")
+    fig.tight_layout()
+    written += _save(fig, out, "fig2_psi_distribution")
+    plt.close(fig)
+    return written
+
+
+def fig3(plt, summary, method, out):
+    sizes = _all_sizes(summary, method)
+    colour = _colours(plt, sizes)
+    fig, axes = plt.subplots(1, 2, figsize=(2 * COLUMN, 0.75 * COLUMN))
+    drawn = False
+    for ax, model in zip(axes, MODELS):
+        used, groups = _groups(summary, model, method)
+        q_lo, q_hi = np.inf, 0.0
+        for n, (d, a) in groups.items():
+            if "sv_mean" not in d:
+                continue
+            ax.errorbar(d["sv_q"], d["sv_mean"], np.nan_to_num(d["sv_sem"]), fmt="o", ms=2,
+                        lw=0.6, color=colour[n], label=f"N = {n}")
+            q_lo, q_hi = min(q_lo, d["sv_q"].min()), max(q_hi, d["sv_q"].max())
+            drawn = True
+        if q_hi == 0:
+            continue
+        n_big = max(n for n, (d, _) in groups.items() if "sv_mean" in d)
+        a = groups[n_big][1]
+        q = np.geomspace(q_lo, q_hi, 100)
         if model == "stokes":
-            ax.plot(q, np.full_like(q, sv_stokes(p["B"], p["m"], p["eta_s"])), "-",
-                    color=COLOURS[model], lw=1)
-        elif elastic:
-            ax.plot(q, sv_low_q(q, elastic["c_L"], elastic["c_T"], p["B"], p["m"],
-                                p["eta_n"], p["k"]), "--", color=COLOURS[model], lw=1,
-                    label=r"$q^{-2}$ theory (c$_L$, c$_T$)")
-    ax.set(xscale="log", yscale="log", xlabel=r"$q\sigma$", ylabel=r"$S_v(q)$",
-           title="velocity structure factor")
-    ax.legend()
-    if fig is None:
+            ax.plot(q, np.full_like(q, 3 * a["B"] / (a["mass"] * a["eta_s"])), "k-", lw=0.8,
+                    label=r"$3B/m\eta_s$")
+        elif "c_L_mean" in a:
+            ax.plot(q, aggregate.sv_low_q_law(q, a["c_L_mean"], a["c_T_mean"], a["B"], a["mass"],
+                                              a["eta_n"], a["spring_constant"]), "k--", lw=0.8,
+                    label=rf"$q^{{-2}}$ law ($c_L$, $c_T$ of N = {n_big})")
+        ax.set(xscale="log", yscale="log", xlabel=r"$q\sigma$", title=f"{model} ({used})")
+        ax.legend(frameon=False, ncol=2)
+    axes[0].set_ylabel(r"$S_v(q)$")
+    if not drawn:
+        plt.close(fig)
         return []
     fig.tight_layout()
     return _save(fig, out, "fig3_structure_factor")
 
 
-def overview(plt, summary, params, elastic, method, out):
-    """Figs. 1 and 3 side by side, small (the README's picture)."""
-    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.6))
-    fig1(plt, summary, params, method, out, ax=a)
-    fig3(plt, summary, params, elastic, method, out, ax=b)
-    for ax in (a, b):
-        _plain_log_ticks(ax)
+def fig3_collapse(plt, summary, out):
+    if not summary["collapse"]:
+        return []
+    fig, ax = plt.subplots(figsize=(COLUMN, 0.7 * COLUMN))
+    for (model, method), t in sorted(summary["collapse"].items()):
+        n = t["N"].astype(float)
+        for tag, fmt, label in (("ratio", "o", "sampled"), ("expected_ratio", "s", "exact")):
+            if tag in t:
+                ax.errorbar(n * (1.04 if tag == "ratio" else 1 / 1.04), t[tag],
+                            np.nan_to_num(t[f"{tag}_sem"]), fmt=fmt, ms=2.5, lw=0.7,
+                            label=f"{model} {method}, {label}", mfc="none" if fmt == "s" else None)
+    ax.axhline(1.0, color="k", lw=0.6)
+    ax.axhspan(0.97, 1.03, color="0.9", zorder=0, label=r"$\pm 3\%$")
+    ax.set(xscale="log", xlabel="N", ylabel=r"$S_v(q_1) q_1^2$ / low-$q$ law")
+    ax.legend(frameon=False)
     fig.tight_layout()
-    path = os.path.join(out, "overview.png")
-    fig.savefig(path, dpi=80)
-    return [path]
+    written = _save(fig, out, "fig3_collapse")
+    plt.close(fig)
+    return written
 
 
 def main(argv=None):
@@ -158,36 +252,35 @@ def main(argv=None):
     import matplotlib.pyplot as plt
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("files", nargs="+", help="result files (globs allowed)")
+    parser.add_argument("files", nargs="+", help="one summary file, or result files (globs)")
     parser.add_argument("--out", default=".", help="folder for the figures")
     parser.add_argument("--method", choices=("md", "exact"), help="default: exact, else md")
+    parser.add_argument("--snapshot-n", type=int, default=16000,
+                        help="Fig. 2 at the size with snapshots nearest this N (default 16000)")
+    parser.add_argument("--slab", type=float, default=2.0,
+                        help="thickness of Fig. 2's slab, sigma (default 2)")
+    parser.add_argument("--bins", type=int, default=30, help="frequency bins for K_l")
     args = parser.parse_args(argv)
-    paths = sorted({p for pat in args.files for p in (glob.glob(pat) or [pat])})
+    paths = aggregate.expand(args.files)
     try:
-        summary = aggregate.summarise(paths)
-    except (OSError, ValueError, KeyError) as exc:
+        if len(paths) == 1 and aggregate.is_summary(paths[0]):
+            summary = aggregate.read_summary(paths[0])
+        else:
+            summary = aggregate.summarise(paths, args.bins)
+    except aggregate.AggregateError as exc:
         print(f"paper_figures: {exc}", file=sys.stderr)
         return 1
-    if not summary:
+    if not summary["groups"]:
         print("paper_figures: no results", file=sys.stderr)
         return 1
-    params, elastic = {}, None
-    with h5py.File(paths[0], "r") as f:
-        for model in MODELS:
-            for m in ("exact", "md"):
-                g = f.get(f"results/{model}/{m}")
-                if g is not None:
-                    a = g.attrs
-                    params[model] = dict(B=a["B"], eta_s=a["eta_s"], eta_n=a["eta_n"],
-                                         m=a["mass"], k=a["spring_constant"])
-                    break
-        if "elastic" in f:
-            elastic = dict(c_L=f["elastic"].attrs["c_L"], c_T=f["elastic"].attrs["c_T"])
     os.makedirs(args.out, exist_ok=True)
-    written = fig1(plt, summary, params, args.method, args.out)
-    written += fig2(plt, paths[0], args.method, args.out)
-    written += fig3(plt, summary, params, elastic, args.method, args.out)
-    written += overview(plt, summary, params, elastic, args.method, args.out)
+    plt.rcParams.update(STYLE)
+    written = fig1(plt, summary, args.method, args.out)
+    written += fig2(plt, summary, args.method, args.out, args.snapshot_n, args.slab)
+    written += fig3(plt, summary, args.method, args.out)
+    written += fig3_collapse(plt, summary, args.out)
+    for line in aggregate.collapse_lines(summary):
+        print(line)
     for path in written:
         print(f"wrote {path}")
     return 0 if written else 1

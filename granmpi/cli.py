@@ -214,9 +214,11 @@ def _add_sample(sub):
     p.add_argument("--q-max", type=float, default=2 * pi, help="largest |q| (default 2 pi)")
     p.add_argument("--sv-shells", type=int, default=10, help="exact |n|^2 shells (default 10)")
     p.add_argument("--sv-per-bin", type=int, default=64, help="vectors per bin (default 64)")
-    p.add_argument("--expected-sv", choices=("all", "shells", "none"), default="all",
+    p.add_argument("--expected-sv", choices=("all", "shells", "lowest", "none"), default="all",
                    help="exact S_v for every group (default), the exact |n|^2 shells only, "
-                        "or none: 6 CG solves per wave vector")
+                        "the lowest shell only, or none: 6 CG solves per wave vector")
+    p.add_argument("--snapshot", action="store_true",
+                   help="store the last sample's velocities and instantaneous Psi_i")
     p.add_argument("--rtol", type=float, default=1e-10, help="CG tolerance (default 1e-10)")
     p.add_argument("--checkpoint", help="checkpoint file (default FILE-stem.<model>-exact.ckpt.h5)")
     p.add_argument("--checkpoint-every", type=float, default=600.0,
@@ -238,7 +240,7 @@ def _run_sample(args, comm, logger):
                          observe=tuple(x for x in args.observe.split(",") if x),
                          q_max=args.q_max, sv_shells=args.sv_shells,
                          sv_per_bin=args.sv_per_bin, rtol=args.rtol,
-                         expected_sv=args.expected_sv)
+                         expected_sv=args.expected_sv, snapshot=args.snapshot)
     result = run_exact(comm, args.file, config, logger, resume=args.resume, force=args.force,
                        checkpoint=args.checkpoint, checkpoint_every=args.checkpoint_every,
                        command=args.command_line)

@@ -14,7 +14,13 @@ as ``granmpi md``, so ``/results/<model>/exact/`` has the same datasets as
   each group's vectors (the same vectors the samples use); for every group
   by default, for the exact |n|^2 shells only with ``expected_sv='shells'``
   (nan elsewhere: at N = 64000 and q_max = 2 pi the binned groups hold about
-  2000 vectors, 12000 solves), or not at all ('none').
+  2000 vectors, 12000 solves), for the lowest shell |n|^2 = 1 only
+  ('lowest': 18 solves in a cube, what the low-q collapse check needs), or
+  not at all ('none').
+
+With ``snapshot=True`` the last sample's velocities and instantaneous Psi_i
+(paper eq. 16) are stored as ``velocity_snapshot`` (N, 3) and
+``psi_snapshot`` (N,): one steady-state snapshot, as in the paper's Fig. 2.
 
 For 'tangential' damping Gamma does not commute with H: the stationary
 covariance is the solution of the continuous Lyapunov equation, found densely
@@ -48,9 +54,10 @@ from .sampling import COMMUTING_MODELS, ExactSampler
 from .theory import kinetic_energy, sv_stokes
 
 __all__ = ["ExactConfig", "run_exact", "expected_sv", "dense_lyapunov",
-           "DENSE_LYAPUNOV_N", "EXIT_INTERRUPTED"]
+           "DENSE_LYAPUNOV_N", "EXIT_INTERRUPTED", "EXPECTED_SV"]
 
 EXIT_INTERRUPTED = 3
+EXPECTED_SV = ("all", "shells", "lowest", "none")
 # particles: a dense Lyapunov solve of order 2 (3N - 3), O(N^3) time, 2 x 288 N^2 bytes;
 # N = 2000 takes about half an hour and 2.3 GB on one core
 DENSE_LYAPUNOV_N = 2000
@@ -72,7 +79,8 @@ class ExactConfig:
     sv_shells: int = 10
     sv_per_bin: int = 64
     rtol: float = 1e-10
-    expected_sv: str = "all"      # all groups, exact 'shells' only, or 'none'
+    expected_sv: str = "all"      # all groups, exact 'shells', the 'lowest' shell, or 'none'
+    snapshot: bool = False        # store the last sample's v and instantaneous Psi_i
 
     def check(self):
         if self.model not in DAMPING_MODELS:
@@ -91,8 +99,8 @@ class ExactConfig:
                              f"{', '.join(OBSERVABLES)}")
         if not 0 < self.rtol < 1:
             raise InputError(f"--rtol must lie in (0, 1), got {self.rtol!r}")
-        if self.expected_sv not in ("all", "shells", "none"):
-            raise InputError(f"--expected-sv must be all, shells or none, got "
+        if self.expected_sv not in EXPECTED_SV:
+            raise InputError(f"--expected-sv must be one of {', '.join(EXPECTED_SV)}, got "
                              f"{self.expected_sv!r}")
         if not 0 <= self.seed < 2**64:
             raise InputError("--seed must lie in [0, 2**64)")
@@ -311,6 +319,8 @@ class _Run(_RunBase):
             data["kinetic_energy_expected"] = self._expected_kinetic()
         if obs.sv is not None and c.expected_sv != "none":
             data["sv_expected"] = self._expected_sv()
+        if c.snapshot:
+            rows.update(self._snapshot())
         its = np.asarray(self.sampler.iterations, dtype=np.int64)
         attrs.update({k: v for k, v in asdict(c).items() if k != "observe"})
         attrs.update(observe=",".join(c.observe), mass=p.attrs["mass"],
@@ -327,6 +337,19 @@ class _Run(_RunBase):
         self.remove_checkpoint()
         return dict(data=data, attrs=attrs)
 
+    def _snapshot(self):
+        """Rows of the last sample's velocity and instantaneous Psi_i (collective)."""
+        from .observables import Alignment
+
+        v, n = self.sampler.v, self.packing.n
+        if self.obs.align is not None:
+            psi = self.obs.align.sample(v)
+        else:
+            with Alignment(self.packing) as align:
+                psi = align.sample(v)
+        velocity = np.array(v.getArray(readonly=True)).reshape(-1, 3)
+        return dict(velocity_snapshot=(velocity, n), psi_snapshot=(psi, n))
+
     def _expected_kinetic(self):
         c, p = self.config, self.packing
         if c.model in COMMUTING_MODELS:
@@ -339,7 +362,8 @@ class _Run(_RunBase):
     def _expected_sv(self):
         c, p, w = self.config, self.packing, self.obs.waves
         if c.model in COMMUTING_MODELS:
-            groups = range(len(w.q)) if c.expected_sv == "all" else np.flatnonzero(w.exact)
+            groups = dict(all=range(len(w.q)), shells=np.flatnonzero(w.exact),
+                          lowest=np.flatnonzero(w.exact)[:1])[c.expected_sv]
             return expected_sv(p, self.H, self.damping, c.B, w, groups, c.rtol, self.logger)
         s_vv = self.sampler.sigma_vv()
         x = np.concatenate(self.comm.allgather(p.positions))

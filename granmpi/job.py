@@ -51,7 +51,8 @@ DEFAULTS = {
         "min_contacts": (4, int, _NONNEG, "rattler threshold"),
     },
     "modes": {
-        "nev": (30, int, _POS, "lowest non-zero modes to compute (when needed)"),
+        "nev": (30, int, _NONNEG,
+                "lowest non-zero modes to compute (when needed); 0: every mode (dense)"),
         "method": ("auto", str, lambda v: v in ("auto", "sinvert", "sinvert-cg", "lobpcg",
                                                 "davidson", "dense"), "SLEPc method"),
         "tol": (1e-10, float, lambda v: 0 < v < 1, "relative tolerance"),
@@ -82,8 +83,10 @@ DEFAULTS = {
         "models": (["stokes", "normal"], list, None,
                    "damping models to sample exactly (empty: none)"),
         "samples": (100, int, _POS, "independent samples"),
-        "expected_sv": ("all", str, lambda v: v in ("all", "shells", "none"),
-                        "exact S_v for every group, the shells only, or none"),
+        "expected_sv": ("all", str, lambda v: v in ("all", "shells", "lowest", "none"),
+                        "exact S_v for every group, the shells only, the lowest shell, or none"),
+        "snapshot": (False, bool, None,
+                     "store the last sample's velocities and instantaneous Psi_i (Fig. 2)"),
     },
 }
 
@@ -172,6 +175,8 @@ def _consistent(job):
                              f"n = {p['n']}: run tangential with [md] instead")
     if job["modes"]["method"] == "dense" and not p["from"] and 3 * p["n"] > 30000:
         raise InputError("[modes] method = dense is limited to 3N <= 30000")
+    if job["modes"]["nev"] == 0 and not p["from"] and 3 * p["n"] > 30000:
+        raise InputError("[modes] nev = 0 (every mode, dense) is limited to 3N <= 30000")
 
 
 def load_job(path):
@@ -281,7 +286,7 @@ def _stages(comm, job, logger, resume, force, folder):
         resume = False
     need_modes, need_vectors, need_elastic = _needs(job)
     if need_modes and not (resume and done("modes")):
-        argv = ["modes", path, "--nev", str(job["modes"]["nev"]), "--method",
+        argv = ["modes", path, "--nev", str(job["modes"]["nev"] or "all"), "--method",
                 job["modes"]["method"], "--tol", repr(job["modes"]["tol"]), "--force"]
         argv += ["--store-vectors"] if need_vectors else []
         argv += [] if need_elastic else ["--no-elastic"]
@@ -311,6 +316,7 @@ def _stages(comm, job, logger, resume, force, folder):
         ckpt = os.path.exists(f"{os.path.splitext(path)[0]}.{model}-exact.ckpt.h5")
         argv = ["sample", path, "--model", model, "--samples", str(ex["samples"]),
                 "--expected-sv", ex["expected_sv"], "--seed", noise_seed, *common]
+        argv += ["--snapshot"] if ex["snapshot"] else []
         argv += ["--resume"] if resume and comm.bcast(ckpt) else ["--force"]
         logger.info("job: exact sampling, %s model", model)
         run(argv)

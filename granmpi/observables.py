@@ -566,6 +566,8 @@ class ContactStrain(Destroyable):
 # ------------------------------------------------------------------ the set a run asks for
 
 OBSERVABLES = ("modes", "energy", "sv", "psi")
+# the distribution of the instantaneous Psi_i, which lies in [-1, 1]: counts in equal bins
+PSI_HISTOGRAM_EDGES = np.linspace(-1.0, 1.0, 41)
 
 
 class Observers(Destroyable):
@@ -604,6 +606,8 @@ class Observers(Destroyable):
         if self.align is not None:
             self.blocks["psi_mean"] = BlockAverage(())
         self.psi_sum = np.zeros(len(packing.positions))
+        # every particle's instantaneous Psi_i at every Psi sample, counted (all ranks)
+        self.psi_hist = np.zeros(len(PSI_HISTOGRAM_EDGES) - 1, dtype=np.int64)
         self.counts = np.zeros(3, dtype=np.int64)  # contact checks, psi samples, open contacts
 
     def sample(self, u, v, tick):
@@ -624,6 +628,8 @@ class Observers(Destroyable):
             psi = self.align.sample(v)
             self.psi_sum += psi
             self.counts[1] += 1
+            local = np.histogram(np.clip(psi, -1.0, 1.0), PSI_HISTOGRAM_EDGES)[0]
+            self.psi_hist += self.comm.allreduce(local.astype(np.int64))
             self.blocks["psi_mean"].add(np.array(float(exact_sum(self.comm, psi)[0]) / self.n))
 
     # -- checkpoints
@@ -635,6 +641,7 @@ class Observers(Destroyable):
         strain = self.strain.state()
         data["observers/max_ratio_seen"] = strain["max_ratio_seen"]
         data["observers/counts"] = self.counts.copy()
+        data["observers/psi_hist"] = self.psi_hist.copy()
         p = self.packing
         rows = {"ever_opened": (strain["ever_opened"], p.n_contacts),
                 "psi_sum": (self.psi_sum, p.n)}
@@ -657,6 +664,7 @@ class Observers(Destroyable):
         self.strain.restore(dict(ever_opened=rows["ever_opened"],
                                  max_ratio_seen=data["observers/max_ratio_seen"]))
         self.counts = np.asarray(data["observers/counts"], dtype=np.int64).copy()
+        self.psi_hist = np.asarray(data["observers/psi_hist"], dtype=np.int64).copy()
         self.psi_sum = np.asarray(rows["psi_sum"], dtype=np.float64).copy()
 
     # -- results
@@ -680,6 +688,7 @@ class Observers(Destroyable):
             data.update(sv_q=w.q, sv_counts=w.counts, sv_exact_shell=w.exact)
         if self.align is not None:
             rows["psi"] = (self.psi_sum / max(int(self.counts[1]), 1), self.n)
+            data.update(psi_hist=self.psi_hist.copy(), psi_hist_edges=PSI_HISTOGRAM_EDGES)
         checks = max(int(self.counts[0]) * self.packing.n_contacts, 1)
         attrs.update(contacts_opened_fraction=self.strain.opened_fraction(),
                      contacts_open_fraction_mean=int(self.counts[2]) / checks,

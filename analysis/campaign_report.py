@@ -1,0 +1,172 @@
+#!/usr/bin/env python3
+"""A campaign's report in Markdown: the collapse table, Psi per N, time per stage.
+
+    python analysis/campaign_report.py summary.h5 [--times times.tsv] [-o report.md]
+
+From a summary (``aggregate.py``) and the result files it names:
+
+- the collapse check: S_v q^2 at the lowest shell over the no-fit low-q law
+  of the normal model, sampled and exact, per N, with standard errors over
+  packings, and whether each is within 3 % of 1;
+- the mean instantaneous Psi per N and model, and the fraction of contacts
+  open at a sample (the linear model's own check);
+- the seconds per stage summed over each size's packings, read from the
+  files (FIRE minimisation, the eigensolve, exact sampling with its expected
+  values), and the jobs' wall time from ``--times`` (tab-separated N, seed,
+  seconds as ``jobs/mini/campaign.sh`` writes them; a row ``all`` is the
+  whole campaign's wall time): the rest of a job's time is start-up, the
+  moduli, reading and writing.
+
+Needs h5py and numpy only.
+"""
+
+import argparse
+import json
+import os
+import sys
+
+import h5py
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import aggregate  # noqa: E402
+
+TOLERANCE = 0.03
+
+
+def _fmt(mean, sem, digits=4):
+    if mean is None or not np.isfinite(mean):
+        return "-"
+    return f"{mean:.{digits}f} ± {sem:.{digits}f}" if np.isfinite(sem) else f"{mean:.{digits}f}"
+
+
+def collapse_table(summary):
+    lines = []
+    for (model, method), t in sorted(summary["collapse"].items()):
+        lines += [f"S_v q^2 at |n|^2 = 1 over B k / (m^2 eta_n) (1/c_L^2 + 2/c_T^2), "
+                  f"{model} model, {method} samples; ± one standard error over packings.", "",
+                  "| N | q_1 sigma | packings | samples | sampled ratio | within 3 % | exact "
+                  "ratio | within 3 % |", "|---:|---:|---:|---:|---:|---|---:|---|"]
+        for i, n in enumerate(t["N"]):
+            samples = summary["groups"][(model, method, int(n))][1]["n_samples"]
+            cells = []
+            for tag in ("ratio", "expected_ratio"):
+                if tag in t and np.isfinite(t[tag][i]):
+                    m, s = t[tag][i], t[f"{tag}_sem"][i]
+                    cells += [_fmt(m, s), "yes" if abs(m - 1) <= TOLERANCE else
+                              f"no ({100 * (m - 1):+.1f} %)"]
+                else:
+                    cells += ["-", "-"]
+            lines.append(f"| {int(n)} | {t['q'][i]:.4f} | {int(t['n_packings'][i])} | "
+                         f"{samples} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
+
+
+def psi_table(summary, method):
+    sizes = sorted({n for (_, me, n) in summary["groups"] if me == method})
+    lines = ["| N | packings | Psi, Stokes | Psi, normal | contacts open at a sample, normal |",
+             "|---:|---:|---:|---:|---:|"]
+    for n in sizes:
+        row = [str(n)]
+        s = summary["groups"].get(("stokes", method, n))
+        no = summary["groups"].get(("normal", method, n))
+        row.append(str((no or s)[1]["n_packings"]))
+        for g in (s, no):
+            row.append(_fmt(g[1].get("psi_mean"), g[1].get("psi_sem", np.nan)) if g else "-")
+        row.append(_fmt(no[1].get("contacts_open_fraction_mean_mean"),
+                        no[1].get("contacts_open_fraction_mean_sem", np.nan), 3) if no else "-")
+        lines.append("| " + " | ".join(row) + " |")
+    return lines
+
+
+def stage_seconds(paths):
+    """{N: dict(packing, modes, exact, files)} summed over the files of each size."""
+    out = {}
+    for path in paths:
+        with h5py.File(path, "r") as f:
+            n = int(f["packing"].attrs["n_initial"])
+            row = out.setdefault(n, dict(packing=0.0, modes=0.0, exact=0.0, files=0))
+            row["files"] += 1
+            row["packing"] += float(f["packing"].attrs.get("minimization_seconds", 0.0))
+            if "modes" in f:
+                row["modes"] += float(json.loads(f["modes"].attrs["settings"]).get("seconds", 0))
+            for model in f.get("results", {}):
+                g = f["results"][model].get("exact")
+                if g is not None:
+                    row["exact"] += float(g.attrs["wall_seconds"]) + float(
+                        g.attrs.get("expected_seconds", 0.0))
+    return out
+
+
+def read_times(path):
+    """({N: seconds summed over its jobs}, campaign wall seconds or None)."""
+    per_n, total = {}, None
+    with open(path) as f:
+        for line in f:
+            parts = line.rstrip("\n").split("\t")
+            if len(parts) < 3:
+                continue
+            if parts[0] == "all":
+                total = (total or 0.0) + float(parts[2])
+            else:
+                per_n[int(parts[0])] = per_n.get(int(parts[0]), 0.0) + float(parts[2])
+    return per_n, total
+
+
+def time_table(paths, times):
+    stages = stage_seconds(paths)
+    per_job, total = read_times(times) if times else ({}, None)
+    lines = ["| N | packings | packing (FIRE) [s] | modes [s] | exact sampling [s] | jobs' "
+             "wall time [s] | rest: start-up, moduli, I/O [s] |",
+             "|---:|---:|---:|---:|---:|---:|---:|"]
+    sums = np.zeros(5)
+    for n in sorted(stages):
+        r = stages[n]
+        wall = per_job.get(n, np.nan)
+        rest = wall - r["packing"] - r["modes"] - r["exact"]
+        sums += np.nan_to_num([r["packing"], r["modes"], r["exact"], wall, rest])
+        lines.append(f"| {n} | {r['files']} | {r['packing']:.1f} | {r['modes']:.1f} | "
+                     f"{r['exact']:.1f} | {wall:.1f} | {rest:.1f} |")
+    lines.append(f"| all | {sum(r['files'] for r in stages.values())} | {sums[0]:.1f} | "
+                 f"{sums[1]:.1f} | {sums[2]:.1f} | {sums[3]:.1f} | {sums[4]:.1f} |")
+    if total is not None:
+        lines += ["", f"Wall-clock time of all jobs (two at a time on the 2 cores): "
+                      f"{total:.0f} s = {total / 60:.1f} min."]
+    return lines
+
+
+def report(summary, times=None, method="exact"):
+    paths = [p for p in summary["files"] if os.path.exists(p)]
+    lines = ["## Collapse of S_v(q) at the lowest shell", ""] + collapse_table(summary)
+    lines += ["## Psi per N", ""] + psi_table(summary, method)
+    lines += ["", "## Time per stage", ""] + time_table(paths, times)
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("summary", help="a summary file from aggregate.py")
+    parser.add_argument("--times", help="job wall times (N, seed, seconds; tab-separated)")
+    parser.add_argument("--method", default="exact", choices=("exact", "md"))
+    parser.add_argument("-o", "--output", help="write the report here (default: print it)")
+    args = parser.parse_args(argv)
+    try:
+        summary = aggregate.read_summary(args.summary)
+    except (aggregate.AggregateError, OSError) as exc:
+        print(f"campaign_report: {exc}", file=sys.stderr)
+        return 1
+    text = report(summary, args.times, args.method)
+    if args.output:
+        tmp = f"{args.output}.tmp-{os.getpid()}"
+        with open(tmp, "w") as f:
+            f.write(text)
+        os.replace(tmp, args.output)
+        print(f"wrote {args.output}")
+    else:
+        print(text, end="")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,62 @@
+#!/usr/bin/env bash
+# The paper's protocol at small scale, on one 2-core machine: 7 sizes from N = 1000
+# to 64000 (8 packings up to N = 16000, 3 at 32000, 2 at 64000), each packing with
+# its lowest modes (every mode at N = 1000), moduli, and exact steady-state samples
+# of the Stokes and normal models; then the summary, the figures and the report.
+#
+# Launch:   make mini-campaign        (or: bash jobs/mini/campaign.sh [OUT])
+# Cost:     about 30 minutes on 2 cores (docs/campaign-mini.md has the measured
+#           time per stage); peak memory about 6 GiB per job at N = 64000.
+# Resume:   run it again: finished jobs are skipped, unfinished ones resume
+#           (granmpi run --resume), and the summary is rebuilt.
+# Settings: PARALLEL jobs side by side (default 2), each on RANKS MPI ranks
+#           (default 1; one rank per job keeps both cores busy at every size).
+set -uo pipefail
+cd "$(dirname "$0")/../.."
+OUT=${1:-out/mini}
+PARALLEL=${PARALLEL:-2}
+RANKS=${RANKS:-1}
+PY=${PY:-.venv/bin/python}
+elapsed() { awk -v a="$1" -v b="$2" 'BEGIN { printf "%.1f", b - a }'; }
+export OMP_NUM_THREADS=1 OMPI_ALLOW_RUN_AS_ROOT=1 OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1
+mkdir -p "$OUT/logs"
+
+# size:packings, the costliest first so that the two job slots finish together
+SIZES="64000:2 32000:3 16000:8 8000:8 4000:8 2000:8 1000:8"
+tasks() {
+  for entry in $SIZES; do
+    n=${entry%%:*}; packings=${entry##*:}
+    for ((s = 0; s < packings; s++)); do echo "$n $s"; done
+  done
+}
+
+run_one() {  # N SEED: one job, logged and timed (wall seconds to times.tsv)
+  local n=$1 seed=$2 start end launcher=()
+  [[ $RANKS -gt 1 ]] && launcher=(mpirun --oversubscribe -n "$RANKS")
+  start=$(date +%s.%N)
+  if "${launcher[@]}" "$PY" -m granmpi run "jobs/mini/N$n.toml" --seed "$seed" \
+       --output-dir "$OUT" --resume > "$OUT/logs/N${n}_s${seed}.log" 2>&1; then
+    end=$(date +%s.%N)
+    printf '%s\t%s\t%s\t%s\n' "$n" "$seed" "$(elapsed "$start" "$end")" "$RANKS" >> "$OUT/times.tsv"
+    echo "mini: N = $n seed $seed done in $(elapsed "$start" "$end") s"
+  else
+    echo "mini: N = $n seed $seed FAILED (see $OUT/logs/N${n}_s${seed}.log)" >&2
+    return 1
+  fi
+}
+export -f run_one elapsed
+export OUT RANKS PY
+
+begin=$(date +%s.%N)
+status=0
+tasks | xargs -P "$PARALLEL" -L 1 bash -c 'run_one $0 $1' || status=1
+jobs_end=$(date +%s.%N)
+printf 'all\t-\t%s\t%s\n' "$(elapsed "$begin" "$jobs_end")" "$PARALLEL x $RANKS" >> "$OUT/times.tsv"
+
+"$PY" analysis/aggregate.py "$OUT"/mini_N*_s*.h5 -o "$OUT/summary.h5" || status=1
+"$PY" analysis/paper_figures.py "$OUT/summary.h5" --out "$OUT/figures" || status=1
+"$PY" analysis/campaign_report.py "$OUT/summary.h5" --times "$OUT/times.tsv" \
+  -o "$OUT/campaign-mini.md" || status=1
+end=$(date +%s.%N)
+echo "mini: campaign finished in $(elapsed "$begin" "$end") s (status $status)"
+exit "$status"
