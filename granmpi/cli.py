@@ -68,6 +68,10 @@ def _add_modes(sub):
     p.add_argument("--store-vectors", action="store_true",
                    help="also store the eigenvectors as /modes/eigenvectors (K, 3N)")
     p.add_argument("--no-elastic", action="store_true", help="skip the elastic moduli")
+    p.add_argument("--hessian-model", choices=("unstressed", "stressed"), default="unstressed",
+                   help="modes of the paper's unstressed H (default) or of the full Hessian "
+                        "with the prestress term; the elastic moduli are the unstressed "
+                        "network's either way")
     p.add_argument("--force", action="store_true", help="replace existing /modes and /elastic")
     p.set_defaults(func=_run_modes)
 
@@ -88,9 +92,10 @@ def _run_modes(args, comm, logger):
     check_group_free(comm, args.file, ["modes"] + ([] if args.no_elastic else ["elastic"]),
                      args.force)
     start = time.perf_counter()
-    with destroying(assemble_hessian(packing)) as H:
-        logger.info("Hessian: 3N = %d, %d contacts; method %s", 3 * packing.n,
-                    packing.n_contacts, args.method)
+    stressed = args.hessian_model == "stressed"
+    with destroying(assemble_hessian(packing, stressed=stressed)) as H:
+        logger.info("Hessian (%s): 3N = %d, %d contacts; method %s", args.hessian_model,
+                    3 * packing.n, packing.n_contacts, args.method)
         failure = None
         try:
             modes = lowest_modes(comm, H, nev, method=args.method, tol=args.tol,
@@ -100,9 +105,15 @@ def _run_modes(args, comm, logger):
                 raise
             modes, failure = exc.modes, exc
         modes.settings["seconds"] = time.perf_counter() - start
-        moduli = None if args.no_elastic or failure else elastic_moduli(packing, H)
+        moduli = None
+        if not (args.no_elastic or failure):
+            if stressed:
+                with destroying(assemble_hessian(packing)) as H0:
+                    moduli = elastic_moduli(packing, H0)
+            else:
+                moduli = elastic_moduli(packing, H)
     write_modes(comm, args.file, modes, moduli, store_vectors=args.store_vectors,
-                command=args.command_line)
+                command=args.command_line, hessian=args.hessian_model)
     if len(modes.eigenvalues):
         logger.info("modes (%s): %d pairs, lambda %.6e .. %.6e, largest residual %.2e, %.1f s",
                     modes.method, len(modes.eigenvalues), modes.eigenvalues[0],
@@ -176,6 +187,12 @@ def _add_md(sub):
     p.add_argument("--hessian", choices=("contacts", "assembled"), default="contacts",
                    help="products with H straight from the contacts (matrix-free, the "
                         "default: faster, less memory) or with the assembled PETSc matrix")
+    p.add_argument("--hessian-model", choices=("unstressed", "stressed"), default="unstressed",
+                   help="linear dynamics with the paper's unstressed H (default) or the full "
+                        "Hessian with the prestress term (the exact small-B limit of eq. 1)")
+    p.add_argument("--dynamics", choices=("linear", "nonlinear"), default="linear",
+                   help="the linearised equation (default) or the full equation of motion "
+                        "(eq. 1: contacts open and form; results in /results/<model>/nonlinear)")
     p.add_argument("--raw-noise", action="store_true",
                    help="keep the net random force in the normal/tangential models (the "
                         "centre of mass then random-walks); default: remove it each step")
@@ -355,16 +372,18 @@ def _run_md(args, comm, logger):
                       sv_shells=args.sv_shells, sv_per_bin=args.sv_per_bin,
                       snapshot_every=args.snapshot_every, open_threshold=args.open_threshold,
                       remove_mean_force=False if args.raw_noise else None,
-                      hessian=args.hessian)
+                      hessian=args.hessian, hessian_model=args.hessian_model,
+                      dynamics=args.dynamics)
     result = run_md(comm, args.file, config, logger, resume=args.resume, force=args.force,
                     checkpoint=args.checkpoint, snapshots=args.snapshots,
                     checkpoint_every=args.checkpoint_every, command=args.command_line)
     if result is None:
         return EXIT_INTERRUPTED
     a = result["attrs"]
-    logger.info("md: %d steps in %.1f s; contacts opened %.3g; wrote /results/%s/md to %s",
+    logger.info("md: %d steps in %.1f s; contacts opened %.3g; wrote /results/%s/%s to %s",
                 a["equil_steps"] + a["production_steps"], a["wall_seconds"],
-                a["contacts_opened_fraction"], args.model, args.file)
+                a["contacts_opened_fraction"], args.model,
+                "md" if args.dynamics == "linear" else "nonlinear", args.file)
     return 0
 
 

@@ -266,8 +266,11 @@ def _replace_group(f, name):
     return f.create_group(name)
 
 
-def write_modes(comm, path, modes, moduli=None, store_vectors=False, command=None):
+def write_modes(comm, path, modes, moduli=None, store_vectors=False, command=None,
+                hessian="unstressed"):
     """Add /modes (and /elastic) to a packing file (collective, atomic).
+
+    ``hessian``: which Hessian the modes are of, 'unstressed' or 'stressed'.
 
     ``modes.vectors`` holds this rank's rows (K, 3 n_own) of the eigenvectors,
     written to ``/modes/eigenvectors`` (K, 3N) only with ``store_vectors``.
@@ -285,7 +288,7 @@ def write_modes(comm, path, modes, moduli=None, store_vectors=False, command=Non
         g.attrs["n_requested"] = int(settings.get("n_requested", n_pairs))
         g.attrs["n_converged"] = n_pairs
         g.attrs["settings"] = json.dumps(settings, sort_keys=True, default=str)
-        g.attrs["hessian"] = "unstressed"
+        g.attrs["hessian"] = hessian
         g.attrs["command"] = command if command is not None else shlex.join(sys.argv)
         if store_vectors:
             n_dofs = 3 * f["packing/positions"].shape[0]
@@ -340,6 +343,15 @@ def read_mode_vectors(comm, path, lo, hi):
         if "modes/eigenvectors" not in f:
             return values, None
         return values, np.ascontiguousarray(f["modes/eigenvectors"][:, 3 * lo:3 * hi])
+
+
+def read_modes_hessian(comm, path):
+    """The ``hessian`` attribute of /modes ('unstressed' or 'stressed'), None without /modes."""
+    with h5_open(comm, path, "r") as f:
+        if "modes" not in f:
+            return None
+        value = f["modes"].attrs.get("hessian", "unstressed")
+        return value.decode() if isinstance(value, bytes) else str(value)
 
 
 def read_modes_for(comm, path, packing, observe):

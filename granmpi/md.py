@@ -45,7 +45,7 @@ from mpi4py import MPI
 from .dynamics import Integrator, largest_eigenvalue, limit_from_spectrum
 from .errors import InputError
 from .io import (atomic_h5, check_checkpoint, check_group_free, check_same_config, h5_open,
-                 read_modes_for, read_packing, write_group)
+                 read_modes_for, read_modes_hessian, read_packing, write_group)
 from .log import Progress, WarningRecorder
 from .parallel import inject_fault
 from .observables import OBSERVABLES, Observers
@@ -53,7 +53,8 @@ from .operators import (DAMPING_MODELS, Destroyable, assemble_hessian, contact_h
                         damping_operator, require_rigid)
 from .theory import relaxation_time
 
-__all__ = ["MDConfig", "run_md", "OBSERVABLES", "HESSIANS", "EXIT_INTERRUPTED", "checkpoint_path",
+__all__ = ["MDConfig", "run_md", "OBSERVABLES", "HESSIANS", "HESSIAN_MODELS", "DYNAMICS",
+           "EXIT_INTERRUPTED", "checkpoint_path",
            "snapshot_path"]
 
 EXIT_INTERRUPTED = 3
@@ -64,6 +65,11 @@ INACCURATE_OMEGA_DT = 0.5  # warn above this omega_max dt
 # (2.0 to 2.7 times faster per product than the assembled matrix,
 # docs/benchmarks/md.md); "assembled": the aij matrix of operators.assemble_hessian
 HESSIANS = ("contacts", "assembled")
+# the H of the linear dynamics: the paper's unstressed approximation (d phi/dr = 0),
+# or the full Hessian with the prestress term (the exact small-B limit of eq. 1)
+HESSIAN_MODELS = ("unstressed", "stressed")
+# "linear": m u'' + Gamma u' + H u = F^R; "nonlinear": eq. 1 itself (granmpi.nonlinear)
+DYNAMICS = ("linear", "nonlinear")
 
 
 @dataclass(frozen=True)
@@ -90,6 +96,8 @@ class MDConfig:
     open_threshold: float = 1e-3  # warn above this fraction of opened contacts
     remove_mean_force: object = None
     hessian: str = "contacts"     # the H of the time steps: matrix-free, or "assembled"
+    hessian_model: str = "unstressed"  # or "stressed" (HESSIAN_MODELS)
+    dynamics: str = "linear"      # or "nonlinear" (DYNAMICS)
 
     def check(self):
         if self.model not in DAMPING_MODELS:
@@ -98,6 +106,10 @@ class MDConfig:
         if self.hessian not in HESSIANS:
             raise InputError(f"unknown --hessian {self.hessian!r}: choose one of "
                              f"{', '.join(HESSIANS)}")
+        for name, allowed in (("hessian_model", HESSIAN_MODELS), ("dynamics", DYNAMICS)):
+            if getattr(self, name) not in allowed:
+                raise InputError(f"unknown --{name.replace('_', '-')} {getattr(self, name)!r}: "
+                                 f"choose one of {', '.join(allowed)}")
         for name in ("dt", "q_max"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -132,12 +144,12 @@ class MDConfig:
         return json.dumps(asdict(self), sort_keys=True)
 
 
-def checkpoint_path(path, model):
-    return f"{os.path.splitext(path)[0]}.{model}-md.ckpt.h5"
+def checkpoint_path(path, model, kind="md"):
+    return f"{os.path.splitext(path)[0]}.{model}-{kind}.ckpt.h5"
 
 
-def snapshot_path(path, model):
-    return f"{os.path.splitext(path)[0]}.{model}-md.snapshots.h5"
+def snapshot_path(path, model, kind="md"):
+    return f"{os.path.splitext(path)[0]}.{model}-{kind}.snapshots.h5"
 
 
 class _Signals:
@@ -206,8 +218,11 @@ def _slowest_time(comm, config, packing, eigenvalues, vectors, damping, H, logge
             return None, m / config.eta_s, "m / eta_s (no stored modes)"
         return None, None, "unknown (no /modes)"
     lam = np.asarray(eigenvalues, dtype=np.float64)
-    if config.model == "tangential":
-        if vectors is None:
+    if config.model == "tangential" or damping.matrix is not None:
+        if vectors is None and config.model != "tangential":  # stressed K, normal dashpots
+            gam = config.eta_n * lam / k + (config.eta_s if config.model == "mixed" else 0)
+            how = "stored eigenvalues as if Gamma commuted with K (no stored vectors)"
+        elif vectors is None:
             gam = config.eta_n * lam / k  # normal dashpots only: an upper bound of the time
             how = "stored eigenvalues, normal dashpots only (no stored vectors)"
         else:  # Rayleigh quotients e^T Gamma e: Gamma does not commute with H
@@ -235,14 +250,15 @@ class _Run(_RunBase):
     """One md run on one file: set-up, the loop, checkpoints, results (collective)."""
 
     OWNED = ("obs", "integ", "damping", "H")
+    KIND = "md"  # results/<model>/<KIND>, FILE-stem.<model>-<KIND>.ckpt.h5
 
     def __init__(self, comm, path, config, logger, resume, force, checkpoint, snapshots,
                  command):
         self.comm, self.path, self.config, self.logger = comm, path, config.check(), logger
         self.command = command
-        self.group = f"results/{config.model}/md"
-        self.ckpt = checkpoint or checkpoint_path(path, config.model)
-        self.snap = (snapshots or snapshot_path(path, config.model)) \
+        self.group = f"results/{config.model}/{self.KIND}"
+        self.ckpt = checkpoint or checkpoint_path(path, config.model, self.KIND)
+        self.snap = (snapshots or snapshot_path(path, config.model, self.KIND)) \
             if config.snapshot_every else None
         self.packing = read_packing(comm, path)
         check_group_free(comm, path, [self.group], force)
@@ -251,6 +267,7 @@ class _Run(_RunBase):
         self._check_files(resume, force)
         self.eigenvalues, self.vectors = read_modes_for(comm, path, self.packing,
                                                         config.observe)
+        self.modes_hessian = read_modes_hessian(comm, path)
 
     def _check_files(self, resume, force):
         check_checkpoint(self.comm, self.ckpt, resume, force)
@@ -267,7 +284,15 @@ class _Run(_RunBase):
     def prepare(self):
         c, p, log = self.config, self.packing, self.logger
         m = p.attrs["mass"]
-        self.H = (contact_hessian if c.hessian == "contacts" else assemble_hessian)(p)
+        stressed = c.hessian_model == "stressed"
+        self.H = (contact_hessian if c.hessian == "contacts" else assemble_hessian)(
+            p, stressed=stressed)
+        if self.modes_hessian is not None and self.modes_hessian != c.hessian_model \
+                and self.eigenvalues is not None:
+            log.warning("warning: the stored modes are those of the %s Hessian, this run's H "
+                        "is %s: K_l is projected on modes that are not the run's, and the "
+                        "relaxation times are estimates (granmpi modes --hessian-model %s "
+                        "--force)", self.modes_hessian, c.hessian_model, c.hessian_model)
         self.damping = damping_operator(c.model, self.H, p, eta_s=c.eta_s, eta_n=c.eta_n,
                                         eta_t=c.eta_t)
         lam_max = max(largest_eigenvalue(self.H, "granmpi_stability_hessian_"), 0.0)
@@ -280,8 +305,7 @@ class _Run(_RunBase):
             limit = limit_from_spectrum(m, lam_max, self.damping.scale, gamma_max=g_max)
         self.omega_dt = math.sqrt(lam_max / m) * c.dt
         self.limit = limit
-        self.integ = Integrator(self.H, self.damping, m, c.dt, c.B, c.seed, p.offset,
-                                len(p.positions), c.remove_mean_force, limit=limit)
+        self.integ = self._integrator(limit)
         if self.omega_dt > INACCURATE_OMEGA_DT:
             log.warning("warning: dt = %g is stable (limit %.4g) but inaccurate: omega_max dt "
                         "= %.3f > %.1f; the stiffest modes are integrated with a large error",
@@ -296,8 +320,7 @@ class _Run(_RunBase):
         else:
             self.equil = c.equil
         self.total = self.equil + c.steps
-        self.obs = Observers(self.comm, p, self.vectors, c.observe, c.q_max, c.sv_shells,
-                             c.sv_per_bin, (c.sample_every, c.sv_every, c.psi_every))
+        self.obs = self._observers()
         n_snap = c.steps // c.snapshot_every if c.snapshot_every else 0
         self.n_snap_total, self.n_snap = n_snap, 0
         self.wall = 0.0
@@ -316,6 +339,16 @@ class _Run(_RunBase):
             self._restore()
         elif self.snap:
             self._create_snapshots()
+
+    def _integrator(self, limit):
+        c, p = self.config, self.packing
+        return Integrator(self.H, self.damping, p.attrs["mass"], c.dt, c.B, c.seed, p.offset,
+                          len(p.positions), c.remove_mean_force, limit=limit)
+
+    def _observers(self):
+        c = self.config
+        return Observers(self.comm, self.packing, self.vectors, c.observe, c.q_max,
+                         c.sv_shells, c.sv_per_bin, (c.sample_every, c.sv_every, c.psi_every))
 
     # -- the loop
 
@@ -448,7 +481,8 @@ class _Run(_RunBase):
             center_of_mass_displacement=com[0], center_of_mass_velocity=com[1],
             wall_seconds=self.wall, n_ranks=self.comm.Get_size(),
             products_per_step=self.integ.products_per_step,
-            snapshots=self.snap or "", n_snapshots=self.n_snap, command=self.command or "")
+            snapshots=self.snap or "", n_snapshots=self.n_snap, command=self.command or "",
+            modes_hessian_model=self.modes_hessian or "")
         obs.warn_if_open(self.logger, attrs, c.open_threshold, c.B)
         attrs["warnings"] = self.warnings.text()
         write_group(self.comm, self.path, self.group, data=data, attrs=attrs, rows=rows)
@@ -485,5 +519,9 @@ def run_md(comm, path, config, logger, resume=False, force=False, checkpoint=Non
 
     ``stop_at``: behave as if SIGTERM arrived at that step (for tests).
     """
-    run = _Run(comm, path, config, logger, resume, force, checkpoint, snapshots, command)
+    if config.dynamics == "nonlinear":
+        from .nonlinear import NonlinearRun as run_class
+    else:
+        run_class = _Run
+    run = run_class(comm, path, config, logger, resume, force, checkpoint, snapshots, command)
     return run.drive(checkpoint_every, stop_at)

@@ -418,7 +418,10 @@ def damping_operator(model, hessian, packing, eta_s=0.158, eta_n=0.158, eta_t=0.
 
     ``hessian`` must be the unstressed H for 'normal' and 'mixed' (it is not
     copied); parameters a model does not use are ignored. 'tangential' needs
-    eta_t > 0.
+    eta_t > 0. With the stressed K as ``hessian`` (``granmpi_stressed``),
+    'normal' and 'mixed' get their normal dashpots ``(eta_n/k) H`` as a
+    separate assembled matrix (Gamma no longer a multiple of the operator of
+    the dynamics; collective).
     """
     if model not in DAMPING_MODELS:
         raise InputError(f"unknown damping model {model!r}: choose one of {', '.join(DAMPING_MODELS)}")
@@ -427,9 +430,12 @@ def damping_operator(model, hessian, packing, eta_s=0.158, eta_n=0.158, eta_t=0.
                 and math.isfinite(value) and value >= 0):
             raise InputError(f"{name} must be a non-negative finite number, got {value!r}")
     k = packing.attrs["spring_constant"]
-    if model in ("normal", "mixed") and (hessian is None or hessian.getAttr("granmpi_stressed")):
-        raise InputError(f"the {model} damping model needs the unstressed Hessian "
-                         "(assemble_hessian(packing, stressed=False))")
+    if model in ("normal", "mixed") and hessian is None:
+        raise InputError(f"the {model} damping model needs the Hessian")
+    if model in ("normal", "mixed") and hessian.getAttr("granmpi_stressed"):
+        matrix = _pair_operator(packing, prefix, lambda r: np.full_like(r, eta_n),
+                                np.zeros_like)
+        return Damping(model, float(eta_s) if model == "mixed" else 0.0, 0.0, matrix)
     if model == "stokes":
         return Damping(model, float(eta_s), 0.0)
     if model == "normal":

@@ -25,6 +25,14 @@ above is reached with one or two CG solves and no square root of an operator:
   ``u = sqrt(B) H^+ Gamma^-1 y`` with ``y = sqrt(eta_s k) A^T z' + sqrt(c) H z'''``
   (covariance H Gamma); three solves.
 
+The stressed Hessian K (prestress term included, ``assemble_hessian(packing,
+stressed=True)``) commutes only with Stokes drag, and it has no factor like
+``k A^T A`` (its per-contact blocks are indefinite): the Stokes u is then
+``sqrt(B / eta_s) K^(-1/2) P z'`` on the complement of the translations, the
+inverse square root applied by Lanczos with full reorthogonalisation
+(:func:`inverse_sqrt`; memory one vector per iteration, for moderate N). The
+other models are refused with the stressed K.
+
 The solves are PETSc CG: with H (singular, consistent right-hand sides, the
 translation null space attached, GAMG), with Gamma (SPD) for 'mixed'. Random
 numbers are keyed by (seed, 8 * sample + stream, global particle or contact
@@ -40,7 +48,7 @@ from .errors import ConvergenceError, InputError
 from .noise import normal_forces
 from .operators import Destroyable, cg_solver, compatibility_matrix
 
-__all__ = ["ExactSampler", "COMMUTING_MODELS", "PREFIX"]
+__all__ = ["ExactSampler", "COMMUTING_MODELS", "PREFIX", "inverse_sqrt"]
 
 COMMUTING_MODELS = ("stokes", "normal", "mixed")
 PREFIX = "granmpi_sampler_"
@@ -65,6 +73,12 @@ class ExactSampler(Destroyable):
             raise InputError(f"B must be non-negative and finite, got {B!r}")
         if not 0 < rtol < 1:
             raise InputError(f"the CG tolerance must lie in (0, 1), got {rtol!r}")
+        self.stressed = bool(H.getAttr("granmpi_stressed"))
+        if self.stressed and damping.model != "stokes":
+            raise InputError(f"exact sampling with the stressed Hessian needs Gamma to commute "
+                             f"with it: only the stokes model does, the {damping.model} model's "
+                             "normal dashpots (eta_n/k) H do not; use granmpi md "
+                             "--hessian-model stressed")
         self.packing, self.H, self.damping = packing, H, damping
         self.model, self.B, self.seed, self.rtol = damping.model, float(B), int(seed), rtol
         self.mass = packing.attrs["mass"]
@@ -77,7 +91,7 @@ class ExactSampler(Destroyable):
         self._x, self._y = H.createVecs()
         self._z = self.A.createVecLeft()  # contacts
         self.iterations = []
-        self._hksp = cg_solver(H, PREFIX + "hessian_", rtol)
+        self._hksp = None if self.stressed else cg_solver(H, PREFIX + "hessian_", rtol)
         self._gamma = self._gksp = None
         if self.model == "mixed":
             self._gamma = H.duplicate(copy=True)
@@ -129,7 +143,13 @@ class ExactSampler(Destroyable):
         """Fill u and v with steady-state sample ``index`` (collective)."""
         B, m, k = self.B, self.mass, self.k
         x, y, u, v = self._x, self._y, self.u, self.v
-        if self.model == "stokes":
+        if self.model == "stokes" and self.stressed:
+            self._particles(index, 0, v)
+            v.scale(math.sqrt(B / (m * self.eta_s)))
+            self._particles(index, 1, x, project=True)
+            self.iterations.append(inverse_sqrt(self.H, x, u, self.rtol))
+            u.scale(math.sqrt(B / self.eta_s))
+        elif self.model == "stokes":
             self._particles(index, 0, v)
             v.scale(math.sqrt(B / (m * self.eta_s)))
             self._at_z(index, 1, x)
@@ -158,3 +178,75 @@ class ExactSampler(Destroyable):
             self._solve(self._hksp, y, u, "H")
             u.scale(math.sqrt(B))
 
+
+
+def _mean_free(comm, a, n_total):
+    """a (3 n_own,) less its mean per component over all ranks (in place)."""
+    rows = a.reshape(-1, 3)
+    rows -= np.array(comm.allreduce(rows.sum(axis=0))) / n_total
+
+
+def inverse_sqrt(K, rhs, out, rtol=1e-10, max_it=None):
+    """out = K^(-1/2) rhs on the complement of the translations, by Lanczos (collective).
+
+    ``K`` symmetric, positive definite on that complement; ``rhs`` is made
+    mean-free first. Full reorthogonalisation (twice, classical Gram-Schmidt)
+    against the Lanczos vectors and the translations; stops when two
+    approximations five iterations apart differ by less than ``rtol`` of the
+    result. Returns the number of iterations; ConvergenceError after
+    ``max_it`` (default 3N).
+    """
+    comm = K.getComm().tompi4py()
+    n_total = K.getSize()[0] // 3
+    max_it = max_it or K.getSize()[0]
+    dot = lambda x, y: comm.allreduce(float(x @ y))
+    b = rhs.getArray(readonly=True).copy()
+    _mean_free(comm, b, n_total)
+    beta0 = math.sqrt(dot(b, b))
+    if beta0 == 0.0:
+        out.set(0.0)
+        return 0
+    x_in, y_out = K.createVecs()
+    basis = [b / beta0]
+    alphas, betas = [], []
+    previous, result = None, None
+    try:
+        for it in range(1, max_it + 1):
+            x_in.setArray(basis[-1])
+            K.mult(x_in, y_out)
+            w = y_out.getArray(readonly=True).copy()
+            alphas.append(dot(w, basis[-1]))
+            q = np.array(basis)
+            for _ in range(2):
+                local = q @ w
+                coef = np.empty_like(local)
+                comm.Allreduce(local, coef)
+                w -= coef @ q
+                _mean_free(comm, w, n_total)
+            beta = math.sqrt(dot(w, w))
+            done = beta <= 1e-14 * abs(alphas[0]) or it == max_it
+            if it % 5 == 0 or done:
+                t = np.diag(alphas) + np.diag(betas, 1) + np.diag(betas, -1)
+                lam, vec = np.linalg.eigh(t)
+                if lam.min() <= 0:
+                    raise ConvergenceError("inverse_sqrt: K is not positive definite on the "
+                                           "complement of the translations")
+                coef = beta0 * vec @ (vec[0] / np.sqrt(lam))
+                result = coef @ q
+                if previous is not None:
+                    change = math.sqrt(dot(result - previous, result - previous))
+                    if change <= rtol * math.sqrt(dot(result, result)):
+                        break
+                previous = result
+                if done and beta <= 1e-14 * abs(alphas[0]):
+                    break
+                if done:
+                    raise ConvergenceError(f"inverse_sqrt: Lanczos did not converge to {rtol:g} "
+                                           f"in {max_it} iterations")
+            betas.append(beta)
+            basis.append(w / beta)
+    finally:
+        x_in.destroy()
+        y_out.destroy()
+    out.setArray(result)
+    return it

@@ -242,10 +242,16 @@ def test_bad_damping_input_raises(packing, hessian, kwargs, words):
         assert word in str(info.value)
 
 
-def test_normal_damping_refuses_the_stressed_hessian(packing):
+@pytest.mark.parametrize("model", ["normal", "mixed"])
+def test_normal_dashpots_with_the_stressed_hessian_are_a_separate_matrix(packing, ref, model):
+    # with the stressed K, Gamma is still eta_s I + (eta_n/k) H (unstressed H), held apart
     with destroying(assemble_hessian(packing, stressed=True)) as k:
-        with pytest.raises(InputError, match="unstressed"):
-            damping_operator("normal", k, packing)
+        with damping_operator(model, k, packing, eta_s=ETA_S, eta_n=ETA_N) as damping:
+            assert damping.matrix is not None and damping.hessian_factor == 0.0
+            eta_s = ETA_S if model == "mixed" else 0.0
+            assert damping.scale == eta_s
+            expected = ETA_N / ref["k"] * ref["H"]
+            assert np.abs(to_dense(damping.matrix) - expected).max() < 1e-13
 
 
 # ------------------------------------------------------------- types and helpers
