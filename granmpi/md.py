@@ -348,7 +348,8 @@ class _Run(_RunBase):
     def _observers(self):
         c = self.config
         return Observers(self.comm, self.packing, self.vectors, c.observe, c.q_max,
-                         c.sv_shells, c.sv_per_bin, (c.sample_every, c.sv_every, c.psi_every))
+                         c.sv_shells, c.sv_per_bin, (c.sample_every, c.sv_every, c.psi_every),
+                         potential=self.H if c.hessian_model == "stressed" else None)
 
     # -- the loop
 

@@ -578,13 +578,19 @@ class Observers(Destroyable):
     intervals (in ticks: steps for md, samples for exact sampling) of
     (modes/energy/contact check, S_v, Psi). The contact check runs whatever is
     asked. The same code path serves ``granmpi md`` and ``granmpi sample``, so
-    both write the same datasets (:meth:`summary`).
+    both write the same datasets (:meth:`summary`). ``potential``: None (the
+    potential energy is the unstressed ``k |A u|^2 / 2``), or the Mat of the
+    dynamics (the stressed K), whose ``u . K u / 2`` it then is (one product
+    per sample).
     """
 
-    OWNED = ("align", "strain")
+    OWNED = ("align", "strain", "_ku")
 
-    def __init__(self, comm, packing, vectors, observe, q_max, shells, per_bin, every):
+    def __init__(self, comm, packing, vectors, observe, q_max, shells, per_bin, every,
+                 potential=None):
         self.comm, self.packing, self.n = comm, packing, packing.n
+        self.potential_op = potential
+        self._ku = potential.createVecLeft() if potential is not None else None
         self.mass = packing.attrs["mass"]
         self.every = tuple(int(e) for e in every)
         want = set(observe)
@@ -621,7 +627,12 @@ class Observers(Destroyable):
                 self.blocks["kinetic_energy"].add(self.modes.sample(va))
             if "energy" in self.blocks:
                 kinetic = 0.5 * self.mass * float(exact_sum(self.comm, va * va)[0]) / self.n
-                self.blocks["energy"].add(np.array([kinetic, strain["potential"]]))
+                potential = strain["potential"]
+                if self.potential_op is not None:
+                    self.potential_op.mult(u, self._ku)
+                    terms = u.getArray(readonly=True) * self._ku.getArray(readonly=True)
+                    potential = 0.5 * float(exact_sum(self.comm, terms)[0]) / self.n
+                self.blocks["energy"].add(np.array([kinetic, potential]))
         if self.sv is not None and tick % self.every[1] == 0:
             self.blocks["sv"].add(self.sv.sample(va))
         if self.align is not None and tick % self.every[2] == 0:

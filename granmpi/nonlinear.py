@@ -1,0 +1,612 @@
+"""The full equation of motion (paper eq. 1), integrated with DPD-VV.
+
+    m r_i'' = F^C_i + F^D_i + F^R_i
+
+- F^C: harmonic contact forces at the current positions, ``k (sigma - r_ij)
+  n_ij`` for every pair with ``r_ij < sigma``; contacts open (no force, no
+  damping once ``r_ij >= sigma``) and new ones form;
+- F^D: Stokes drag ``-eta_s v_i`` ('stokes', 'mixed') and the normal dashpots
+  ``-eta_n sum_j n_ij n_ij^T (v_i - v_j)`` over the current contacts with the
+  current normals ('normal', 'mixed', 'tangential'), plus the tangential
+  dashpots ``-eta_t sum_j (I - n_ij n_ij^T) (v_i - v_j)`` ('tangential');
+- F^R: the random numbers of the linear run with the same seed
+  (``noise.normal_forces(seed, step, gid)`` times ``sqrt(2 B / dt)``, the
+  same draw indices as :class:`granmpi.dynamics.Integrator`), with the same
+  mean removal where the translations are undamped, so a linear and a
+  nonlinear run differ only in the model.
+
+DPD-VV exactly as the linear integrator, h = dt / (2 m):
+1. v += h (F^C + F^D + F^R); 2. u += dt v; 3. F^C(u), new F^R, F^D(u, v);
+4. v += h (F^C + F^D + F^R); 5. F^D(u, v) again (used by the next step).
+The state is the displacement u = r - R from the inherent structure R (the
+packing) and v, both PETSc Vecs in the layout of the Hessian (particle i at
+rows 3i..3i+2 on the rank that owns it in the packing), so every observer of
+``granmpi md`` reads them unchanged.
+
+Distribution. Ownership stays that of the packing (particles move by small
+fractions of sigma about R, so the domains stay compact). Ghosts within
+sigma + skin come through a :class:`~granmpi.decomposition.Halo`, the pairs
+within that cutoff from :func:`granmpi.kernels.pair_list` (sorted by global
+indices), both rebuilt when some particle has moved more than half the skin
+since the last build (a global maximum, so the same decision on every rank).
+A pair's separation is ``c_ab + (u_a - u_b)`` with ``c_ab = R_a - R_b +
+shift`` fixed at the build (shift the periodic image): it depends on the
+pair and u only, not on when the list was built, so a run continues bitwise
+after a restore; forces are summed per particle in pair order (the order of
+the partners' global indices), so they are bitwise the same on any number of
+ranks. The trajectory differs between rank counts only by the rounding of
+the mean removal (see :mod:`granmpi.dynamics`).
+
+The pair loop (:func:`contact_forces`) is compiled with numba when available,
+with a numpy twin performing the same floating-point operations in the same
+order (``GRANMPI_JIT=0`` forces it; ``tests/test_nonlinear.py`` checks both).
+
+Stability. dt is checked against the DPD-VV limit of the linearisation
+(computed by the md set-up from lambda_max of H and the damping); contacts
+that form add stiffness, so that limit is not a guarantee: a particle moving
+more than ``MAX_STEP_MOVE`` sigma in one step, or a non-finite state, ends
+the run with an InputError on every rank (and no results are written).
+"""
+
+import math
+
+import numpy as np
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from . import kernels
+from .decomposition import Halo, wrap
+from .dynamics import _integer, _mean_rows, _number
+from .errors import InputError
+from .md import _Run
+from .noise import normal_forces
+from .observables import BlockAverage, Observers
+from .operators import Destroyable
+from .parallel import allreduce_sum_int, exact_sum, global_max
+
+__all__ = ["NonlinearIntegrator", "NonlinearObservers", "NonlinearRun", "contact_forces",
+           "SKIN", "MAX_STEP_MOVE", "REARRANGED"]
+
+SKIN = 0.2            # sigma: pair-list skin; rebuilt after a move of half of it
+MAX_STEP_MOVE = 0.05  # sigma: a larger move in one step means the run is unstable
+REARRANGED = 1e-4     # sigma: a quench farther than this from R is a rearrangement
+QUENCH_FTOL = 1e-12   # k sigma: FIRE tolerance of the final quench
+
+
+# ---------------------------------------------------------------- the pair loop
+
+def _forces_py(u, v, a, b, c, n_own, sigma, k, eta_n, eta_t, conservative, damped, fc, fd):
+    d = np.empty((len(a), 3))
+    for x in range(3):
+        d[:, x] = c[x] + (u[a, x] - u[b, x])
+    r2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
+    sigma2 = (sigma * (1.0 + 1e-14)) ** 2
+    keep = np.flatnonzero(r2 < sigma2)
+    r = np.sqrt(r2[keep])
+    inside = r < sigma
+    keep, r = keep[inside], r[inside]
+    d = d[keep]
+    inv = 1.0 / r
+    nrm = d * inv[:, None]
+    pa, pb = a[keep], b[keep]
+    # scatter in pair order: +w on a, -w on b (x - w == x + (-w) exactly)
+    idx = np.empty(2 * len(keep), dtype=np.int64)
+    idx[0::2], idx[1::2] = pa, pb
+    use = idx < n_own
+    fc[:] = 0.0
+    fd[:] = 0.0
+    if conservative:
+        s = k * (sigma - r)
+        w = nrm * s[:, None]
+        vals = np.empty((2 * len(keep), 3))
+        vals[0::2], vals[1::2] = w, -w
+        np.add.at(fc, idx[use], vals[use])
+    if damped:
+        e = v[pa] - v[pb]
+        t = nrm[:, 0] * e[:, 0] + nrm[:, 1] * e[:, 1] + nrm[:, 2] * e[:, 2]
+        tn = nrm * t[:, None]
+        g = (eta_n * t)[:, None] * nrm
+        if eta_t != 0.0:
+            g = g + eta_t * (e - tn)
+        vals = np.empty((2 * len(keep), 3))
+        vals[0::2], vals[1::2] = -g, g
+        np.add.at(fd, idx[use], vals[use])
+
+
+def _forces_body(u, v, a, b, c, n_own, sigma, k, eta_n, eta_t, conservative, damped, fc, fd):
+    sigma2 = (sigma * (1.0 + 1e-14)) ** 2
+    fc[:, :] = 0.0
+    fd[:, :] = 0.0
+    for p in range(a.shape[0]):
+        i, j = a[p], b[p]
+        d0 = c[0, p] + (u[i, 0] - u[j, 0])
+        d1 = c[1, p] + (u[i, 1] - u[j, 1])
+        d2 = c[2, p] + (u[i, 2] - u[j, 2])
+        r2 = d0 * d0 + d1 * d1 + d2 * d2
+        if r2 >= sigma2:
+            continue
+        r = np.sqrt(r2)
+        if r >= sigma:
+            continue
+        inv = 1.0 / r
+        n0, n1, n2 = d0 * inv, d1 * inv, d2 * inv
+        if conservative:
+            s = k * (sigma - r)
+            w0, w1, w2 = n0 * s, n1 * s, n2 * s
+            if i < n_own:
+                fc[i, 0] += w0
+                fc[i, 1] += w1
+                fc[i, 2] += w2
+            if j < n_own:
+                fc[j, 0] -= w0
+                fc[j, 1] -= w1
+                fc[j, 2] -= w2
+        if damped:
+            e0, e1, e2 = v[i, 0] - v[j, 0], v[i, 1] - v[j, 1], v[i, 2] - v[j, 2]
+            t = n0 * e0 + n1 * e1 + n2 * e2
+            et = eta_n * t
+            g0, g1, g2 = et * n0, et * n1, et * n2
+            if eta_t != 0.0:
+                g0 = g0 + eta_t * (e0 - n0 * t)
+                g1 = g1 + eta_t * (e1 - n1 * t)
+                g2 = g2 + eta_t * (e2 - n2 * t)
+            if i < n_own:
+                fd[i, 0] -= g0
+                fd[i, 1] -= g1
+                fd[i, 2] -= g2
+            if j < n_own:
+                fd[j, 0] += g0
+                fd[j, 1] += g1
+                fd[j, 2] += g2
+
+
+_forces_jit = kernels._compiled(_forces_body)
+
+
+def contact_forces(u, v, a, b, c, n_own, sigma, k, eta_n, eta_t, conservative, damped, fc, fd,
+                   jit=None):
+    """Contact forces on the owned particles into fc and the contact damping into fd.
+
+    ``u``, ``v`` (n_local, 3): displacements and velocities, own rows then
+    ghosts; pairs (a, b) local indices, ``c`` (3, P) their reference
+    separations with the image shift, so ``d = c + u_a - u_b``; only pairs
+    with ``|d| < sigma`` act: ``fc_a += k (sigma - r) n``, ``fd_a -= eta_n n
+    (n . (v_a - v_b)) + eta_t (I - n n^T)(v_a - v_b)``, the opposite on b,
+    for the partners that are owned (index < n_own). ``conservative`` and
+    ``damped`` select what is computed; the other array is left at zero.
+    ``jit``: None uses the compiled loop when numba is there; False the twin.
+    """
+    args = (u, v, a, b, c, int(n_own), float(sigma), float(k), float(eta_n), float(eta_t),
+            bool(conservative), bool(damped), fc, fd)
+    if (kernels.JIT if jit is None else jit) and kernels.JIT:
+        _forces_jit(*args)
+    else:
+        _forces_py(*args)
+
+
+# ---------------------------------------------------------------- the integrator
+
+class NonlinearIntegrator(Destroyable):
+    """DPD-VV for eq. 1 around the packing's inherent structure, from u = v = 0 (collective).
+
+    ``model`` one of stokes, normal, mixed, tangential; the coefficients it
+    does not use are ignored. ``remove_mean_force``: None removes the mean
+    random force where the translations are undamped (every model but Stokes
+    drag), as the linear integrator. ``limit``: the DPD-VV limit of the
+    linearisation, a dt above it is refused. The interface is that of
+    :class:`granmpi.dynamics.Integrator` (u, v, step, step_count, state,
+    restore, random_force, products_per_step, remove_mean_force), so
+    ``granmpi md``'s loop, checkpoints and observers drive it unchanged.
+    """
+
+    OWNED = ("u", "v")
+
+    def __init__(self, packing, model, dt, B, seed, eta_s=0.158, eta_n=0.158, eta_t=0.0,
+                 remove_mean_force=None, limit=math.inf, skin=SKIN):
+        p = packing
+        self.comm = comm = p.comm
+        self.packing = p
+        self.mass = _number("mass", p.attrs["mass"])
+        self.k, self.sigma = float(p.attrs["spring_constant"]), float(p.attrs["diameter"])
+        self.dt = _number("dt", dt)
+        self.B = _number("B", B, positive=False)
+        self.seed = _integer("seed", seed, 0, 2**64)
+        self.limit = _number("limit", limit, allow_inf=True)
+        if self.dt > self.limit:
+            raise InputError(f"dt = {self.dt:.6g} is above the stability limit {self.limit:.6g} "
+                             f"of DPD-VV for the linearisation of this packing with the {model} "
+                             f"damping: use dt <= {self.limit!r}")
+        if model not in ("stokes", "normal", "mixed", "tangential"):
+            raise InputError(f"unknown damping model {model!r}")
+        self.model = model
+        self.eta_s = float(eta_s) if model in ("stokes", "mixed") else 0.0
+        self.eta_n = float(eta_n) if model != "stokes" else 0.0
+        self.eta_t = float(eta_t) if model == "tangential" else 0.0
+        self.damped = model != "stokes"  # pair dashpots
+        if remove_mean_force is None:
+            remove_mean_force = self.eta_s == 0.0
+        self.remove_mean_force = bool(remove_mean_force)
+        self.skin = float(skin)
+        if not 0 < self.skin < 0.5 * float(np.min(p.box)) - self.sigma:
+            raise InputError(f"the pair-list cutoff sigma + skin = {self.sigma + self.skin:g} must "
+                             f"stay below half the box ({0.5 * float(np.min(p.box)):g})")
+        self.n_own = n_own = len(p.positions)
+        self.n_total = p.n
+        self.R = np.ascontiguousarray(p.positions, dtype=np.float64)
+        self.gid = np.arange(p.offset, p.offset + n_own, dtype=np.int64)
+        self._h = self.dt / (2.0 * self.mass)
+        self._amplitude = math.sqrt(2.0 * self.B / self.dt)
+        self.products_per_step = 2 if self.damped else 1  # passes over the pairs
+        self._uf, self._vf = np.zeros(3 * n_own), np.zeros(3 * n_own)
+        self.u_a, self.v_a = self._uf.reshape(-1, 3), self._vf.reshape(-1, 3)
+        size = (3 * n_own, 3 * self.n_total)
+        self.u = PETSc.Vec().createWithArray(self._uf, size=size, comm=comm)
+        self.v = PETSc.Vec().createWithArray(self._vf, size=size, comm=comm)
+        self.fc, self.fd, self.fr, self._scratch = (np.zeros((n_own, 3)) for _ in range(4))
+        self.rebuilds = 0
+        self.step_count = 0
+        self._ref_keys = self._reference_keys()
+        self._build()
+        self._draw(0)
+        self._forces(conservative=True)
+
+    # -- pairs and ghosts
+
+    def _reference_keys(self):
+        c = np.asarray(self.packing.contacts, dtype=np.int64).reshape(-1, 2)
+        keys = c[:, 0] * self.n_total + c[:, 1]
+        return np.sort(keys)
+
+    def _build(self):
+        """Ghosts and the pair list within sigma + skin of the current positions."""
+        box, n_own = self.packing.box, self.n_own
+        x = self.R + self.u_a  # R need not be wrapped: shifts from these, not wrapped ones
+        cutoff = self.sigma + self.skin
+        self.halo = Halo(self.comm, wrap(x, box), box, cutoff)
+        gid_l = np.concatenate([self.gid, self.halo.exchange(self.gid)])
+        xl = np.concatenate([x, self.halo.exchange(x)])
+        Rl = np.concatenate([self.R, self.halo.exchange(self.R)])
+        a, b = kernels.pair_list(wrap(xl, box), gid_l, n_own, box, cutoff)
+        shift = -box * np.rint((xl[a] - xl[b]) / box)
+        self.c = np.ascontiguousarray(((Rl[a] - Rl[b]) + shift).T)
+        self.a, self.b = a, b
+        self.gid_a, self.gid_b = gid_l[a], gid_l[b]
+        self.u_built = self.u_a.copy()
+        n_local = len(xl)
+        self.u_l, self.v_l = np.zeros((n_local, 3)), np.zeros((n_local, 3))
+        # pairs counted on this rank (first partner owned), and the reference contacts among them
+        self.counted = a < n_own
+        keys = self.gid_a * self.n_total + self.gid_b
+        self.is_reference = np.zeros(len(a), dtype=bool)
+        pos = np.searchsorted(self._ref_keys, keys)
+        hit = (pos < len(self._ref_keys)) & self.counted
+        hit[hit] = self._ref_keys[pos[hit]] == keys[hit]
+        self.is_reference = hit
+        # for each reference contact (in sorted key order) its pair, or -1 if not listed
+        order = np.flatnonzero(hit)
+        self.ref_pair = np.full(len(self._ref_keys), -1, dtype=np.int64)
+        self.ref_pair[np.searchsorted(self._ref_keys, keys[order])] = order
+        self.rebuilds += 1
+
+    def _locals(self, with_u=True, with_v=True):
+        n_own = self.n_own
+        if with_u:
+            self.u_l[:n_own] = self.u_a
+            self.u_l[n_own:] = self.halo.exchange(self.u_a)
+        if with_v:
+            self.v_l[:n_own] = self.v_a
+            self.v_l[n_own:] = self.halo.exchange(self.v_a)
+
+    def _forces(self, conservative):
+        """F^C (if ``conservative``) and F^D at the current u, v (collective)."""
+        self._locals(with_u=conservative, with_v=self.damped)
+        if conservative or self.damped:
+            fc = self.fc if conservative else self._scratch
+            contact_forces(self.u_l, self.v_l, self.a, self.b, self.c, self.n_own, self.sigma,
+                           self.k, self.eta_n, self.eta_t, conservative, self.damped, fc,
+                           self.fd)
+        else:
+            self.fd[:] = 0.0
+        if self.eta_s:
+            self.fd -= self.eta_s * self.v_a
+
+    def _draw(self, step):
+        z = normal_forces(self.seed, step, self.gid)
+        if self.remove_mean_force:
+            mean = _mean_rows(self.comm, z, self.n_total)
+            for a in range(3):
+                z[:, a] -= mean[a]
+        np.multiply(z, self._amplitude, out=self.fr)
+
+    # -- the step
+
+    def _kick(self):
+        self.v_a += self._h * ((self.fc + self.fd) + self.fr)
+
+    def step(self):
+        """One DPD-VV step of eq. 1 (collective)."""
+        if self.step_count + 1 >= 2**63:
+            raise InputError("the step counter would pass 2**63")
+        self._kick()                                   # 1
+        self.u_a += self.dt * self.v_a                 # 2
+        self.step_count += 1
+        self._check_and_rebuild()
+        self._draw(self.step_count)                    # 3
+        self._forces(conservative=True)
+        self._kick()                                   # 4
+        self._forces(conservative=False)               # 5
+        self.u.stateIncrease()
+        self.v.stateIncrease()
+
+    def _check_and_rebuild(self):
+        moved = self.u_a - self.u_built
+        m2 = float(np.max((moved * moved).sum(axis=1), initial=0.0))
+        v2 = float(np.max((self.v_a * self.v_a).sum(axis=1), initial=0.0))
+        finite = 0.0 if np.all(np.isfinite(self.v_a)) else math.inf
+        top = global_max(self.comm, [m2, v2, finite])
+        step_move = math.sqrt(top[1]) * self.dt
+        if not (math.isfinite(top[0]) and math.isfinite(top[2])
+                and step_move <= MAX_STEP_MOVE * self.sigma):
+            raise InputError(
+                f"the nonlinear run became unstable at step {self.step_count}: a particle moved "
+                f"{step_move:.3g} sigma in one step (more than {MAX_STEP_MOVE:g}); use a smaller "
+                f"dt (now {self.dt:g}; DPD-VV limit of the linearisation {self.limit:.4g}) or a "
+                f"smaller B (now {self.B:g})")
+        if top[0] > (0.5 * self.skin) ** 2:
+            self._build()
+
+    def run(self, n_steps, callback=None):
+        for _ in range(_integer("n_steps", n_steps, 0, 2**63)):
+            self.step()
+            if callback is not None:
+                callback(self.step_count, self.u, self.v)
+
+    # -- what observers need
+
+    def pair_geometry(self):
+        """(distances r (P,), separations d (P, 3)) of the listed pairs at the current u."""
+        self._locals(with_u=True, with_v=False)
+        d = self.c.T + (self.u_l[self.a] - self.u_l[self.b])
+        return np.sqrt((d * d).sum(axis=1)), d
+
+    def potential_energy(self, r=None):
+        """Total harmonic energy (rank-independent exact sum over the pairs counted here)."""
+        if r is None:
+            r, _ = self.pair_geometry()
+        s = np.where(self.counted & (r < self.sigma), self.sigma - r, 0.0)
+        return 0.5 * self.k * float(exact_sum(self.comm, s * s)[0])
+
+    def ghost_velocities(self):
+        self._locals(with_u=False, with_v=True)
+        return self.v_l
+
+    # -- checkpoints
+
+    def random_force(self):
+        return self.fr.ravel().copy()
+
+    def state(self):
+        return dict(u=self._uf.copy(), v=self._vf.copy(), f_r=self.random_force(),
+                    step=self.step_count)
+
+    def restore(self, state):
+        """Continue from a state (u, v, step and optional f_r; collective)."""
+        size = 3 * self.n_own
+        arrays, ok = {}, True
+        for key in ("u", "v", "f_r"):
+            value = state.get(key)
+            if value is None:
+                ok &= key == "f_r"
+                continue
+            value = np.asarray(value, dtype=np.float64).ravel()
+            ok &= len(value) == size and bool(np.all(np.isfinite(value)))
+            arrays[key] = value
+        if not self.comm.allreduce(int(ok), op=MPI.MIN):
+            raise InputError(f"a state needs finite u and v of 3 n_own = {size} entries on "
+                             "every rank")
+        step = _integer("step", state.get("step"), 0, 2**63)
+        if self.remove_mean_force:
+            rows = arrays["v"].reshape(-1, 3)
+            total = np.array(self.comm.allreduce(rows.sum(axis=0)))
+            scale = self.comm.allreduce(float(np.abs(rows).sum()))
+            if np.abs(total).max() > 1e-9 * max(scale, 1e-300):
+                raise InputError("the total momentum of the state is not zero, but the mean "
+                                 "random force is removed")
+        self._uf[:] = arrays["u"]
+        self._vf[:] = arrays["v"]
+        self.step_count = step
+        self._build()
+        if "f_r" in arrays:
+            self.fr[:] = arrays["f_r"].reshape(-1, 3)
+        else:
+            self._draw(step)
+        self._forces(conservative=True)
+        self.u.stateIncrease()
+        self.v.stateIncrease()
+
+
+# ---------------------------------------------------------------- observers
+
+class NonlinearObservers(Observers):
+    """md's observers on the nonlinear state, and what only the nonlinear run has (collective).
+
+    K_l on the stored modes, S_v(q) with the reference positions R, Psi_i over
+    the reference contacts are md's (:class:`~granmpi.observables.Observers`);
+    the potential energy is the harmonic energy at the current positions
+    less that of R; also Psi over the current contacts (``psi_current``), the
+    fraction of reference contacts open (``r >= sigma``), new contacts (in
+    contact now, not in R) per reference contact, and the rms displacement
+    from R. ``contacts_opened_fraction`` and ``contacts_open_fraction_mean``
+    keep md's names but count real openings.
+    """
+
+    NL = ("nl_energy", "nl_open", "nl_new", "nl_rms", "nl_psi_current")
+
+    def __init__(self, comm, packing, vectors, observe, q_max, shells, per_bin, every, integ):
+        self.integ = integ
+        self.want_energy = "energy" in observe
+        super().__init__(comm, packing, vectors, tuple(o for o in observe if o != "energy"),
+                         q_max, shells, per_bin, every)
+        for name in ("nl_open", "nl_new", "nl_rms"):
+            self.blocks[name] = BlockAverage(())
+        if self.want_energy:
+            self.blocks["nl_energy"] = BlockAverage((2,))
+        if self.align is not None:
+            self.blocks["nl_psi_current"] = BlockAverage(())
+        self.e_ref = integ.potential_energy()
+        self.ref_ever_opened = np.zeros(len(integ._ref_keys), dtype=bool)
+        self.max_new = 0
+        self.psi_current_sum = np.zeros(len(packing.positions))
+
+    def sample(self, u, v, tick):
+        super().sample(u, v, tick)
+        it = self.integ
+        if tick % self.every[0] == 0:
+            r, _ = it.pair_geometry()
+            touching = r < it.sigma
+            closed = np.zeros(len(it.ref_pair), dtype=bool)
+            listed = it.ref_pair >= 0
+            closed[listed] = touching[it.ref_pair[listed]]
+            self.ref_ever_opened |= ~closed
+            n_ref = max(self.packing.n_contacts, 1)
+            n_open = allreduce_sum_int(self.comm, int((~closed).sum()))
+            n_new = allreduce_sum_int(self.comm, int((touching & it.counted
+                                                      & ~it.is_reference).sum()))
+            self.max_new = max(self.max_new, n_new)
+            self.blocks["nl_open"].add(np.array(n_open / n_ref))
+            self.blocks["nl_new"].add(np.array(n_new / n_ref))
+            ua = it.u_a
+            self.blocks["nl_rms"].add(np.array(math.sqrt(
+                float(exact_sum(self.comm, (ua * ua).ravel())[0]) / self.n)))
+            if self.want_energy:
+                va = it.v_a
+                kinetic = 0.5 * self.mass * float(exact_sum(self.comm, va.ravel() ** 2)[0]) / self.n
+                potential = (it.potential_energy(r) - self.e_ref) / self.n
+                self.blocks["nl_energy"].add(np.array([kinetic, potential]))
+        if self.align is not None and tick % self.every[2] == 0:
+            psi = self.current_psi()
+            self.psi_current_sum += psi
+            self.blocks["nl_psi_current"].add(
+                np.array(float(exact_sum(self.comm, psi)[0]) / self.n))
+
+    def current_psi(self):
+        """Psi_i over the contacts at the current positions (n_own,)."""
+        it = self.integ
+        r, _ = it.pair_geometry()
+        vl = it.ghost_velocities()
+        norm = np.sqrt((vl * vl).sum(axis=1))
+        vhat = np.zeros_like(vl)
+        moving = norm > 0
+        vhat[moving] = vl[moving] / norm[moving, None]
+        on = np.flatnonzero(r < it.sigma)
+        a, b = it.a[on], it.b[on]
+        dots = (vhat[a] * vhat[b]).sum(axis=1)
+        total = np.zeros(it.n_own)
+        count = np.zeros(it.n_own)
+        for ends in (a, b):
+            own = ends < it.n_own
+            np.add.at(total, ends[own], dots[own])
+            np.add.at(count, ends[own], 1.0)
+        return np.divide(total, count, out=np.zeros_like(total), where=count > 0)
+
+    # -- checkpoints
+
+    def state(self):
+        data, rows = super().state()
+        data["observers/nl_max_new"] = np.int64(self.max_new)
+        rows["ref_ever_opened"] = (self.ref_ever_opened.astype(np.uint8), self.packing.n_contacts)
+        rows["psi_current_sum"] = (self.psi_current_sum, self.packing.n)
+        return data, rows
+
+    def read_rows(self, group):
+        out = super().read_rows(group)
+        p = self.packing
+        c0 = self.comm.exscan(len(p.contacts)) or 0
+        out["ref_ever_opened"] = group["ref_ever_opened"][c0:c0 + len(p.contacts)]
+        out["psi_current_sum"] = group["psi_current_sum"][p.offset:p.offset + len(p.positions)]
+        return out
+
+    def restore(self, data, rows):
+        super().restore(data, rows)
+        self.max_new = int(data["observers/nl_max_new"])
+        self.ref_ever_opened = np.asarray(rows["ref_ever_opened"]).astype(bool)
+        self.psi_current_sum = np.asarray(rows["psi_current_sum"], dtype=np.float64).copy()
+
+    # -- results
+
+    def summary(self):
+        mine = {name: self.blocks.pop(name) for name in self.NL if name in self.blocks}
+        try:
+            data, attrs, rows = super().summary()
+        finally:
+            self.blocks.update(mine)
+        res = {name: block.result() for name, block in mine.items() if block.count}
+        if "nl_energy" in res:
+            for i, what in enumerate(("kinetic", "potential")):
+                attrs[f"{what}_energy_per_particle"] = float(res["nl_energy"]["mean"][i])
+                attrs[f"{what}_energy_per_particle_err"] = float(res["nl_energy"]["err"][i])
+        for name, key in (("nl_open", "contacts_open_fraction_mean"),
+                          ("nl_new", "new_contacts_per_contact"),
+                          ("nl_rms", "rms_displacement"), ("nl_psi_current", "psi_current_mean")):
+            if name in mine:
+                attrs[key] = float(res[name]["mean"]) if name in res else float("nan")
+                attrs[f"{key}_err"] = float(res[name]["err"]) if name in res else float("nan")
+        attrs["contacts_opened_fraction"] = allreduce_sum_int(
+            self.comm, int(self.ref_ever_opened.sum())) / max(self.packing.n_contacts, 1)
+        attrs["linear_contacts_opened_fraction"] = self.strain.opened_fraction()
+        attrs["max_new_contacts"] = int(self.max_new)
+        attrs["pair_list_rebuilds"] = int(self.integ.rebuilds)
+        if self.align is not None:
+            rows["psi_current"] = (self.psi_current_sum / max(int(self.counts[1]), 1), self.n)
+        attrs.update(quench(self.integ))
+        return data, attrs, rows
+
+    @staticmethod
+    def warn_if_open(logger, attrs, threshold, B):
+        """Open contacts are part of the model here: nothing to warn about."""
+
+
+def quench(integ, ftol=QUENCH_FTOL):
+    """FIRE-minimise the current configuration; compare the minimum with R (collective).
+
+    Returns dict(quench_max_displacement, quench_rms_displacement,
+    rearranged): displacements (minimum image, less their mean) of the
+    quenched positions from R, and whether the largest exceeds ``REARRANGED``.
+    """
+    from .minimize import fire
+
+    p = integ.packing
+    x = integ.R + integ.u_a
+    result = fire(integ.comm, integ.gid, x, p.box, ftol, sigma=integ.sigma, k=integ.k,
+                  mass=integ.mass)
+    d = result.x - integ.R
+    d -= p.box * np.rint(d / p.box)
+    d -= np.array(integ.comm.allreduce(d.sum(axis=0))) / p.n
+    d2 = (d * d).sum(axis=1)
+    top = float(global_max(integ.comm, [float(d2.max(initial=0.0))])[0])
+    rms = math.sqrt(float(exact_sum(integ.comm, d2)[0]) / p.n)
+    return dict(quench_max_displacement=math.sqrt(top), quench_rms_displacement=rms,
+                rearranged=bool(math.sqrt(top) > REARRANGED),
+                quench_iterations=int(result.iterations))
+
+
+# ---------------------------------------------------------------- the run
+
+class NonlinearRun(_Run):
+    """``granmpi md --dynamics nonlinear``: md's set-up, loop, checkpoints and results
+    (``/results/<model>/nonlinear``) with :class:`NonlinearIntegrator` and
+    :class:`NonlinearObservers` (collective)."""
+
+    KIND = "nonlinear"
+
+    def _integrator(self, limit):
+        c = self.config
+        return NonlinearIntegrator(self.packing, c.model, c.dt, c.B, c.seed, eta_s=c.eta_s,
+                                   eta_n=c.eta_n, eta_t=c.eta_t,
+                                   remove_mean_force=c.remove_mean_force, limit=limit)
+
+    def _observers(self):
+        c = self.config
+        return NonlinearObservers(self.comm, self.packing, self.vectors, c.observe, c.q_max,
+                                  c.sv_shells, c.sv_per_bin,
+                                  (c.sample_every, c.sv_every, c.psi_every), self.integ)

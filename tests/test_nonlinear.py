@@ -1,0 +1,384 @@
+"""The full equation of motion (``granmpi md --dynamics nonlinear``) against references
+written here.
+
+References: O(N^2) brute-force contact forces and dashpots of the gathered
+positions and velocities; a pure-numpy DPD-VV of eq. 1 on whole arrays with
+the same counter-based noise (``noise.normal_forces``); the dense stressed
+Hessian K (brute-force contacts) for the B -> 0 limit; the Maxwell
+distribution of the velocities under Stokes drag, which holds for any
+potential. Assertions are on gathered values, the same on every rank.
+"""
+
+import os
+
+import h5py
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from granmpi import kernels
+from granmpi.cli import main
+from granmpi.dynamics import Integrator
+from granmpi.errors import InputError
+from granmpi.io import write_packing
+from granmpi.log import get_logger
+from granmpi.md import MDConfig, checkpoint_path, run_md
+from granmpi.noise import normal_forces
+from granmpi.nonlinear import NonlinearIntegrator, contact_forces
+from granmpi.operators import contact_hessian, damping_operator, destroying
+from granmpi.packing import Packing, make_packing
+
+from conftest import copy_shared, gather_rows, stored_packing
+
+COMM = MPI.COMM_WORLD
+N, SEED = 64, 3
+LOG = get_logger(COMM)
+ETA = dict(eta_s=0.3, eta_n=0.4, eta_t=0.15)
+MODELS = ("stokes", "normal", "mixed", "tangential")
+
+
+@pytest.fixture(scope="module")
+def packing():
+    return make_packing(COMM, N, 0.74, seed=SEED)
+
+
+@pytest.fixture(scope="module")
+def R(packing):
+    return gather_rows(COMM, packing.positions)
+
+
+def _coefficients(model):
+    return dict(eta_s=ETA["eta_s"] if model in ("stokes", "mixed") else 0.0,
+                eta_n=ETA["eta_n"] if model != "stokes" else 0.0,
+                eta_t=ETA["eta_t"] if model == "tangential" else 0.0)
+
+
+def _brute(x, v, box, model, sigma=1.0, k=1.0):
+    """(F^C, F^D, potential energy) by looping over all N^2 pairs in numpy."""
+    c = _coefficients(model)
+    d = x[:, None, :] - x[None, :, :]
+    d -= box * np.rint(d / box)
+    r = np.sqrt((d * d).sum(-1))
+    np.fill_diagonal(r, np.inf)
+    on = r < sigma
+    n = np.where(on[..., None], d / r[..., None], 0.0)
+    fc = (np.where(on, k * (sigma - r), 0.0)[..., None] * n).sum(axis=1)
+    dv = v[:, None, :] - v[None, :, :]
+    t = (n * dv).sum(-1)
+    per = c["eta_n"] * t[..., None] * n + c["eta_t"] * (dv - t[..., None] * n) * on[..., None]
+    fd = -c["eta_s"] * v - per.sum(axis=1)
+    energy = 0.25 * k * (np.where(on, sigma - r, 0.0) ** 2).sum()
+    return fc, fd, energy
+
+
+def _rows(packing, full):
+    lo = packing.offset
+    return full[lo:lo + len(packing.positions)]
+
+
+def _start(integ, packing, u, v, step=0):
+    integ.restore(dict(u=_rows(packing, u).ravel(), v=_rows(packing, v).ravel(), step=step))
+
+
+def _gathered(integ):
+    return gather_rows(COMM, integ.u_a), gather_rows(COMM, integ.v_a)
+
+
+def _random_state(n, scale_u, scale_v, seed=4):
+    rng = np.random.default_rng(seed)
+    u = scale_u * rng.standard_normal((n, 3))
+    v = scale_v * rng.standard_normal((n, 3))
+    return u, v - v.mean(axis=0)
+
+
+def _contact_changes(R, u, box, sigma=1.0):
+    """(reference contacts open, new contacts) of R + u against R."""
+    def touching(x):
+        d = x[:, None, :] - x[None, :, :]
+        d -= box * np.rint(d / box)
+        r = np.sqrt((d * d).sum(-1))
+        return np.triu(r < sigma, 1)
+    ref, now = touching(R), touching(R + u)
+    return int((ref & ~now).sum()), int((now & ~ref).sum())
+
+
+# ------------------------------------------------------------------ forces
+
+@pytest.mark.parametrize("model", MODELS)
+def test_forces_and_damping_against_brute_force(packing, R, model):
+    u, v = _random_state(packing.n, 0.02, 0.1)
+    opened, formed = _contact_changes(R, u, packing.box)
+    assert opened > 10 and formed > 3  # contacts open and close in this state
+    with NonlinearIntegrator(packing, model, 0.005, 0.0, 0, **ETA) as integ:
+        _start(integ, packing, u, v)
+        fc = gather_rows(COMM, integ.fc)
+        fd = gather_rows(COMM, integ.fd)
+        energy = integ.potential_energy()
+    ref_c, ref_d, ref_e = _brute(R + u, v, packing.box, model)
+    assert np.abs(fc - ref_c).max() < 1e-13 * np.abs(ref_c).max()
+    assert np.abs(fd - ref_d).max() < 1e-13 * np.abs(ref_d).max()
+    assert abs(energy - ref_e) < 1e-11 * ref_e
+
+
+def test_compiled_loop_and_numpy_twin_are_bitwise_equal(packing):
+    if not kernels.JIT:
+        pytest.skip("numba not available")
+    u, v = _random_state(packing.n, 0.03, 0.1, seed=9)
+    with NonlinearIntegrator(packing, "tangential", 0.005, 0.0, 0, **ETA) as integ:
+        _start(integ, packing, u, v)
+        integ._locals()
+        args = (integ.u_l, integ.v_l, integ.a, integ.b, integ.c, integ.n_own, 1.0, 1.3, 0.4,
+                0.15)
+        for conservative, damped in ((True, True), (True, False), (False, True)):
+            out = []
+            for jit in (True, False):
+                fc, fd = np.full((integ.n_own, 3), 7.0), np.full((integ.n_own, 3), 7.0)
+                contact_forces(*args, conservative, damped, fc, fd, jit=jit)
+                out.append((fc, fd))
+            assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
+            assert (np.abs(out[0][0]).max() > 0) == conservative
+            assert (np.abs(out[0][1]).max() > 0) == damped
+
+
+# ------------------------------------------------------------------ a numpy integrator
+
+def _numpy_dpdvv(R, u, v, box, model, dt, B, seed, n_steps, remove_mean, mass=1.0):
+    """DPD-VV of eq. 1 on whole arrays, brute-force forces, the linear run's noise keys."""
+    n = len(R)
+    amp, h = np.sqrt(2 * B / dt), dt / (2 * mass)
+
+    def f_r(j):
+        z = normal_forces(seed, j, np.arange(n))
+        return amp * (z - z.mean(axis=0) if remove_mean else z)
+
+    fc, fd, _ = _brute(R + u, v, box, model)
+    fr = f_r(0)
+    for s in range(n_steps):
+        v = v + h * (fc + fd + fr)
+        u = u + dt * v
+        fr = f_r(s + 1)
+        fc, fd, _ = _brute(R + u, v, box, model)
+        v = v + h * (fc + fd + fr)
+        fd = _brute(R + u, v, box, model)[1]
+    return u, v
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_step_for_step_against_an_independent_numpy_integrator(packing, R, model):
+    dt, B, seed, steps = 0.01, 2e-3, 17, 150
+    u0, v0 = _random_state(packing.n, 0.01, 0.05, seed=2)
+    with NonlinearIntegrator(packing, model, dt, B, seed, **ETA) as integ:
+        _start(integ, packing, u0, v0)
+        trail = []
+        integ.run(steps, callback=lambda s, u, v: trail.append(s) if s % 50 == 0 else None)
+        u, v = _gathered(integ)
+        remove = integ.remove_mean_force
+        rebuilds = integ.rebuilds
+    assert remove == (model != "stokes" and model != "mixed")
+    ref_u, ref_v = _numpy_dpdvv(R, u0, v0, packing.box, model, dt, B, seed, steps, remove)
+    assert np.abs(u - ref_u).max() < 1e-10 * np.abs(ref_u).max()
+    assert np.abs(v - ref_v).max() < 1e-10 * np.abs(ref_v).max()
+    opened, formed = _contact_changes(R, ref_u, packing.box)
+    assert opened > 0 and formed > 0, (opened, formed)
+    assert rebuilds >= 2 and trail == [50, 100, 150]
+
+
+# ------------------------------------------------------------------ conservation
+
+def test_energy_conserved_to_second_order_without_noise_and_damping(packing, R):
+    # contacts open and form (a hot start), and E fluctuates as dt^2
+    u0, v0 = _random_state(packing.n, 0.0, 0.05, seed=6)
+    drift = []
+    for dt, steps in ((0.02, 5000), (0.01, 10_000)):
+        with NonlinearIntegrator(packing, "stokes", dt, 0.0, 0, eta_s=0.0) as integ:
+            _start(integ, packing, u0, v0)
+            energies = []
+
+            def record(s, u, v):
+                if s % 50 == 0:
+                    uu, vv = _gathered(integ)
+                    energies.append(0.5 * (vv * vv).sum() + _brute(R + uu, vv, packing.box,
+                                                                   "stokes")[2])
+            integ.run(steps, callback=record)
+            uu, vv = _gathered(integ)
+        e = np.array(energies)
+        k0 = 0.5 * (v0 * v0).sum()
+        e0 = k0 + _brute(R, v0, packing.box, "stokes")[2]  # the inherent structure's energy
+        drift.append(np.abs(e - e0).max() / k0)
+        opened, formed = _contact_changes(R, uu, packing.box)
+        assert opened > 5 and formed > 5
+    ratio = drift[0] / drift[1]
+    assert 3.0 < ratio < 5.5, (drift, ratio)
+    assert drift[1] < 1e-3
+
+
+def test_momentum_conserved_with_mean_removal(packing):
+    with NonlinearIntegrator(packing, "normal", 0.005, 1e-3, 5, **ETA) as integ:
+        integ.run(1000)
+        _, v = _gathered(integ)
+        assert integ.remove_mean_force
+    assert np.abs(v.sum(axis=0)).max() < 1e-13 * np.abs(v).sum()
+    assert np.abs(v).max() > 1e-3  # the noise moved the particles
+
+
+# ------------------------------------------------------------------ the B -> 0 limit
+
+def _relative_difference(packing, B, stressed, steps=400, dt=0.01, seed=23):
+    """|u_nl - u_lin| / |u_lin| after ``steps`` steps with the same noise.
+
+    The packing's residual forces (below its ftol) drive a B-independent drift
+    that the linear model leaves out; it is the B = 0 nonlinear run, and is
+    subtracted (it adds linearly to the response to the noise).
+    """
+    u_nl = []
+    for b in (B, 0.0):
+        with NonlinearIntegrator(packing, "normal", dt, b, seed, **ETA) as nl:
+            nl.run(steps)
+            u_nl.append(gather_rows(COMM, nl.u_a).ravel())
+    u_nl = u_nl[0] - u_nl[1]
+    with destroying(contact_hessian(packing, stressed=stressed)) as H:
+        with destroying(contact_hessian(packing)) as H0, \
+                damping_operator("normal", H if stressed else H0, packing, **ETA) as damping:
+            with Integrator(H, damping, 1.0, dt, B, seed, packing.offset,
+                            len(packing.positions)) as lin:
+                lin.run(steps)
+                u_lin = gather_rows(COMM, lin.u.getArray())
+    return np.linalg.norm(u_nl - u_lin) / np.linalg.norm(u_lin)
+
+
+def test_nonlinear_approaches_the_stressed_linear_run_as_sqrt_B(packing):
+    Bs = np.array([1e-16, 1e-14, 1e-12, 1e-10, 1e-8])
+    rel = np.array([_relative_difference(packing, B, True) for B in Bs])
+    slope = np.polyfit(np.log(Bs), np.log(rel), 1)[0]
+    assert abs(slope - 0.5) < 0.05, (rel, slope)
+    assert np.all(np.abs(np.diff(np.log(rel)) / np.diff(np.log(Bs)) - 0.5) < 0.1), rel
+    # the unstressed linearisation does not become exact: its difference stays finite
+    unstressed = [_relative_difference(packing, B, False) for B in Bs[[0, -1]]]
+    assert min(unstressed) > 1e3 * rel[0] and abs(unstressed[1] / unstressed[0] - 1) < 0.1
+
+
+# ------------------------------------------------------------------ rank invariance
+
+@pytest.mark.invariance
+@pytest.mark.parametrize("model", ("normal", "tangential", "mixed"))
+def test_same_trajectory_on_any_rank_count(packing, R, model):
+    contacts = gather_rows(COMM, packing.contacts)
+    same = Packing(MPI.COMM_SELF, packing.box, R, 0, packing.n, contacts, packing.n_contacts,
+                   dict(packing.attrs))
+    runs = []
+    for p in (packing, same):
+        with NonlinearIntegrator(p, model, 0.01, 2e-3, 31, **ETA) as integ:
+            integ.run(300)
+            u = gather_rows(p.comm, integ.u_a) if p is packing else integ.u_a.copy()
+            runs.append((u, integ.rebuilds))
+    (u, nb), (u1, nb1) = runs
+    assert np.abs(u - u1).max() <= 1e-11 * np.abs(u1).max()
+    assert nb == nb1 and nb >= 2
+    opened, _ = _contact_changes(R, u1, packing.box)
+    assert opened > 0
+
+
+# ------------------------------------------------------------------ granmpi md --dynamics nonlinear
+
+@pytest.fixture(scope="module")
+def base(module_tmp):
+    return stored_packing(module_tmp, "base.h5", N, SEED)
+
+
+def test_stokes_maxwell_velocities_in_the_full_model(base, module_tmp):
+    # Stokes drag and white noise: Boltzmann at T = B / eta_s whatever the potential,
+    # so K_l = B / (2 eta_s) on every mode and 3/2 T per particle, also far from linear
+    path = copy_shared(base[0], module_tmp, "maxwell.h5")
+    cfg = MDConfig(model="stokes", eta_s=0.5, B=1e-3, steps=60_000, equil=2000,
+                   sample_every=10, sv_every=200, psi_every=200, q_max=4.0,
+                   dynamics="nonlinear")
+    out = run_md(COMM, path, cfg, LOG)
+    data, a = out["data"], out["attrs"]
+    assert a["dynamics"] == "nonlinear" and a["contacts_open_fraction_mean"] > 0.05
+    expected = cfg.B / (2 * cfg.eta_s)
+    k, err = data["kinetic_energy"], data["kinetic_energy_err"]
+    assert 0.5 < np.mean(((k - expected) / err) ** 2) < 1.8
+    assert abs(a["kinetic_energy_per_particle"] / (3 * expected) - 1) < \
+        4 * a["kinetic_energy_per_particle_err"] / (3 * expected)
+    assert 0.3 < np.mean(((data["sv"] - 3 * cfg.B / cfg.eta_s) / data["sv_err"]) ** 2) < 2.5
+    with h5py.File(path, "r") as f:
+        g = f["results/stokes/nonlinear"]
+        for key in ("sv", "sv_q", "kinetic_energy", "psi", "psi_current"):
+            assert key in g, key
+        for key in ("psi_mean", "psi_current_mean", "rms_displacement",
+                    "new_contacts_per_contact", "contacts_opened_fraction", "rearranged",
+                    "quench_max_displacement", "potential_energy_per_particle"):
+            assert key in g.attrs, key
+        assert "results/stokes/md" not in f
+    assert not os.path.exists(checkpoint_path(path, "stokes", "nonlinear"))
+
+
+def test_small_B_observables_match_the_linear_run(base, module_tmp):
+    path = copy_shared(base[0], module_tmp, "small.h5")
+    common = dict(model="normal", B=1e-12, steps=3000, equil=0, sample_every=10,
+                  observe=("modes", "energy"))
+    lin = run_md(COMM, path, MDConfig(**common, hessian_model="stressed"), LOG)["attrs"]
+    nl = run_md(COMM, path, MDConfig(**common, dynamics="nonlinear"), LOG)
+    a = nl["attrs"]
+    for key in ("kinetic_energy_per_particle", "potential_energy_per_particle"):
+        assert abs(a[key] / lin[key] - 1) < 1e-4, (key, a[key], lin[key])
+    assert a["contacts_opened_fraction"] == 0 and a["new_contacts_per_contact"] == 0
+    assert not a["rearranged"] and a["quench_max_displacement"] < 1e-8
+    assert 0 < a["rms_displacement"] < 1e-4
+
+
+def test_interrupted_and_resumed_equals_uninterrupted(base, module_tmp):
+    cfg = MDConfig(model="normal", B=1e-3, steps=1500, equil=200, sample_every=10,
+                   sv_every=100, psi_every=100, q_max=3.0, dynamics="nonlinear")
+    whole = copy_shared(base[0], module_tmp, "whole.h5")
+    parts = copy_shared(base[0], module_tmp, "parts.h5")
+    a = run_md(COMM, whole, cfg, LOG)
+    assert run_md(COMM, parts, cfg, LOG, stop_at=900) is None
+    assert os.path.exists(checkpoint_path(parts, "normal", "nonlinear"))
+    b = run_md(COMM, parts, cfg, LOG, resume=True)
+    for key in a["data"]:
+        assert np.array_equal(a["data"][key], b["data"][key], equal_nan=True), key
+    for key in ("kinetic_energy_per_particle", "contacts_opened_fraction", "psi_current_mean",
+                "rms_displacement", "quench_max_displacement", "max_new_contacts"):
+        assert a["attrs"][key] == b["attrs"][key], key
+    with h5py.File(whole, "r") as f, h5py.File(parts, "r") as g:
+        for key in ("psi", "psi_current"):
+            assert np.array_equal(f["results/normal/nonlinear"][key][()],
+                                  g["results/normal/nonlinear"][key][()])
+
+
+# ------------------------------------------------------------------ bad input
+
+def test_bad_input(base, module_tmp, packing):
+    path = copy_shared(base[0], module_tmp, "bad.h5")
+    with pytest.raises(InputError, match="stability limit"):
+        run_md(COMM, path, MDConfig(model="normal", dt=2.0, steps=100, equil=0,
+                                    observe=("energy",), dynamics="nonlinear"), LOG)
+    with pytest.raises(InputError, match="became unstable"):
+        run_md(COMM, path, MDConfig(model="normal", B=50.0, dt=0.1, steps=2000, equil=0,
+                                    observe=("energy",), dynamics="nonlinear"), LOG)
+    with h5py.File(path, "r") as f:
+        assert "results" not in f  # nothing half-written
+    bare = os.path.join(module_tmp, "bare.h5")
+    write_packing(COMM, bare, packing)
+    with pytest.raises(InputError, match="no stored eigenvectors"):
+        run_md(COMM, bare, MDConfig(model="stokes", steps=1000, dynamics="nonlinear"), LOG)
+    # a checkpoint of the linear integrator is refused by the nonlinear run
+    lin = MDConfig(model="normal", steps=400, equil=0, sample_every=10, observe=("energy",))
+    assert run_md(COMM, path, lin, LOG, stop_at=200) is None
+    ckpt = checkpoint_path(path, "normal")
+    nl = MDConfig(model="normal", steps=400, equil=0, sample_every=10, observe=("energy",),
+                  dynamics="nonlinear")
+    with pytest.raises(InputError, match="dynamics"):
+        run_md(COMM, path, nl, LOG, resume=True, checkpoint=ckpt)
+
+
+@pytest.mark.serial_only
+def test_command_line(base, module_tmp):
+    path = copy_shared(base[0], module_tmp, "cli.h5")
+    assert main(["md", path, "--model", "stokes", "--dynamics", "nonlinear", "--steps", "300",
+                 "--equil", "0", "--observe", "energy,psi", "--psi-every", "50"]) == 0
+    assert main(["md", path, "--model", "stokes", "--dynamics", "nonlinear", "--steps", "300",
+                 "--dt", "5"]) == 2
+    with h5py.File(path, "r") as f:
+        assert f["results/stokes/nonlinear"].attrs["dynamics"] == "nonlinear"
