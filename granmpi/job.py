@@ -78,6 +78,12 @@ DEFAULTS = {
         "sv_every": (500, int, _POS, "steps between S_v samples"),
         "psi_every": (500, int, _POS, "steps between Psi samples"),
         "snapshot_every": (0, int, _NONNEG, "steps between velocity snapshots (0: none)"),
+        "dynamics": (["linear"], list,
+                     lambda v: len(v) > 0 and len(set(v)) == len(v)
+                     and all(x in ("linear", "nonlinear") for x in v),
+                     "linear and/or nonlinear (eq. 1, results in /results/<model>/nonlinear)"),
+        "hessian_model": ("unstressed", str, lambda v: v in ("unstressed", "stressed"),
+                          "H of the linear dynamics: unstressed (the paper's) or stressed"),
     },
     "exact": {
         "models": (["stokes", "normal"], list, None,
@@ -298,17 +304,19 @@ def _stages(comm, job, logger, resume, force, folder):
               "--q-max", repr(ob["q_max"]), "--sv-shells", str(ob["sv_shells"]),
               "--sv-per-bin", str(ob["sv_per_bin"])]
     noise_seed = str(j["seed"] + 1_000_003)  # not the packing's stream
-    for model in md["models"]:
-        if resume and done(f"results/{model}/md"):
+    for model, dynamics in ((m, d) for d in md["dynamics"] for m in md["models"]):
+        kind = "md" if dynamics == "linear" else "nonlinear"
+        if resume and done(f"results/{model}/{kind}"):
             continue
-        ckpt = os.path.exists(f"{os.path.splitext(path)[0]}.{model}-md.ckpt.h5")
+        ckpt = os.path.exists(f"{os.path.splitext(path)[0]}.{model}-{kind}.ckpt.h5")
         argv = ["md", path, "--model", model, "--dt", repr(md["dt"]), "--steps",
                 str(md["steps"]), "--equil", str(md["equil"]), "--sample-every",
                 str(md["sample_every"]), "--sv-every", str(md["sv_every"]), "--psi-every",
                 str(md["psi_every"]), "--snapshot-every", str(md["snapshot_every"]),
-                "--seed", noise_seed, *common]
+                "--seed", noise_seed, "--dynamics", dynamics,
+                "--hessian-model", md["hessian_model"], *common]
         argv += ["--resume"] if resume and comm.bcast(ckpt) else ["--force"]
-        logger.info("job: md, %s model", model)
+        logger.info("job: md, %s model, %s dynamics", model, dynamics)
         run(argv)
     for model in ex["models"]:
         if resume and done(f"results/{model}/exact"):

@@ -289,8 +289,9 @@ def test_stokes_maxwell_velocities_in_the_full_model(base, module_tmp):
     # Stokes drag and white noise: Boltzmann at T = B / eta_s whatever the potential,
     # so K_l = B / (2 eta_s) on every mode and 3/2 T per particle, also far from linear
     path = copy_shared(base[0], module_tmp, "maxwell.h5")
-    cfg = MDConfig(model="stokes", eta_s=0.5, B=1e-3, steps=60_000, equil=2000,
-                   sample_every=10, sv_every=200, psi_every=200, q_max=4.0,
+    # overdamped (m / eta_s = 0.5): velocities decorrelate within 100 steps
+    cfg = MDConfig(model="stokes", eta_s=2.0, B=4e-3, steps=20_000, equil=1000,
+                   sample_every=10, sv_every=100, psi_every=100, q_max=4.0,
                    dynamics="nonlinear")
     out = run_md(COMM, path, cfg, LOG)
     data, a = out["data"], out["attrs"]
@@ -382,3 +383,21 @@ def test_command_line(base, module_tmp):
                  "--dt", "5"]) == 2
     with h5py.File(path, "r") as f:
         assert f["results/stokes/nonlinear"].attrs["dynamics"] == "nonlinear"
+
+
+def test_job_runs_linear_and_nonlinear(module_tmp):
+    from granmpi.job import parse_job, run_job
+
+    job = parse_job({"job": {"output": "job-nl.h5", "seed": 2}, "packing": {"n": 64},
+                     "modes": {"nev": 0},
+                     "observe": {"quantities": ["modes", "energy"]},
+                     "md": {"models": ["stokes"], "steps": 300, "equil": 0,
+                            "dynamics": ["linear", "nonlinear"], "hessian_model": "stressed"},
+                     "exact": {"models": []}})
+    path = run_job(COMM, job, LOG, folder=module_tmp)
+    with h5py.File(path, "r") as f:
+        lin, nl = f["results/stokes/md"].attrs, f["results/stokes/nonlinear"].attrs
+        assert lin["dynamics"] == "linear" and lin["hessian_model"] == "stressed"
+        assert nl["dynamics"] == "nonlinear" and lin["seed"] == nl["seed"]
+    with pytest.raises(InputError, match="dynamics"):
+        parse_job({"md": {"models": ["stokes"], "dynamics": ["nonlinear", "curved"]}})
