@@ -329,11 +329,14 @@ def _group_summary(model, method, n, runs, bins):
         width = np.diff(data["psi_hist_edges"])
         data["psi_hist"] = counts / max(counts.sum(), 1) / width
     data.update(theory(model, attrs, data))
-    snap = next((r for r in runs if "psi_snapshot" in r["data"]), None)
+    # one packing for Fig. 2: the first with a stored snapshot, else the first with Psi_i
+    snap = next((r for r in runs if "psi_snapshot" in r["data"]),
+                next((r for r in runs if "psi" in r["data"]), None))
     if snap is not None:
         with h5py.File(snap["path"], "r") as f:
             data["snapshot_positions"] = f["packing/positions"][()]
-        data["snapshot_psi"] = snap["data"]["psi_snapshot"]
+        if "psi_snapshot" in snap["data"]:
+            data["snapshot_psi"] = snap["data"]["psi_snapshot"]
         if "psi" in snap["data"]:
             data["snapshot_psi_average"] = snap["data"]["psi"]
         attrs["snapshot_file"] = snap["path"]

@@ -126,7 +126,8 @@ def _snapshot_groups(summary, method, target):
     found = {}
     for model in MODELS:
         _, groups = _groups(summary, model, method)
-        have = [n for n, (d, _) in groups.items() if "snapshot_psi" in d]
+        have = [n for n, (d, _) in groups.items() if "snapshot_psi" in d] or \
+            [n for n, (d, _) in groups.items() if "snapshot_psi_average" in d]
         if have:
             n = min(have, key=lambda x: (abs(np.log(x / target)), -x))
             found[model] = (n, *groups[n])

@@ -10,19 +10,21 @@
 # Resume:   run it again: finished jobs are skipped, unfinished ones resume
 #           (granmpi run --resume), and the summary is rebuilt.
 # Settings: PARALLEL jobs side by side (default 2), each on RANKS MPI ranks
-#           (default 1; one rank per job keeps both cores busy at every size).
+#           (default 1; one rank per job keeps both cores busy at every size);
+#           SIZES ("N:packings ...") and JOBS (folder of N<size>.toml) to change it.
 set -uo pipefail
 cd "$(dirname "$0")/../.."
 OUT=${1:-out/mini}
 PARALLEL=${PARALLEL:-2}
 RANKS=${RANKS:-1}
 PY=${PY:-.venv/bin/python}
+JOBS=${JOBS:-jobs/mini}      # the folder of the job files N<size>.toml
 elapsed() { awk -v a="$1" -v b="$2" 'BEGIN { printf "%.1f", b - a }'; }
 export OMP_NUM_THREADS=1 OMPI_ALLOW_RUN_AS_ROOT=1 OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1
 mkdir -p "$OUT/logs"
 
 # size:packings, the costliest first so that the two job slots finish together
-SIZES="64000:2 32000:3 16000:8 8000:8 4000:8 2000:8 1000:8"
+SIZES=${SIZES:-"64000:2 32000:3 16000:8 8000:8 4000:8 2000:8 1000:8"}
 tasks() {
   for entry in $SIZES; do
     n=${entry%%:*}; packings=${entry##*:}
@@ -34,7 +36,7 @@ run_one() {  # N SEED: one job, logged and timed (wall seconds to times.tsv)
   local n=$1 seed=$2 start end launcher=()
   [[ $RANKS -gt 1 ]] && launcher=(mpirun --oversubscribe -n "$RANKS")
   start=$(date +%s.%N)
-  if "${launcher[@]}" "$PY" -m granmpi run "jobs/mini/N$n.toml" --seed "$seed" \
+  if "${launcher[@]}" "$PY" -m granmpi run "$JOBS/N$n.toml" --seed "$seed" \
        --output-dir "$OUT" --resume > "$OUT/logs/N${n}_s${seed}.log" 2>&1; then
     end=$(date +%s.%N)
     printf '%s\t%s\t%s\t%s\n' "$n" "$seed" "$(elapsed "$start" "$end")" "$RANKS" >> "$OUT/times.tsv"
@@ -45,7 +47,7 @@ run_one() {  # N SEED: one job, logged and timed (wall seconds to times.tsv)
   fi
 }
 export -f run_one elapsed
-export OUT RANKS PY
+export OUT RANKS PY JOBS
 
 begin=$(date +%s.%N)
 status=0
