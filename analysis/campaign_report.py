@@ -22,6 +22,7 @@ Needs h5py and numpy only.
 
 import argparse
 import json
+import math
 import os
 import sys
 
@@ -100,7 +101,11 @@ def stage_seconds(paths):
 
 
 def read_times(path):
-    """({N: seconds summed over its jobs}, campaign wall seconds or None)."""
+    """({N: [wall, cpu] summed over its jobs}, campaign wall seconds or None).
+
+    Rows: N, seed, wall seconds, ranks[, CPU seconds (user + sys)]; ``all`` rows
+    (the whole campaign's wall time) are summed over resumed parts.
+    """
     per_n, total = {}, None
     with open(path) as f:
         for line in f:
@@ -109,8 +114,10 @@ def read_times(path):
                 continue
             if parts[0] == "all":
                 total = (total or 0.0) + float(parts[2])
-            else:
-                per_n[int(parts[0])] = per_n.get(int(parts[0]), 0.0) + float(parts[2])
+                continue
+            row = per_n.setdefault(int(parts[0]), [0.0, 0.0])
+            row[0] += float(parts[2])
+            row[1] += float(parts[4]) if len(parts) > 4 else math.nan
     return per_n, total
 
 
@@ -118,21 +125,24 @@ def time_table(paths, times):
     stages = stage_seconds(paths)
     per_job, total = read_times(times) if times else ({}, None)
     lines = ["| N | packings | packing (FIRE) [s] | modes [s] | exact sampling [s] | jobs' "
-             "wall time [s] | rest: start-up, moduli, I/O [s] |",
-             "|---:|---:|---:|---:|---:|---:|---:|"]
-    sums = np.zeros(5)
+             "wall time [s] | rest: start-up, moduli, I/O [s] | jobs' CPU time [s] |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    sums = np.zeros(6)
     for n in sorted(stages):
         r = stages[n]
-        wall = per_job.get(n, np.nan)
+        wall, cpu = per_job.get(n, (math.nan, math.nan))
         rest = wall - r["packing"] - r["modes"] - r["exact"]
-        sums += np.nan_to_num([r["packing"], r["modes"], r["exact"], wall, rest])
-        lines.append(f"| {n} | {r['files']} | {r['packing']:.1f} | {r['modes']:.1f} | "
-                     f"{r['exact']:.1f} | {wall:.1f} | {rest:.1f} |")
-    lines.append(f"| all | {sum(r['files'] for r in stages.values())} | {sums[0]:.1f} | "
-                 f"{sums[1]:.1f} | {sums[2]:.1f} | {sums[3]:.1f} | {sums[4]:.1f} |")
+        row = [r["packing"], r["modes"], r["exact"], wall, rest, cpu]
+        sums += np.nan_to_num(row)
+        lines.append(f"| {n} | {r['files']} | " + " | ".join(f"{x:.1f}" for x in row) + " |")
+    lines.append(f"| all | {sum(r['files'] for r in stages.values())} | "
+                 + " | ".join(f"{x:.1f}" for x in sums) + " |")
     if total is not None:
-        lines += ["", f"Wall-clock time of all jobs (two at a time on the 2 cores): "
+        lines += ["", f"Wall-clock time of all jobs, two at a time on the 2 cores: "
                       f"{total:.0f} s = {total / 60:.1f} min."]
+        if sums[5] > 0:
+            lines += ["", f"CPU time of all jobs: {sums[5]:.0f} s, i.e. {sums[5] / 120:.1f} min "
+                          "of wall-clock time on 2 otherwise idle cores."]
     return lines
 
 

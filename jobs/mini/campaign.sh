@@ -32,15 +32,15 @@ tasks() {
   done
 }
 
-run_one() {  # N SEED: one job, logged and timed (wall seconds to times.tsv)
-  local n=$1 seed=$2 start end launcher=()
+run_one() {  # N SEED: one job, logged and timed (wall and CPU seconds to times.tsv)
+  local n=$1 seed=$2 launcher=() t TIMEFORMAT='%R %U %S'
   [[ $RANKS -gt 1 ]] && launcher=(mpirun --oversubscribe -n "$RANKS")
-  start=$(date +%s.%N)
-  if "${launcher[@]}" "$PY" -m granmpi run "$JOBS/N$n.toml" --seed "$seed" \
-       --output-dir "$OUT" --resume > "$OUT/logs/N${n}_s${seed}.log" 2>&1; then
-    end=$(date +%s.%N)
-    printf '%s\t%s\t%s\t%s\n' "$n" "$seed" "$(elapsed "$start" "$end")" "$RANKS" >> "$OUT/times.tsv"
-    echo "mini: N = $n seed $seed done in $(elapsed "$start" "$end") s"
+  if t=$( { time "${launcher[@]}" "$PY" -m granmpi run "$JOBS/N$n.toml" --seed "$seed" \
+       --output-dir "$OUT" --resume > "$OUT/logs/N${n}_s${seed}.log" 2>&1 ; } 2>&1 ); then
+    read -r wall user sys <<< "$t"
+    printf '%s\t%s\t%s\t%s\t%s\n' "$n" "$seed" "$wall" "$RANKS" \
+      "$(awk -v a="$user" -v b="$sys" 'BEGIN { printf "%.2f", a + b }')" >> "$OUT/times.tsv"
+    echo "mini: N = $n seed $seed done in $wall s"
   else
     echo "mini: N = $n seed $seed FAILED (see $OUT/logs/N${n}_s${seed}.log)" >&2
     return 1
