@@ -289,12 +289,18 @@ class NonlinearIntegrator(Destroyable):
         self.rebuilds += 1
 
     def _locals(self, with_u=True, with_v=True):
+        """Own and ghost rows of u and/or v (one ghost exchange either way)."""
         n_own = self.n_own
         if with_u:
             self.u_l[:n_own] = self.u_a
-            self.u_l[n_own:] = self.halo.exchange(self.u_a)
         if with_v:
             self.v_l[:n_own] = self.v_a
+        if with_u and with_v:
+            both = self.halo.exchange(np.concatenate([self.u_a, self.v_a], axis=1))
+            self.u_l[n_own:], self.v_l[n_own:] = both[:, :3], both[:, 3:]
+        elif with_u:
+            self.u_l[n_own:] = self.halo.exchange(self.u_a)
+        elif with_v:
             self.v_l[n_own:] = self.halo.exchange(self.v_a)
 
     def _forces(self, conservative):
