@@ -1,0 +1,79 @@
+#!/usr/bin/env python3
+"""One DPD-VV step of the full equation of motion against one linear step, side by side.
+
+    mpirun -n 1 .venv/bin/python benchmarks/bench_nonlinear.py P.h5 --json nl.jsonl
+    mpirun -n 2 --oversubscribe .venv/bin/python benchmarks/bench_nonlinear.py P.h5 --json nl.jsonl
+
+Reads a packing, builds for the 'normal' and 'stokes' models (the paper's
+eta = 0.158, B = 1e-4, dt = 0.005) a :class:`granmpi.nonlinear.NonlinearIntegrator`
+and a linear :class:`granmpi.dynamics.Integrator` with the matrix-free contact
+H (what ``granmpi md`` uses), warms each up, then times ``--batch`` steps of
+each in ``--reps`` interleaved rounds (order rotating), the largest time over
+the ranks between barriers; prints medians per step and the ratios
+nonlinear / linear, and appends one JSON line to ``--json``.
+"""
+
+import argparse
+import json
+import time
+
+import numpy as np
+from mpi4py import MPI
+
+from granmpi.dynamics import Integrator
+from granmpi.io import read_packing
+from granmpi.nonlinear import NonlinearIntegrator
+from granmpi.operators import contact_hessian, damping_operator
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("packing")
+    ap.add_argument("--reps", type=int, default=7)
+    ap.add_argument("--batch", type=int, default=20)
+    ap.add_argument("--json")
+    args = ap.parse_args()
+    comm = MPI.COMM_WORLD
+    p = read_packing(comm, args.packing)
+    H = contact_hessian(p)
+    objs, runners = [], {}
+    for model in ("normal", "stokes"):
+        d = damping_operator(model, H, p)
+        lin = Integrator(H, d, 1.0, 0.005, 1e-4, 0, p.offset, len(p.positions), limit=1.0)
+        nl = NonlinearIntegrator(p, model, 0.005, 1e-4, 0)
+        objs += [lin, d, nl]
+        runners[f"linear_{model}"], runners[f"nonlinear_{model}"] = lin, nl
+    for r in runners.values():
+        for _ in range(args.batch):
+            r.step()
+    times = {k: [] for k in runners}
+    names = list(runners)
+    for rep in range(args.reps):
+        for k in names[rep % len(names):] + names[:rep % len(names)]:
+            comm.Barrier()
+            t = time.perf_counter()
+            for _ in range(args.batch):
+                runners[k].step()
+            dt = (time.perf_counter() - t) / args.batch
+            times[k].append(comm.allreduce(dt, op=MPI.MAX))
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    rec = dict(N=p.n, ranks=comm.Get_size(), reps=args.reps, batch=args.batch,
+               seconds=med, ratio_normal=med["nonlinear_normal"] / med["linear_normal"],
+               ratio_stokes=med["nonlinear_stokes"] / med["linear_stokes"],
+               rebuilds={k: runners[k].rebuilds for k in runners if k.startswith("non")},
+               date=time.strftime("%Y-%m-%d %H:%M"))
+    if comm.Get_rank() == 0:
+        print(f"N = {p.n}, {comm.Get_size()} ranks: " + ", ".join(
+            f"{k} {1e3 * v:.3f} ms" for k, v in med.items())
+            + f"; nonlinear / linear: normal {rec['ratio_normal']:.2f}, "
+              f"stokes {rec['ratio_stokes']:.2f}")
+        if args.json:
+            with open(args.json, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+    for o in reversed(objs):
+        o.destroy()
+    H.destroy()
+
+
+if __name__ == "__main__":
+    main()
