@@ -80,6 +80,9 @@ def _read_file(path):
         if version != VERSION:
             raise AggregateError(f"{path}: granmpi schema version {version}, this script "
                                  f"reads version {VERSION}; aggregate the versions apart")
+        if "checkpoint" in f:
+            raise AggregateError(f"{path}: a checkpoint of an unfinished run, not a result "
+                                 "file: finish the run (--resume) or leave the file out")
         if "packing" not in f:
             raise AggregateError(f"{path}: no /packing group")
         pa = f["packing"].attrs

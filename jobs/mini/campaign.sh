@@ -55,7 +55,9 @@ tasks | xargs -P "$PARALLEL" -L 1 bash -c 'run_one $0 $1' || status=1
 jobs_end=$(date +%s.%N)
 printf 'all\t-\t%s\t%s\n' "$(elapsed "$begin" "$jobs_end")" "$PARALLEL x $RANKS" >> "$OUT/times.tsv"
 
-"$PY" analysis/aggregate.py "$OUT"/mini_N*_s*.h5 -o "$OUT/summary.h5" || status=1
+files=()
+while read -r n s; do files+=("$OUT/mini_N${n}_s${s}.h5"); done < <(tasks)
+"$PY" analysis/aggregate.py "${files[@]}" -o "$OUT/summary.h5" || status=1
 "$PY" analysis/paper_figures.py "$OUT/summary.h5" --out "$OUT/figures" || status=1
 "$PY" analysis/campaign_report.py "$OUT/summary.h5" --times "$OUT/times.tsv" \
   -o "$OUT/campaign-mini.md" || status=1
