@@ -141,7 +141,7 @@ def test_aggregate_names_a_file_of_another_B(handmade, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("case", ["no_results", "truncated", "schema_version", "not_granmpi",
-                                  "missing"])
+                                  "missing", "checkpoint"])
 def test_aggregate_refuses_bad_input(handmade, tmp_path, capsys, case):
     small, _ = handmade
     bad = str(tmp_path / f"{case}.h5")
@@ -159,6 +159,10 @@ def test_aggregate_refuses_bad_input(handmade, tmp_path, capsys, case):
     elif case == "not_granmpi":
         with h5py.File(bad, "w") as f:
             f.attrs["schema"] = "something-else"
+    elif case == "checkpoint":  # what a glob over an unfinished campaign also matches
+        with h5py.File(bad, "w") as f:
+            f.attrs.update(schema="granmpi", schema_version=1)
+            f.create_group("checkpoint")
     out = str(tmp_path / "s.h5")
     assert aggregate.main([*small, bad, "-o", out]) == 1
     assert os.path.basename(bad) in capsys.readouterr().err
