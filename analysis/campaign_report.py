@@ -47,7 +47,8 @@ def collapse_table(summary):
         lines += [f"S_v q^2 at |n|^2 = 1 over B k / (m^2 eta_n) (1/c_L^2 + 2/c_T^2), "
                   f"{model} model, {method} samples; ± one standard error over packings.", "",
                   "| N | q_1 sigma | packings | samples | sampled ratio | within 3 % | exact "
-                  "ratio | within 3 % |", "|---:|---:|---:|---:|---:|---|---:|---|"]
+                  "ratio | within 3 % | (sampled - exact) / error |",
+                  "|---:|---:|---:|---:|---:|---|---:|---|---:|"]
         for i, n in enumerate(t["N"]):
             samples = summary["groups"][(model, method, int(n))][1]["n_samples"]
             cells = []
@@ -58,10 +59,37 @@ def collapse_table(summary):
                               f"no ({100 * (m - 1):+.1f} %)"]
                 else:
                     cells += ["-", "-"]
+            if "expected_ratio" in t and np.isfinite(t["ratio"][i]) and t["ratio_sem"][i] > 0:
+                cells.append(f"{(t['ratio'][i] - t['expected_ratio'][i]) / t['ratio_sem'][i]:+.1f}")
+            else:
+                cells.append("-")
             lines.append(f"| {int(n)} | {t['q'][i]:.4f} | {int(t['n_packings'][i])} | "
                          f"{samples} | " + " | ".join(cells) + " |")
         lines.append("")
+        fit = finite_q_fit(t)
+        if fit is not None:
+            a, da, chi2, dof = fit
+            lines += [f"Weighted least-squares fit of the exact ratio to 1 + a q_1^2 over the "
+                      f"{dof + 1} sizes: a = {a:.4f} ± {da:.4f} sigma^2 (chi^2 = {chi2:.1f} for "
+                      f"{dof} degrees of freedom): the departure from the low-q law at the "
+                      "lowest shell is the leading finite-q correction, and vanishes as "
+                      "q_1 = 2 pi / L -> 0.", ""]
     return lines
+
+
+def finite_q_fit(t):
+    """(a, its error, chi^2, dof) of expected_ratio - 1 = a q^2, weighted by 1/sem^2."""
+    if "expected_ratio" not in t:
+        return None
+    y, s, q = t["expected_ratio"] - 1.0, t["expected_ratio_sem"], t["q"]
+    ok = np.isfinite(y) & np.isfinite(s) & (s > 0)
+    if ok.sum() < 2:
+        return None
+    x, y, w = q[ok] ** 2, y[ok], 1.0 / s[ok] ** 2
+    a = np.sum(w * x * y) / np.sum(w * x * x)
+    da = 1.0 / np.sqrt(np.sum(w * x * x))
+    chi2 = float(np.sum(w * (y - a * x) ** 2))
+    return float(a), float(da), chi2, int(ok.sum() - 1)
 
 
 def psi_table(summary, method):
