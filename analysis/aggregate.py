@@ -271,30 +271,36 @@ def sv_low_q_law(q, c_L, c_T, B, m, eta_n, k):
     return B * k / (m * m * eta_n * q * q) * (1.0 / c_L**2 + 2.0 / c_T**2)
 
 
+def _lowest_shell_ratio(run, name):
+    """S_v (``name``: sv or sv_expected) at |n|^2 = 1 over the run's own low-q law, or None."""
+    d, a, e = run["data"], run["attrs"], run["elastic"]
+    if name not in d or "c_L" not in e:
+        return None
+    exact = d.get("sv_exact_shell", np.zeros(len(d["sv_q"]), dtype=bool))
+    keys = sv_keys(d["sv_q"], exact, run["box"])
+    if ("shell", 1) not in keys:
+        return None
+    j = keys.index(("shell", 1))
+    q = float(d["sv_q"][j])
+    law = sv_low_q_law(q, e["c_L"], e["c_T"], a["B"], a["mass"], a["eta_n"],
+                       a["spring_constant"])
+    return q, float(d[name][j]) / law
+
+
 def collapse(runs):
-    """Per packing S_v q^2 at |n|^2 = 1 over the low-q law of its own moduli; mean, sem."""
+    """Per packing S_v q^2 at |n|^2 = 1 over the low-q law of its own moduli; mean, sem.
+
+    dict(q, n_packings, ratio, ratio_sem[, expected_ratio, expected_ratio_sem]); a
+    ratio is left out unless every packing of the group has it. Empty if none has.
+    """
     out = {}
-    for name in ("sv", "sv_expected"):
-        ratios = []
-        for r in runs:
-            d, a, e = r["data"], r["attrs"], r["elastic"]
-            if name not in d or "c_L" not in e:
-                break
-            exact = d.get("sv_exact_shell", np.zeros(len(d["sv_q"]), dtype=bool))
-            keys = sv_keys(d["sv_q"], exact, r["box"])
-            if ("shell", 1) not in keys:
-                break
-            j = keys.index(("shell", 1))
-            law = sv_low_q_law(d["sv_q"][j], e["c_L"], e["c_T"], a["B"], a["mass"], a["eta_n"],
-                               a["spring_constant"])
-            ratios.append(d[name][j] / law)
-            out["q"] = float(d["sv_q"][j])
-        else:
-            if ratios:
-                mean, sem, count = _mean_sem(np.array(ratios)[:, None])
-                tag = "ratio" if name == "sv" else "expected_ratio"
-                out[tag], out[f"{tag}_sem"] = float(mean[0]), float(sem[0])
-                out["n_packings"] = int(count[0])
+    for name, tag in (("sv", "ratio"), ("sv_expected", "expected_ratio")):
+        found = [_lowest_shell_ratio(r, name) for r in runs]
+        if not found or any(f is None for f in found):
+            continue
+        mean, sem, count = _mean_sem(np.array([[ratio] for _, ratio in found]))
+        out.update({"q": found[0][0], tag: float(mean[0]), f"{tag}_sem": float(sem[0]),
+                    "n_packings": int(count[0])})
     return out
 
 
