@@ -82,10 +82,15 @@ def _save(fig, out, name):
     return paths
 
 
+def _two_panels(plt, summary, method, height=0.75, **kw):
+    """(figure, its Stokes and normal axes, colour by N) two columns wide."""
+    colour = _colours(plt, _all_sizes(summary, method))
+    fig, axes = plt.subplots(1, 2, figsize=(2 * COLUMN, height * COLUMN), **kw)
+    return fig, axes, colour
+
+
 def fig1(plt, summary, method, out):
-    sizes = _all_sizes(summary, method)
-    colour = _colours(plt, sizes)
-    fig, axes = plt.subplots(1, 2, figsize=(2 * COLUMN, 0.75 * COLUMN), sharey=True)
+    fig, axes, colour = _two_panels(plt, summary, method, sharey=True)
     drawn = False
     for ax, model in zip(axes, MODELS):
         used, groups = _groups(summary, model, method)
@@ -170,9 +175,7 @@ def fig2(plt, summary, method, out, target=16000, slab=2.0):
                      label=rf"$\Psi_i$ ({title}, slab {slab:g}$\sigma$)")
         written += _save(fig, out, name)
         plt.close(fig)
-    sizes = _all_sizes(summary, method)
-    colour = _colours(plt, sizes)
-    fig, axes = plt.subplots(1, 2, figsize=(2 * COLUMN, 0.7 * COLUMN), sharey=True)
+    fig, axes, colour = _two_panels(plt, summary, method, height=0.7, sharey=True)
     for ax, model in zip(axes, MODELS):
         used, groups = _groups(summary, model, method)
         for n, (d, a) in groups.items():
@@ -190,9 +193,7 @@ def fig2(plt, summary, method, out, target=16000, slab=2.0):
 
 
 def fig3(plt, summary, method, out):
-    sizes = _all_sizes(summary, method)
-    colour = _colours(plt, sizes)
-    fig, axes = plt.subplots(1, 2, figsize=(2 * COLUMN, 0.75 * COLUMN))
+    fig, axes, colour = _two_panels(plt, summary, method)
     drawn = False
     for ax, model in zip(axes, MODELS):
         used, groups = _groups(summary, model, method)
