@@ -109,6 +109,36 @@ def psi_table(summary, method):
     return lines
 
 
+def _theory_ratio(mean, sem, theory):
+    """Mean over the finite entries of mean / theory, and its error from the entries' sems."""
+    ok = np.isfinite(mean) & np.isfinite(theory) & (theory > 0)
+    if not ok.any():
+        return math.nan, math.nan
+    r, e = mean[ok] / theory[ok], np.nan_to_num(sem[ok]) / theory[ok]
+    return float(r.mean()), float(np.sqrt(np.sum(e * e)) / ok.sum())
+
+
+def theory_table(summary, method):
+    """K_l and S_v over the paper's predictions, averaged over frequency bins and q."""
+    sizes = sorted({n for (_, me, n) in summary["groups"] if me == method})
+    lines = ["| N | K_l / (B / 2 eta_s), Stokes | S_v / (3 B / m eta_s), Stokes | "
+             "K_l / (B k / 2 eta_n m omega^2), normal |", "|---:|---:|---:|---:|"]
+    for n in sizes:
+        row = [str(n)]
+        for model, key in (("stokes", "k"), ("stokes", "sv"), ("normal", "k")):
+            g = summary["groups"].get((model, method, n))
+            d = g[0] if g else {}
+            # K_l: the theory of each mode averaged over the same modes as the estimate
+            # (k_expected_mean, from the exact sampler), not at the bin's centre
+            theory = d.get(f"{key}_expected_mean" if key == "k" else "-", d.get(f"{key}_theory"))
+            if f"{key}_mean" in d and theory is not None:
+                row.append(_fmt(*_theory_ratio(d[f"{key}_mean"], d[f"{key}_sem"], theory)))
+            else:
+                row.append("-")
+        lines.append("| " + " | ".join(row) + " |")
+    return lines
+
+
 def stage_seconds(paths):
     """{N: dict(packing, modes, exact, files)} summed over the files of each size."""
     out = {}
@@ -177,7 +207,11 @@ def time_table(paths, times):
 def report(summary, times=None, method="exact"):
     paths = [p for p in summary["files"] if os.path.exists(p)]
     lines = ["## Collapse of S_v(q) at the lowest shell", ""] + collapse_table(summary)
-    lines += ["## Psi per N", ""] + psi_table(summary, method)
+    lines += ["## K_l and S_v against the theory, per N", "",
+              "Averaged over the frequency bins of K_l (every stored mode) and over every q "
+              "of S_v; ± from the standard errors over packings.", ""]
+    lines += theory_table(summary, method)
+    lines += ["", "## Psi per N", ""] + psi_table(summary, method)
     lines += ["", "## Time per stage", ""] + time_table(paths, times)
     return "\n".join(lines) + "\n"
 

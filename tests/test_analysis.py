@@ -311,7 +311,17 @@ def test_figures_and_report_from_a_summary(runs, module_tmp, comm):
     text = campaign_report.report(s)
     for n in (300, 600):
         row = [line for line in text.splitlines() if line.startswith(f"| {n} | ")]
-        assert len(row) == 3  # collapse, Psi, time tables
+        assert len(row) == 4  # collapse, theory, Psi, time tables
+
+
+def test_finite_q_fit_recovers_a_known_correction():
+    q = np.array([0.2, 0.5, 0.8, 1.1])
+    sem = np.array([0.01, 0.02, 0.01, 0.03])
+    t = dict(q=q, expected_ratio=1 + 0.035 * q**2, expected_ratio_sem=sem)
+    a, da, chi2, dof = campaign_report.finite_q_fit(t)
+    assert np.isclose(a, 0.035, rtol=1e-12) and chi2 < 1e-20 and dof == 3
+    # the weighted least-squares error of a one-parameter fit through the origin
+    assert np.isclose(da, 1 / np.sqrt(np.sum(q**4 / sem**2)), rtol=1e-12)
 
 
 # ------------------------------------------------------------------ the campaign files
