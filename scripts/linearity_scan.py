@@ -1,0 +1,217 @@
+"""Linearity scan: the full equation of motion against both linearisations, over B.
+
+    mpirun -n 2 .venv/bin/python scripts/linearity_scan.py run -n 500 --seed 1 \\
+        --model normal --B 1e-8 1e-6 1e-4 --steps 100000 -o scan.json
+    .venv/bin/python scripts/linearity_scan.py report scan*.json --figure fig.png
+
+``run`` makes (or reuses, ``--packing``) a packing with every mode stored,
+then for each B runs ``granmpi md`` three times with the same noise seed:
+linear with the unstressed H (the paper's), linear with the stressed K, and
+the nonlinear eq. 1, each on its own copy of the file (``--work`` folder),
+and appends one record per (N, seed, model, B) to the JSON file: K_l
+averaged over the low, middle and high thirds of the stored modes, S_v at
+the lowest shell, Psi, the kinetic energy per particle, contact statistics,
+each with its error bar. ``report`` prints the ratios nonlinear / linear
+(both linearisations), with error bars from the two runs' errors added in
+quadrature (an overestimate: the runs share their noise), and B* per
+observable: the smallest B from which on the ratio stays more than 5 %
+away from 1 beyond twice its error. Costs: N = 500, normal model, 1e5
+production steps: about 1 min per B on one core.
+"""
+
+import argparse
+import json
+import math
+import os
+import shutil
+import sys
+
+import numpy as np
+
+OBS = ("K_low", "K_mid", "K_high", "sv_low", "kinetic", "psi")
+KINDS = ("unstressed", "stressed", "nonlinear")
+
+
+def _summary(out):
+    data, a = out["data"], out["attrs"]
+    rec = {}
+    k, ke = np.asarray(data["kinetic_energy"]), np.asarray(data["kinetic_energy_err"])
+    for name, part in zip(("K_low", "K_mid", "K_high"), np.array_split(np.arange(len(k)), 3)):
+        rec[name] = (float(k[part].mean()), float(np.sqrt((ke[part] ** 2).sum()) / len(part)))
+    exact = np.flatnonzero(np.asarray(data["sv_exact_shell"]))
+    rec["sv_low"] = (float(data["sv"][exact[0]]), float(data["sv_err"][exact[0]]))
+    rec["kinetic"] = (a["kinetic_energy_per_particle"], a["kinetic_energy_per_particle_err"])
+    rec["psi"] = (a["psi_mean"], a["psi_mean_err"])
+    for key in ("contacts_open_fraction_mean", "contacts_opened_fraction", "rearranged",
+                "rms_displacement", "new_contacts_per_contact", "quench_max_displacement",
+                "wall_seconds", "equil_steps"):
+        if key in a:
+            rec[key] = a[key].item() if hasattr(a[key], "item") else a[key]
+    return rec
+
+
+def run(args):
+    from mpi4py import MPI
+
+    from granmpi.io import write_modes, write_packing
+    from granmpi.log import get_logger
+    from granmpi.md import MDConfig, run_md
+    from granmpi.modes import lowest_modes
+    from granmpi.operators import assemble_hessian, destroying
+    from granmpi.packing import make_packing
+
+    comm = MPI.COMM_WORLD
+    log = get_logger(comm)
+    os.makedirs(args.work, exist_ok=True)
+    files = {}
+    for kind, stressed in (("unstressed", False), ("stressed", True)):
+        path = os.path.join(args.work, f"N{args.n}_s{args.seed}_{kind}.h5")
+        files[kind] = path
+        if not os.path.exists(path):
+            packing = make_packing(comm, args.n, 0.74, seed=args.seed)
+            write_packing(comm, path, packing)
+            with destroying(assemble_hessian(packing, stressed=stressed)) as H:
+                modes = lowest_modes(comm, H, min(args.nev, 3 * packing.n - 3), method="auto")
+            write_modes(comm, path, modes, store_vectors=True,
+                        hessian="stressed" if stressed else "unstressed")
+    records = []
+    if comm.Get_rank() == 0 and os.path.exists(args.output):
+        with open(args.output) as f:
+            records = json.load(f)
+    for B in args.B:
+        rec = dict(N=args.n, seed=args.seed, model=args.model, B=B, steps=args.steps)
+        for kind in KINDS:
+            src = files["stressed" if kind == "stressed" else "unstressed"]
+            path = os.path.join(args.work, f"run_{args.model}_{B:g}_{kind}.h5")
+            if comm.Get_rank() == 0:
+                shutil.copyfile(src, path)
+            comm.Barrier()
+            cfg = MDConfig(model=args.model, B=B, steps=args.steps, equil=args.equil,
+                           sample_every=10, sv_every=args.sv_every, psi_every=args.sv_every,
+                           q_max=args.q_max, seed=args.noise_seed,
+                           hessian_model="stressed" if kind == "stressed" else "unstressed",
+                           dynamics="nonlinear" if kind == "nonlinear" else "linear")
+            log.info("scan: N = %d, %s model, B = %g, %s", args.n, args.model, B, kind)
+            rec[kind] = _summary(run_md(comm, path, cfg, log, force=True))
+            comm.Barrier()
+            if comm.Get_rank() == 0:
+                os.remove(path)
+        records.append(rec)
+        if comm.Get_rank() == 0:
+            with open(args.output + ".tmp", "w") as f:
+                json.dump(records, f, indent=1)
+            os.replace(args.output + ".tmp", args.output)
+
+
+def _ratio(a, b):
+    (x, ex), (y, ey) = a, b
+    r = x / y
+    return r, abs(r) * math.hypot(ex / x if x else 0.0, ey / y if y else 0.0)
+
+
+def report(args):
+    records = []
+    for path in args.files:
+        with open(path) as f:
+            records += json.load(f)
+    records.sort(key=lambda r: (r["N"], r["model"], r["seed"], r["B"]))
+    lines = []
+    groups = {}
+    for r in records:
+        groups.setdefault((r["N"], r["model"]), []).append(r)
+    for (n, model), recs in groups.items():
+        lines.append(f"\n### N = {n}, {model} model (seeds {sorted({r['seed'] for r in recs})})\n")
+        lines.append("| B | open (mean) | opened | rearranged | "
+                     + " | ".join(f"{o} nl/unstr" for o in OBS[:-1])
+                     + " | Psi unstr / str / nl | " + " | ".join(f"{o} nl/str" for o in OBS[:-1])
+                     + " |")
+        lines.append("|" + "---|" * (4 + 2 * (len(OBS) - 1) + 1))
+        for r in recs:
+            nl = r["nonlinear"]
+            cells = [f"{r['B']:.0e}", f"{nl['contacts_open_fraction_mean']:.3f}",
+                     f"{nl['contacts_opened_fraction']:.2f}", str(nl["rearranged"])]
+            for ref in ("unstressed",):
+                cells += [_fmt(*_ratio(nl[o], r[ref][o])) for o in OBS[:-1]]
+            cells.append(" / ".join(f"{r[k]['psi'][0]:.3f}" for k in KINDS))
+            cells += [_fmt(*_ratio(nl[o], r["stressed"][o])) for o in OBS[:-1]]
+            lines.append("| " + " | ".join(cells) + " |")
+        for ref in ("unstressed", "stressed"):
+            stars = []
+            for o in OBS:
+                star = None
+                for r in sorted(recs, key=lambda r: -r["B"]):  # from the largest B down
+                    if o == "psi":
+                        d = r["nonlinear"]["psi"][0] - r[ref]["psi"][0]
+                        e = math.hypot(r["nonlinear"]["psi"][1], r[ref]["psi"][1])
+                        off = abs(d) - 2 * e > 0.05 * abs(r[ref]["psi"][0]) + 0.01
+                    else:
+                        q, e = _ratio(r["nonlinear"][o], r[ref][o])
+                        off = abs(q - 1) - 2 * e > 0.05
+                    if off:
+                        star = r["B"]
+                    else:
+                        break
+                stars.append(f"{o}: {'none' if star is None else f'{star:.0e}'}")
+            lines.append(f"\nB* against the {ref} linearisation (smallest B from which on the "
+                         f"ratio is off by > 5 % beyond 2 sigma): " + ", ".join(stars))
+    text = "\n".join(lines)
+    print(text)
+    if args.figure:
+        _figure(groups, args.figure)
+
+
+def _fmt(x, e):
+    return f"{x:.3f} ± {e:.3f}"
+
+
+def _figure(groups, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(groups), figsize=(5.5 * len(groups), 4.2), squeeze=False)
+    for ax, ((n, model), recs) in zip(axes[0], groups.items()):
+        B = np.array([r["B"] for r in recs])
+        for o, mark in zip(OBS[:-1], "osd^v"):
+            q = np.array([_ratio(r["nonlinear"][o], r["stressed"][o]) for r in recs])
+            ax.errorbar(B, q[:, 0], q[:, 1], marker=mark, capsize=2, label=f"{o}, nl / stressed")
+        q = np.array([_ratio(r["nonlinear"]["K_low"], r["unstressed"]["K_low"]) for r in recs])
+        ax.errorbar(B, q[:, 0], q[:, 1], marker="x", ls=":", color="k", capsize=2,
+                    label="K_low, nl / unstressed")
+        ax.axhspan(0.95, 1.05, color="0.9")
+        ax.axvline(1e-4, color="0.5", ls="--", lw=0.8)
+        ax.set_xscale("log")
+        ax.set_xlabel("B")
+        ax.set_ylabel("nonlinear / linear")
+        ax.set_title(f"N = {n}, {model}")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="what", required=True)
+    r = sub.add_parser("run")
+    r.add_argument("-n", type=int, default=500)
+    r.add_argument("--seed", type=int, default=1)
+    r.add_argument("--noise-seed", type=int, default=7)
+    r.add_argument("--model", default="normal")
+    r.add_argument("--B", type=float, nargs="+", required=True)
+    r.add_argument("--steps", type=int, default=100_000)
+    r.add_argument("--equil", type=int, default=-1)
+    r.add_argument("--nev", type=int, default=300)
+    r.add_argument("--sv-every", type=int, default=200)
+    r.add_argument("--q-max", type=float, default=4.0)
+    r.add_argument("--work", default="linearity-work")
+    r.add_argument("-o", "--output", required=True)
+    p = sub.add_parser("report")
+    p.add_argument("files", nargs="+")
+    p.add_argument("--figure")
+    args = parser.parse_args(argv)
+    (run if args.what == "run" else report)(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
