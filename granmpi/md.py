@@ -30,6 +30,12 @@ The products with H are matrix-free by default
 assembled matrix is not needed for time stepping, and is not built.
 
 Results: ``/results/<model>/md/`` of the packing file (see ``docs/schema.md``).
+
+Model choices (``docs/nonlinear.md``): ``hessian_model="stressed"`` time-steps
+with the full Hessian K (prestress kept; normal dashpots then a separate
+matrix), and ``dynamics="nonlinear"`` runs eq. 1 itself through
+:class:`granmpi.nonlinear.NonlinearRun` (this class with another integrator
+and observers; results in ``/results/<model>/nonlinear/``).
 """
 
 import json
