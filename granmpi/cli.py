@@ -47,7 +47,8 @@ def _add_pack(sub):
 
 # the choices of granmpi.modes.METHODS, spelled out so that building the parser
 # does not import PETSc before the command line's PETSc options reach it
-MODE_METHODS = ("auto", "sinvert", "sinvert-cg", "lobpcg", "davidson", "dense")
+MODE_METHODS = ("auto", "sinvert", "sinvert-cg", "sinvert-block", "lobpcg-amg", "lobpcg", "davidson",
+                "dense")
 
 
 def _add_modes(sub):
@@ -63,7 +64,10 @@ def _add_modes(sub):
                    help="number of eigenpairs, or 'all' with --method dense (default 20)")
     p.add_argument("--method", choices=MODE_METHODS, default="auto",
                    help="auto: dense for 3N <= 3000, sinvert up to 3N = 600000, then sinvert-cg")
-    p.add_argument("--tol", type=float, default=1e-10, help="SLEPc relative tolerance (1e-10)")
+    p.add_argument("--tol", type=float, default=None,
+                   help="relative tolerance: for sinvert-block and lobpcg-amg the largest "
+                        "||H e - lambda e|| / lambda (default 1e-9), for the SLEPc methods "
+                        "SLEPc's (default 1e-10)")
     p.add_argument("--max-it", type=int, default=None, help="SLEPc iteration limit")
     p.add_argument("--store-vectors", action="store_true",
                    help="also store the eigenvectors as /modes/eigenvectors (K, 3N)")
@@ -99,7 +103,8 @@ def _run_modes(args, comm, logger):
         failure = None
         try:
             modes = lowest_modes(comm, H, nev, method=args.method, tol=args.tol,
-                                 max_it=args.max_it, keep_vectors=args.store_vectors)
+                                 max_it=args.max_it, keep_vectors=args.store_vectors,
+                                 positions=packing.positions, box=packing.box)
         except ConvergenceError as exc:
             if not hasattr(exc, "modes"):
                 raise

@@ -5,10 +5,26 @@ lambda_l of H above the three uniform translations, which are deflated (SLEPc
 keeps its search space orthogonal to them), never returned as soft modes.
 Methods:
 
+- ``sinvert-block``: granmpi's own block LOBPCG (:mod:`granmpi.lobpcg`)
+  preconditioned by the exact inverse (H - sigma I)^-1, applied as one block
+  triangular solve per iteration with a sparse Cholesky factor (CHOLMOD on
+  one rank; on several ranks every rank factors the whole matrix with CHOLMOD
+  and solves a share of the block's columns, so solves and the dense block
+  work split across ranks while the factorisation does not), from a start
+  block of plane waves of the lowest |n|^2 shells (:mod:`granmpi.planewaves`;
+  ``positions`` and ``box`` given) or a deterministic pseudo-random block.
+  Block of nev + max(8, nev / 5) columns, so a degenerate shell is not cut
+  in two. Stops when every one of the nev lowest has ``||H e - lambda e|| <=
+  tol lambda`` (default 1e-9). The default for 3000 < 3N <= ``BLOCK_AUTO``:
+  at N = 16000 (50 modes, 1 rank) it is the fastest method measured
+  (``docs/benchmarks/modes-methods-16000.md``). The products with H and the
+  preconditioner applications are counted in ``settings``.
+- ``lobpcg-amg``: the same block LOBPCG with one GAMG V-cycle on H - sigma I
+  as preconditioner: memory linear in N.
 - ``sinvert``: Krylov-Schur on (H - sigma I)^-1 with a small negative target
   sigma (so H - sigma I is positive definite despite the zero modes) and a
-  sparse Cholesky factorisation, MUMPS when PETSc has it. Fast, memory grows
-  faster than N; the default up to 3N = 600000.
+  sparse Cholesky factorisation, MUMPS when PETSc has it (one solve at a
+  time). The default from ``BLOCK_AUTO`` up to 3N = 600000.
 - ``sinvert-cg``: the same Krylov-Schur on (H - sigma I)^-1, each solve by
   CG preconditioned by algebraic multigrid (GAMG; its default near-null space
   for block size 3 is the three translations) to a relative residual of
@@ -21,7 +37,9 @@ Methods:
 - ``dense``: LAPACK on the gathered matrix (3N <= 30000): every mode, for
   Fig. 1 of the paper.
 
-Every object carries the options prefix ``granmpi_`` so ``-granmpi_eps_type``,
+The block methods read ``-granmpi_st_pc_type``, ``-granmpi_st_pc_factor_mat_solver_type``
+and the GAMG options under the same prefix. Every SLEPc object carries the options
+prefix ``granmpi_`` so ``-granmpi_eps_type``,
 ``-granmpi_st_type``, ``-granmpi_st_ksp_type``, ``-granmpi_st_pc_type`` or
 ``-granmpi_eps_tol`` on the command line override the defaults set here
 (``setFromOptions`` comes last). Residuals ``||H e - lambda e||`` are
@@ -33,16 +51,24 @@ soft modes.
 from dataclasses import dataclass, field
 
 import numpy as np
+from mpi4py import MPI
 from petsc4py import PETSc
 
 from .errors import ConvergenceError, GranmpiError, InputError
 
 __all__ = ["METHODS", "Modes", "FloppyError", "lowest_modes", "default_method"]
 
-METHODS = ("auto", "sinvert", "sinvert-cg", "lobpcg", "davidson", "dense")
+METHODS = ("auto", "sinvert", "sinvert-cg", "sinvert-block", "lobpcg-amg", "lobpcg", "davidson",
+           "dense")
+BLOCK_METHODS = ("sinvert-block", "lobpcg-amg")  # granmpi's own block LOBPCG (granmpi/lobpcg.py)
 DENSE_AUTO = 3000       # dofs up to which 'auto' takes the dense path
+BLOCK_AUTO = 200_000    # dofs up to which 'auto' takes sinvert-block (measured: docs/benchmarks)
 SINVERT_AUTO = 600_000  # dofs up to which 'auto' takes shift-and-invert
 PREFIX = "granmpi_"
+BLOCK_TOL = 1e-9        # block methods: largest ||H e - lambda e|| / lambda
+BLOCK_GUARD, BLOCK_GUARD_MIN = 0.2, 8  # block size: nev + max(8, 0.2 nev) columns
+BLOCK_MAX_IT = 500
+REDUNDANT_FACTOR = True  # sinvert-block on several ranks: every rank factors the whole matrix
 INNER_RTOL = 1e-12      # CG tolerance of the sinvert-cg solves (residuals ~ 1e-11 at tol 1e-10)
 
 
@@ -64,6 +90,8 @@ class Modes:
 def default_method(n_dofs):
     if n_dofs <= DENSE_AUTO:
         return "dense"
+    if n_dofs <= BLOCK_AUTO:
+        return "sinvert-block"
     return "sinvert" if n_dofs <= SINVERT_AUTO else "sinvert-cg"
 
 
@@ -89,8 +117,8 @@ def _zero_threshold(H, zero_tol):
     return zero_tol * scale
 
 
-def lowest_modes(comm, H, nev, method="auto", tol=1e-10, max_it=None, zero_tol=1e-9,
-                 keep_vectors=True):
+def lowest_modes(comm, H, nev, method="auto", tol=None, max_it=None, zero_tol=1e-9,
+                 keep_vectors=True, positions=None, box=None):
     """The ``nev`` lowest non-translation eigenpairs of the symmetric H (collective).
 
     ``nev`` may be ``"all"`` with the dense method. Raises :class:`FloppyError`
@@ -109,8 +137,12 @@ def lowest_modes(comm, H, nev, method="auto", tol=1e-10, max_it=None, zero_tol=1
     if not isinstance(nev, (int, np.integer)) or not 1 <= nev <= n_dofs - 3:
         raise InputError(f"--nev must be between 1 and 3N - 3 = {n_dofs - 3}, got {nev!r}")
     threshold = _zero_threshold(H, zero_tol)
+    if tol is None:
+        tol = default_tol(method)
     if method == "dense":
         modes = _dense(comm, H, nev, threshold)
+    elif method in BLOCK_METHODS:
+        modes = _block(comm, H, nev, method, tol, max_it, threshold, positions, box)
     else:
         modes = _slepc(comm, H, nev, method, tol, max_it, threshold)
     modes.residuals = _residuals(H, modes.eigenvalues, modes.vectors)
@@ -118,12 +150,216 @@ def lowest_modes(comm, H, nev, method="auto", tol=1e-10, max_it=None, zero_tol=1
     if not keep_vectors:
         modes.vectors = np.zeros((len(modes.eigenvalues), 0))
     if len(modes.eigenvalues) < nev:
+        hint = ("raise --max-it or --tol" if method in BLOCK_METHODS else
+                "raise -granmpi_eps_max_it or change -granmpi_eps_type")
         exc = ConvergenceError(
             f"{method}: only {len(modes.eigenvalues)} of {nev} eigenpairs converged to "
-            f"tol {tol:g}; raise -granmpi_eps_max_it or change -granmpi_eps_type")
+            f"tol {tol:g}; {hint}")
         exc.modes = modes
         raise exc
     return modes
+
+
+def default_tol(method):
+    """The default relative tolerance of each method (``--tol``)."""
+    return BLOCK_TOL if method in BLOCK_METHODS else 1e-10
+
+
+def _deterministic_block(lo, hi, count):
+    """A start block that depends on the global row only (the same on any rank count)."""
+    g = np.arange(lo, hi, dtype=np.float64)[:, None]
+    j = np.arange(count, dtype=np.float64)[None, :]
+    v = np.sin(g * 12.9898 + (j + 1.0) * 78.233) * 43758.5453
+    return v - np.floor(v) - 0.5
+
+
+def _dense_mat(comm, block, n_global):
+    a = np.asfortranarray(block)
+    return PETSc.Mat().createDense(((a.shape[0], n_global), (PETSc.DECIDE, a.shape[1])),
+                                   array=a.ravel(order="F"), comm=comm)
+
+
+def _from_dense(mat):
+    return np.array(mat.getDenseArray(), order="C", copy=True)
+
+
+def _block(comm, H, nev, method, tol, max_it, threshold, positions, box):
+    from .lobpcg import lobpcg
+    from .operators import translation_vectors
+    from .planewaves import plane_wave_block
+
+    n_global = H.getSize()[0]
+    lo, hi = H.getOwnershipRange()
+    block = min(nev + max(BLOCK_GUARD_MIN, int(np.ceil(BLOCK_GUARD * nev))), n_global - 3)
+    if positions is not None and box is not None:
+        start = plane_wave_block(positions, box, block)
+        if comm.allreduce(start.shape[1], op=MPI.MIN) < block:
+            start = None
+    else:
+        start = None
+    origin = "plane waves"
+    if start is None or start.shape[1] > n_global - 3:
+        start, origin = _deterministic_block(lo, hi, block), "deterministic"
+    translations = translation_vectors(H)
+    constraints = np.stack([v.getArray().copy() for v in translations], axis=1)
+    for v in translations:
+        v.destroy()
+    sigma = -max(threshold, 1e-12) * 1e3  # as sinvert: H - sigma I positive definite
+    shifted = H.duplicate(copy=True)
+    shifted.shift(-sigma)
+    near = H.getNearNullSpace()
+    if near:
+        shifted.setNearNullSpace(near)
+    redundant = method == "sinvert-block" and comm.Get_size() > 1 and REDUNDANT_FACTOR
+    ksp = PETSc.KSP().create(PETSc.COMM_SELF if redundant else comm)
+    gathered = None
+    try:
+        ksp.setOptionsPrefix(PREFIX + "st_")
+        if redundant:
+            gathered = _gather_matrix(comm, shifted)
+            ksp.setOperators(gathered)
+        else:
+            ksp.setOperators(shifted)
+        ksp.setType(PETSc.KSP.Type.PREONLY)
+        pc = ksp.getPC()
+        if method == "sinvert-block":
+            pc.setType(PETSc.PC.Type.CHOLESKY)
+            pc.setFactorSolverType(_factor_package(PETSc.COMM_SELF if redundant else comm))
+        else:
+            pc.setType(PETSc.PC.Type.GAMG)
+        ksp.setFromOptions()
+        ksp.setUp()
+        factored = pc.getType() in ("cholesky", "lu")
+        solve = pc.getFactorMatrix().matSolve if factored else pc.matApply
+        if redundant:
+            if not factored:
+                raise InputError("sinvert-block on several ranks needs a factorisation "
+                                 f"(-{PREFIX}st_pc_type cholesky), got {pc.getType()}")
+            split = _ColumnSplit(comm, lo, hi, n_global, solve)
+
+        def apply_h(x):
+            b = _dense_mat(comm, x, n_global)
+            c = H.matMult(b)
+            out = _from_dense(c)
+            b.destroy()
+            c.destroy()
+            return out
+
+        def apply_t(r):
+            if redundant:
+                return split(r)
+            b = _dense_mat(comm, r, n_global)
+            y = _dense_mat(comm, np.zeros_like(r), n_global)
+            solve(b, y)
+            out = _from_dense(y)
+            b.destroy()
+            y.destroy()
+            return out
+
+        max_it = max_it if max_it else BLOCK_MAX_IT
+        result = lobpcg(comm, apply_h, apply_t, start, nev, tol, max_it, constraints=constraints,
+                        block=block)
+        settings = dict(eps_type="granmpi-lobpcg", st_type="sinvert" if factored else "precond",
+                        factor="redundant (every rank factors the whole matrix and solves a "
+                               "share of the block's columns)" if redundant else "distributed",
+                        ksp_type=ksp.getType(), pc_type=pc.getType(),
+                        factor_package=pc.getFactorSolverType() if factored else "",
+                        start=origin,
+                        block_size=int(block), tol=float(tol), max_it=int(max_it),
+                        iterations=int(result.iterations), h_products=int(result.products),
+                        pc_applications=int(result.applications), options=_prefixed_options())
+    finally:
+        ksp.destroy()
+        shifted.destroy()
+        if gathered is not None:
+            gathered.destroy()
+    values = result.values
+    n_zero = int(np.sum(values < threshold))
+    if n_zero:
+        raise _floppy(n_zero, threshold)
+    n_conv = result.converged
+    return Modes(values[:n_conv].copy(), None, np.ascontiguousarray(result.vectors[:, :n_conv].T),
+                 method, settings)
+
+
+def _gather_matrix(comm, mat):
+    """The whole of a distributed AIJ matrix on every rank, as a sequential matrix (collective)."""
+    n = mat.getSize()[0]
+    indptr, indices, values = mat.getValuesCSR()
+    nnz = comm.allgather(len(values))
+    all_indices = np.empty(sum(nnz), dtype=indices.dtype)
+    all_values = np.empty(sum(nnz), dtype=values.dtype)
+    comm.Allgatherv(indices, [all_indices, nnz])
+    comm.Allgatherv(values, [all_values, nnz])
+    counts = np.array(comm.allgather(len(indptr) - 1))
+    row_nnz = np.empty(counts.sum(), dtype=indptr.dtype)
+    comm.Allgatherv(np.diff(indptr).astype(indptr.dtype), [row_nnz, list(counts)])
+    full_ptr = np.zeros(n + 1, dtype=indptr.dtype)
+    np.cumsum(row_nnz, out=full_ptr[1:])
+    seq = PETSc.Mat().createAIJ(size=(n, n), bsize=mat.getBlockSize(),
+                                csr=(full_ptr, all_indices, all_values), comm=PETSc.COMM_SELF)
+    seq.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+    seq.setOption(PETSc.Mat.Option.SPD, True)
+    return seq
+
+
+class _ColumnSplit:
+    """Block solves with a redundant factor: each rank solves a share of the columns.
+
+    The block (rows distributed) is transposed by one Alltoallv into whole
+    columns, each rank solves its columns with its own (sequential) factor,
+    and a second Alltoallv brings the rows back.
+    """
+
+    def __init__(self, comm, lo, hi, n_global, solve):
+        self.comm, self.solve, self.n = comm, solve, n_global
+        self.ranges = comm.allgather((lo, hi))
+
+    def __call__(self, r):
+        comm, size, rank = self.comm, self.comm.Get_size(), self.comm.Get_rank()
+        m = r.shape[1]
+        bounds = [m * q // size for q in range(size + 1)]
+        mine = bounds[rank + 1] - bounds[rank]
+        rows = [b - a for a, b in self.ranges]
+        send = np.concatenate([r[:, bounds[q]:bounds[q + 1]].ravel(order="F") for q in range(size)])
+        send_counts = [r.shape[0] * (bounds[q + 1] - bounds[q]) for q in range(size)]
+        recv_counts = [rows[q] * mine for q in range(size)]
+        recv = np.empty(sum(recv_counts))
+        comm.Alltoallv([send, send_counts], [recv, recv_counts])
+        full = np.empty((self.n, mine), order="F")
+        at = 0
+        for q, (a, b) in enumerate(self.ranges):
+            full[a:b] = recv[at:at + recv_counts[q]].reshape((b - a, mine), order="F")
+            at += recv_counts[q]
+        if mine:
+            bmat = PETSc.Mat().createDense((self.n, mine), array=full.ravel(order="F"),
+                                           comm=PETSc.COMM_SELF)
+            ymat = PETSc.Mat().createDense((self.n, mine), comm=PETSc.COMM_SELF)
+            ymat.setUp()
+            self.solve(bmat, ymat)
+            full = np.array(ymat.getDenseArray(), order="F", copy=True)
+            bmat.destroy()
+            ymat.destroy()
+        send = np.concatenate([full[a:b].ravel(order="F") for a, b in self.ranges])
+        recv = np.empty(r.shape[0] * m)
+        comm.Alltoallv([send, recv_counts], [recv, send_counts])
+        out = np.empty_like(r)
+        at = 0
+        for q in range(size):
+            k = bounds[q + 1] - bounds[q]
+            out[:, bounds[q]:bounds[q + 1]] = recv[at:at + r.shape[0] * k].reshape(
+                (r.shape[0], k), order="F")
+            at += r.shape[0] * k
+        return out
+
+
+def _factor_package(comm):
+    """CHOLMOD (SuiteSparse, nested-dissection/AMD orderings) on one rank, else MUMPS."""
+    if comm.Get_size() == 1 and PETSc.Sys.hasExternalPackage("suitesparse"):
+        return "cholmod"
+    if PETSc.Sys.hasExternalPackage("mumps"):
+        return "mumps"
+    return "petsc"
 
 
 def _floppy(count, threshold):

@@ -35,7 +35,8 @@ def _dense_spectrum(path):
     return np.linalg.eigh(H)
 
 
-@pytest.mark.parametrize("method", ["sinvert", "sinvert-cg", "lobpcg", "dense"])
+@pytest.mark.parametrize("method", ["sinvert", "sinvert-cg", "sinvert-block", "lobpcg-amg",
+                                    "lobpcg", "dense"])
 def test_modes_adds_modes_and_elastic(comm, packing_file, method):
     code = main(["modes", packing_file, "--nev", "8", "--method", method, "--store-vectors"])
     assert code == 0
@@ -50,6 +51,9 @@ def test_modes_adds_modes_and_elastic(comm, packing_file, method):
         assert np.abs(V @ V.T - np.eye(8)).max() < 1e-8
         settings = json.loads(g.attrs["settings"])
         assert settings["n_requested"] == 8
+        if method in ("sinvert-block", "lobpcg-amg"):  # the work is recorded
+            assert settings["start"] == "plane waves" and settings["h_products"] >= 8
+            assert settings["pc_applications"] > 0 and settings["tol"] == 1e-9
         e = f["elastic"].attrs
         for key in ("bulk_modulus", "shear_modulus", "c_L", "c_T", "density"):
             assert e[key] > 0
@@ -135,6 +139,20 @@ def test_misspelt_petsc_option_is_named_at_exit(comm, packing_file):
     used = subprocess.run(cmd + ["-granmpi_eps_tol", "1e-11"], env=env, capture_output=True,
                           text=True)
     assert used.returncode == 0 and "Option left" not in used.stdout + used.stderr
+
+
+def test_tol_option_reaches_the_block_solver(comm, packing_file):
+    """--tol is the block solver's bound on ||H e - lambda e|| / lambda; the stored true
+    residuals (against the dense spectrum's eigenvalues) meet it."""
+    assert main(["modes", packing_file, "--nev", "10", "--method", "sinvert-block", "--tol",
+                 "1e-6", "--no-elastic"]) == 0
+    values, _ = _dense_spectrum(packing_file)
+    with h5py.File(packing_file, "r") as f:
+        settings = json.loads(f["modes"].attrs["settings"])
+        got, res = f["modes/eigenvalues"][...], f["modes/residuals"][...]
+    assert settings["tol"] == 1e-6
+    assert np.all(res <= 1e-6 * got * (1 + 1e-6))
+    assert np.allclose(got, values[3:13], rtol=1e-8)  # eigenvalues: second order in the residual
 
 
 def test_parser_method_choices_match_the_solver():

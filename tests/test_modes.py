@@ -25,11 +25,15 @@ def system():
     H.destroy()
 
 
-@pytest.mark.parametrize("method", ["sinvert", "sinvert-cg", "lobpcg", "davidson", "dense"])
+@pytest.mark.parametrize("method", ["sinvert", "sinvert-cg", "sinvert-block", "sinvert-block-pw",
+                                    "lobpcg-amg-pw", "lobpcg", "davidson", "dense"])
 def test_eigenpairs_against_lapack(comm, system, method):
+    """-pw: granmpi's block LOBPCG from plane waves; without: from its deterministic block."""
     p, H, dense = system
     ref = np.linalg.eigvalsh(dense)
-    modes = lowest_modes(comm, H, NEV, method=method)
+    start = dict(positions=p.positions, box=p.box) if method.endswith("-pw") else {}
+    method = method.removesuffix("-pw")
+    modes = lowest_modes(comm, H, NEV, method=method, **start)
     assert np.allclose(modes.eigenvalues, ref[3:3 + NEV], rtol=1e-8, atol=0)
     assert modes.residuals.max() < 1e-8 * ref[-1]
     # true residuals, recomputed here from the gathered vectors
@@ -63,9 +67,9 @@ def test_extra_zero_modes_are_refused(comm):
     p = make_packing(comm, 300, 0.66, seed=2, min_contacts=0)
     H = assemble_hessian(p)
     try:
-        for method in ("dense", "sinvert"):
+        for method in ("dense", "sinvert", "sinvert-block", "lobpcg-amg"):
             with pytest.raises(FloppyError, match="zero modes"):
-                lowest_modes(comm, H, 6, method=method)
+                lowest_modes(comm, H, 6, method=method, positions=p.positions, box=p.box)
     finally:
         H.destroy()
 
@@ -79,6 +83,10 @@ def test_bad_requests_and_non_convergence(comm, system):
             lowest_modes(comm, H, **kwargs)
     with pytest.raises(ConvergenceError, match="converged") as info:
         lowest_modes(comm, H, 20, method="lobpcg", max_it=3)
+    kept = info.value.modes
+    assert len(kept.eigenvalues) < 20 and len(kept.residuals) == len(kept.eigenvalues)
+    with pytest.raises(ConvergenceError, match="--max-it") as info:
+        lowest_modes(comm, H, 20, method="sinvert-block", max_it=1)
     kept = info.value.modes
     assert len(kept.eigenvalues) < 20 and len(kept.residuals) == len(kept.eigenvalues)
 
@@ -122,8 +130,74 @@ def test_lowest_shell_is_transverse_plane_waves(comm):
 
 
 def test_automatic_method_by_size():
-    """dense up to 3N = 3000, MUMPS shift-and-invert to 600000, then linear memory."""
-    from granmpi.modes import default_method
+    """dense up to 3N = 3000, block shift-and-invert to BLOCK_AUTO, MUMPS Krylov-Schur
+    shift-and-invert to 600000, then linear memory."""
+    from granmpi.modes import BLOCK_AUTO, default_method
 
-    assert [default_method(n) for n in (3000, 3001, 600_000, 600_001)] == \
-        ["dense", "sinvert", "sinvert", "sinvert-cg"]
+    sizes = (3000, 3001, BLOCK_AUTO, BLOCK_AUTO + 1, 600_000, 600_001)
+    assert [default_method(n) for n in sizes] == \
+        ["dense", "sinvert-block", "sinvert-block", "sinvert", "sinvert", "sinvert-cg"]
+
+
+def _fcc(comm, cells, spacing=0.98):
+    """An FCC crystal of 4 cells^3 spheres, nearest neighbours at ``spacing`` < sigma = 1:
+    every mode is a plane wave, and the shells are exactly degenerate by symmetry."""
+    from granmpi.decomposition import ownership_range
+    from granmpi.packing import Packing
+
+    a = spacing * np.sqrt(2.0)
+    base = np.array([[0, 0, 0], [0.5, 0.5, 0], [0.5, 0, 0.5], [0, 0.5, 0.5]])
+    g = np.arange(cells)
+    cell = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 1, 3)
+    x = (a * (cell + base[None])).reshape(-1, 3)
+    x = x[np.lexsort((x[:, 0], x[:, 1], x[:, 2]))]
+    box = np.full(3, a * cells)
+    d = x[:, None] - x[None]
+    d -= box * np.rint(d / box)
+    r = np.linalg.norm(d, axis=-1)
+    i, j = np.nonzero(np.triu(r < 1.0, 1))
+    lo, hi = ownership_range(len(x), comm.Get_size(), comm.Get_rank())
+    mine = (i >= lo) & (i < hi)
+    attrs = dict(diameter=1.0, spring_constant=1.0, mass=1.0)
+    return Packing(comm, box, x[lo:hi], lo, len(x), np.stack([i[mine], j[mine]], 1), len(i),
+                   attrs)
+
+
+def _shells(values, gap=1e-6):
+    """Index ranges of groups of equal eigenvalues (relative gaps below ``gap``)."""
+    cuts = np.flatnonzero(np.diff(values) > gap * values[1:]) + 1
+    return np.split(np.arange(len(values)), cuts)
+
+
+@pytest.mark.invariance
+@pytest.mark.parametrize("method", ["sinvert-block", "lobpcg-amg"])
+def test_degenerate_shells_are_the_same_subspaces_on_any_rank_count(comm, method):
+    """FCC: each exactly degenerate shell spans LAPACK's subspace, on this rank count and
+    on one rank (basis-independent: the projector on the shell)."""
+    p = _fcc(comm, 4)
+    H = assemble_hessian(p)
+    serial_p = _fcc(MPI.COMM_SELF, 4)
+    serial_H = assemble_hessian(serial_p)
+    try:
+        values, vectors = np.linalg.eigh(to_dense(serial_H))
+        shells = _shells(values[3:])
+        nev = next(len(np.concatenate(shells[:i + 1])) for i in range(len(shells))
+                   if len(np.concatenate(shells[:i + 1])) >= 20)
+        ref = vectors[:, 3:3 + nev]
+        assert len(shells[0]) > 1  # degenerate indeed
+        runs = [lowest_modes(comm, H, nev, method=method, positions=p.positions, box=p.box),
+                lowest_modes(MPI.COMM_SELF, serial_H, nev, method=method,
+                             positions=serial_p.positions, box=serial_p.box)]
+        got = [gather_rows(comm, runs[0].vectors.T), runs[1].vectors.T]
+    finally:
+        H.destroy()
+        serial_H.destroy()
+    for run, V in zip(runs, got):
+        assert np.allclose(run.eigenvalues, values[3:3 + nev], rtol=1e-9, atol=0)
+        for shell in shells:
+            if shell[0] >= nev:
+                break
+            U, W = ref[:, shell], V[:, shell]
+            assert np.abs(U @ (U.T @ W) - W).max() < 1e-6  # W lies in LAPACK's shell
+    P0 = got[0] @ got[0].T
+    assert np.abs(P0 - got[1] @ got[1].T).max() < 1e-6
