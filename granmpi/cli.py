@@ -241,6 +241,10 @@ def _add_sample(sub):
                         "the lowest shell only, or none: 6 CG solves per wave vector")
     p.add_argument("--snapshot", action="store_true",
                    help="store the last sample's velocities and instantaneous Psi_i")
+    p.add_argument("--hessian-model", choices=("unstressed", "stressed"), default="unstressed",
+                   help="the paper's unstressed H (default) or the full Hessian K with the "
+                        "prestress term, whose exact small-B limit only Stokes drag samples "
+                        "exactly (Gamma commutes with K)")
     p.add_argument("--rtol", type=float, default=1e-10, help="CG tolerance (default 1e-10)")
     p.add_argument("--checkpoint", help="checkpoint file (default FILE-stem.<model>-exact.ckpt.h5)")
     p.add_argument("--checkpoint-every", type=float, default=600.0,
@@ -262,7 +266,8 @@ def _run_sample(args, comm, logger):
                          observe=tuple(x for x in args.observe.split(",") if x),
                          q_max=args.q_max, sv_shells=args.sv_shells,
                          sv_per_bin=args.sv_per_bin, rtol=args.rtol,
-                         expected_sv=args.expected_sv, snapshot=args.snapshot)
+                         expected_sv=args.expected_sv, snapshot=args.snapshot,
+                         hessian_model=args.hessian_model)
     result = run_exact(comm, args.file, config, logger, resume=args.resume, force=args.force,
                        checkpoint=args.checkpoint, checkpoint_every=args.checkpoint_every,
                        command=args.command_line)

@@ -45,7 +45,7 @@ from .errors import ConvergenceError, InputError
 from .io import (check_checkpoint, check_group_free, check_same_config, h5_open,
                  read_modes_for, read_packing, write_group)
 from .log import Progress
-from .md import _RunBase, _Signals, _datasets
+from .md import HESSIAN_MODELS, _RunBase, _Signals, _datasets
 from .noise import normal_forces
 from .observables import OBSERVABLES, Observers
 from .operators import (DAMPING_MODELS, assemble_hessian, cg_solver, damping_operator,
@@ -81,6 +81,7 @@ class ExactConfig:
     rtol: float = 1e-10
     expected_sv: str = "all"      # all groups, exact 'shells', the 'lowest' shell, or 'none'
     snapshot: bool = False        # store the last sample's v and instantaneous Psi_i
+    hessian_model: str = "unstressed"  # or "stressed": K with the prestress (Stokes only)
 
     def check(self):
         if self.model not in DAMPING_MODELS:
@@ -102,6 +103,13 @@ class ExactConfig:
         if self.expected_sv not in EXPECTED_SV:
             raise InputError(f"--expected-sv must be one of {', '.join(EXPECTED_SV)}, got "
                              f"{self.expected_sv!r}")
+        if self.hessian_model not in HESSIAN_MODELS:
+            raise InputError(f"--hessian-model must be one of {', '.join(HESSIAN_MODELS)}, got "
+                             f"{self.hessian_model!r}")
+        if self.hessian_model == "stressed" and self.model != "stokes":
+            raise InputError(f"exact sampling with the stressed Hessian needs a damping that "
+                             f"commutes with it: only stokes does, not {self.model!r}; use "
+                             "granmpi md --hessian-model stressed")
         if not 0 <= self.seed < 2**64:
             raise InputError("--seed must lie in [0, 2**64)")
         return self
@@ -249,7 +257,8 @@ class _Run(_RunBase):
 
     def prepare(self):
         c, p = self.config, self.packing
-        self.H = assemble_hessian(p)
+        stressed = c.hessian_model == "stressed"
+        self.H = assemble_hessian(p, stressed=stressed)
         self.damping = damping_operator(c.model, self.H, p, eta_s=c.eta_s, eta_n=c.eta_n,
                                         eta_t=c.eta_t)
         if c.model in COMMUTING_MODELS:
@@ -257,7 +266,7 @@ class _Run(_RunBase):
         else:
             self.sampler = _DenseSampler(self.comm, p, self.H, self.damping, c.B, c.seed)
         self.obs = Observers(self.comm, p, self.vectors, c.observe, c.q_max, c.sv_shells,
-                             c.sv_per_bin, (1, 1, 1))
+                             c.sv_per_bin, (1, 1, 1), potential=self.H if stressed else None)
         self.next, self.wall = 0, 0.0
         self.logger.info("sample: %s model, N = %d, %d samples, B = %g, seed %d", c.model, p.n,
                          c.samples, c.B, c.seed)

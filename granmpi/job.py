@@ -93,6 +93,8 @@ DEFAULTS = {
                         "exact S_v for every group, the shells only, the lowest shell, or none"),
         "snapshot": (False, bool, None,
                      "store the last sample's velocities and instantaneous Psi_i (Fig. 2)"),
+        "hessian_model": ("unstressed", str, lambda v: v in ("unstressed", "stressed"),
+                          "unstressed H (the paper's) or the stressed K (stokes only)"),
     },
 }
 
@@ -179,6 +181,10 @@ def _consistent(job):
             raise InputError(f"[exact] models has tangential, whose exact path is a dense "
                              f"Lyapunov solve limited to N <= {DENSE_LYAPUNOV_N}; [packing] "
                              f"n = {p['n']}: run tangential with [md] instead")
+    if job["exact"]["hessian_model"] == "stressed" and set(job["exact"]["models"]) - {"stokes"}:
+        raise InputError("[exact] hessian_model = stressed samples only the stokes model "
+                         "exactly (its damping commutes with the stressed Hessian); [exact] "
+                         f"models = {job['exact']['models']}")
     if job["modes"]["method"] == "dense" and not p["from"] and 3 * p["n"] > 30000:
         raise InputError("[modes] method = dense is limited to 3N <= 30000")
     if job["modes"]["nev"] == 0 and not p["from"] and 3 * p["n"] > 30000:
@@ -325,6 +331,7 @@ def _stages(comm, job, logger, resume, force, folder):
         argv = ["sample", path, "--model", model, "--samples", str(ex["samples"]),
                 "--expected-sv", ex["expected_sv"], "--seed", noise_seed, *common]
         argv += ["--snapshot"] if ex["snapshot"] else []
+        argv += ["--hessian-model", ex["hessian_model"]]
         argv += ["--resume"] if resume and comm.bcast(ckpt) else ["--force"]
         logger.info("job: exact sampling, %s model", model)
         run(argv)

@@ -218,3 +218,42 @@ def test_tangential_refused_beyond_the_dense_limit(base, folder, monkeypatch):
     path = _copy(base, folder, "too-big.h5")
     with pytest.raises(InputError, match="dense Lyapunov"):
         run_exact(COMM, path, ExactConfig(model="tangential", samples=5), LOG)
+
+
+def test_stressed_stokes_sampling_has_the_equipartition_of_K(base, folder):
+    """Stokes drag with the stressed K: Sigma_uu = (B / eta_s) K^+, so <u.K u> / 2 =
+    (B / 2 eta_s)(3N - 3) exactly, whatever K is; sampling u from the unstressed H^+
+    instead would give (B / 2 eta_s) tr(H^+ K), which the dense check below tells apart."""
+    path = _copy(base, folder, "stressed.h5")
+    B, eta = 1e-4, 0.158
+    config = ExactConfig(model="stokes", samples=400, B=B, eta_s=eta, seed=3,
+                         observe=("energy",), hessian_model="stressed")
+    a = run_exact(COMM, path, config, LOG, force=True)["attrs"]
+    assert a["hessian_model"] == "stressed"
+    n = len(base[3])
+    expected = B / (2 * eta) * (3 * n - 3) / n
+    assert abs(a["potential_energy_per_particle"] - expected) < \
+        4 * a["potential_energy_per_particle_err"]
+    assert abs(a["kinetic_energy_per_particle"] - 3 * B / (2 * eta)) < \
+        4 * a["kinetic_energy_per_particle_err"]
+    # the unstressed alternative is far off: tr(H^+ K) differs from 3N - 3 by many errors
+    packing = read_packing(COMM, path)
+    with destroying(assemble_hessian(packing, stressed=True)) as K:
+        k = to_dense(K)
+    wrong = B / (2 * eta) * np.trace(np.linalg.pinv(base[2], rcond=1e-10) @ k) / n
+    assert abs(wrong - expected) > 10 * a["potential_energy_per_particle_err"]
+
+
+@pytest.mark.parametrize("model", ["normal", "mixed", "tangential"])
+def test_stressed_exact_sampling_refuses_non_commuting_damping(model):
+    with pytest.raises(InputError, match="only stokes"):
+        ExactConfig(model=model, hessian_model="stressed").check()
+
+
+def test_job_refuses_stressed_exact_sampling_of_normal_damping():
+    from granmpi.job import parse_job
+
+    with pytest.raises(InputError, match="hessian_model = stressed"):
+        parse_job(dict(exact=dict(models=["stokes", "normal"], hessian_model="stressed")))
+    job = parse_job(dict(exact=dict(models=["stokes"], hessian_model="stressed")))
+    assert job["exact"]["hessian_model"] == "stressed"
