@@ -284,23 +284,31 @@ def _lowest_shell_ratio(run, name):
     q = float(d["sv_q"][j])
     law = sv_low_q_law(q, e["c_L"], e["c_T"], a["B"], a["mass"], a["eta_n"],
                        a["spring_constant"])
-    return q, float(d[name][j]) / law
+    err = float(d[f"{name}_err"][j]) / law if f"{name}_err" in d else math.nan
+    return q, float(d[name][j]) / law, err
 
 
 def collapse(runs):
     """Per packing S_v q^2 at |n|^2 = 1 over the low-q law of its own moduli; mean, sem.
 
-    dict(q, n_packings, ratio, ratio_sem[, expected_ratio, expected_ratio_sem]); a
-    ratio is left out unless every packing of the group has it. Empty if none has.
+    dict(q, n_packings, ratio, ratio_sem, ratio_err[, expected_ratio,
+    expected_ratio_sem]); ``ratio_err`` propagates each packing's own sampling
+    error (``sv_err``), sqrt(sum err_p^2) / P: with two or three packings the
+    standard error over packings is itself uncertain by a factor of two or more,
+    while ``ratio_err`` is not (it leaves out the spread of the true value
+    between packings, which ``expected_ratio_sem`` measures). A ratio is left
+    out unless every packing of the group has it. Empty if none has.
     """
     out = {}
     for name, tag in (("sv", "ratio"), ("sv_expected", "expected_ratio")):
         found = [_lowest_shell_ratio(r, name) for r in runs]
         if not found or any(f is None for f in found):
             continue
-        mean, sem, count = _mean_sem(np.array([[ratio] for _, ratio in found]))
+        mean, sem, count = _mean_sem(np.array([[ratio] for _, ratio, _ in found]))
         out.update({"q": found[0][0], tag: float(mean[0]), f"{tag}_sem": float(sem[0]),
                     "n_packings": int(count[0])})
+        if name == "sv":
+            out["ratio_err"] = float(np.sqrt(sum(e * e for _, _, e in found)) / len(found))
     return out
 
 

@@ -46,21 +46,26 @@ def collapse_table(summary):
     for (model, method), t in sorted(summary["collapse"].items()):
         lines += [f"S_v q^2 at |n|^2 = 1 over B k / (m^2 eta_n) (1/c_L^2 + 2/c_T^2), "
                   f"{model} model, {method} samples; ± one standard error over packings.", "",
-                  "| N | q_1 sigma | packings | samples | sampled ratio | within 3 % | exact "
-                  "ratio | within 3 % | (sampled - exact) / error |",
-                  "|---:|---:|---:|---:|---:|---|---:|---|---:|"]
+                  "| N | q_1 sigma | packings | samples | sampled ratio ± sem over packings "
+                  "| its sampling error | within 3 % | exact ratio | within 3 % | "
+                  "(sampled - exact) / error |",
+                  "|---:|---:|---:|---:|---:|---:|---|---:|---|---:|"]
         for i, n in enumerate(t["N"]):
             samples = summary["groups"][(model, method, int(n))][1]["n_samples"]
             cells = []
+            err = t["ratio_err"][i] if "ratio_err" in t else math.nan
             for tag in ("ratio", "expected_ratio"):
                 if tag in t and np.isfinite(t[tag][i]):
                     m, s = t[tag][i], t[f"{tag}_sem"][i]
-                    cells += [_fmt(m, s), "yes" if abs(m - 1) <= TOLERANCE else
-                              f"no ({100 * (m - 1):+.1f} %)"]
+                    cells += [_fmt(m, s)] + ([f"{err:.4f}" if np.isfinite(err) else "-"]
+                                             if tag == "ratio" else [])
+                    cells += ["yes" if abs(m - 1) <= TOLERANCE else f"no ({100 * (m - 1):+.1f} %)"]
                 else:
-                    cells += ["-", "-"]
-            if "expected_ratio" in t and np.isfinite(t["ratio"][i]) and t["ratio_sem"][i] > 0:
-                cells.append(f"{(t['ratio'][i] - t['expected_ratio'][i]) / t['ratio_sem'][i]:+.1f}")
+                    cells += ["-", "-"] + (["-"] if tag == "ratio" else [])
+            # the pull against the larger of the two error estimates
+            scale = np.nanmax([t["ratio_sem"][i], err]) if "ratio" in t else math.nan
+            if "expected_ratio" in t and np.isfinite(t["ratio"][i]) and scale > 0:
+                cells.append(f"{(t['ratio'][i] - t['expected_ratio'][i]) / scale:+.1f}")
             else:
                 cells.append("-")
             lines.append(f"| {int(n)} | {t['q'][i]:.4f} | {int(t['n_packings'][i])} | "
@@ -119,23 +124,37 @@ def _theory_ratio(mean, sem, theory):
 
 
 def theory_table(summary, method):
-    """K_l and S_v over the paper's predictions, averaged over frequency bins and q."""
+    """K_l over its exact per-mode value and S_v over 3 B / (m eta_s), per N and model.
+
+    Read from the group's files: every (packing, mode) value of K_l / K_l^exact
+    pooled, mean and std / sqrt(count) (the modes of a packing are independent
+    in the exact sampler: its covariance is diagonal in the eigenbasis); the
+    Stokes S_v over every q of every packing alike.
+    """
     sizes = sorted({n for (_, me, n) in summary["groups"] if me == method})
     lines = ["| N | K_l / (B / 2 eta_s), Stokes | S_v / (3 B / m eta_s), Stokes | "
-             "K_l / (B k / 2 eta_n m omega^2), normal |", "|---:|---:|---:|---:|"]
+             "K_l / (B k / 2 eta_n lambda_l), normal | modes per packing |",
+             "|---:|---:|---:|---:|---:|"]
     for n in sizes:
-        row = [str(n)]
+        row, modes = [str(n)], "-"
         for model, key in (("stokes", "k"), ("stokes", "sv"), ("normal", "k")):
             g = summary["groups"].get((model, method, n))
-            d = g[0] if g else {}
-            # K_l: the theory of each mode averaged over the same modes as the estimate
-            # (k_expected_mean, from the exact sampler), not at the bin's centre
-            theory = d.get(f"{key}_expected_mean" if key == "k" else "-", d.get(f"{key}_theory"))
-            if f"{key}_mean" in d and theory is not None:
-                row.append(_fmt(*_theory_ratio(d[f"{key}_mean"], d[f"{key}_sem"], theory)))
+            values = []
+            for path in (g[1]["files"].split("\n") if g else []):
+                with h5py.File(path, "r") as f:
+                    r = f[f"results/{model}/{method}"]
+                    if key == "k" and "kinetic_energy_expected" in r:
+                        values.append(r["kinetic_energy"][()] / r["kinetic_energy_expected"][()])
+                        modes = str(len(values[-1]))
+                    elif key == "sv" and "sv" in r:
+                        a = r.attrs
+                        values.append(r["sv"][()] * a["mass"] * a["eta_s"] / (3 * a["B"]))
+            if values:
+                v = np.concatenate(values)
+                row.append(_fmt(float(v.mean()), float(v.std(ddof=1) / np.sqrt(len(v)))))
             else:
                 row.append("-")
-        lines.append("| " + " | ".join(row) + " |")
+        lines.append("| " + " | ".join(row + [modes]) + " |")
     return lines
 
 
@@ -208,8 +227,8 @@ def report(summary, times=None, method="exact"):
     paths = [p for p in summary["files"] if os.path.exists(p)]
     lines = ["## Collapse of S_v(q) at the lowest shell", ""] + collapse_table(summary)
     lines += ["## K_l and S_v against the theory, per N", "",
-              "Averaged over the frequency bins of K_l (every stored mode) and over every q "
-              "of S_v; ± from the standard errors over packings.", ""]
+              "Every stored mode of every packing pooled (K_l against its exact value B / "
+              "(2 gamma_l)), and every q of S_v; ± the standard error of the pooled mean.", ""]
     lines += theory_table(summary, method)
     lines += ["", "## Psi per N", ""] + psi_table(summary, method)
     lines += ["", "## Time per stage", ""] + time_table(paths, times)
