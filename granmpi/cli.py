@@ -63,7 +63,8 @@ def _add_modes(sub):
     p.add_argument("--nev", default="20",
                    help="number of eigenpairs, or 'all' with --method dense (default 20)")
     p.add_argument("--method", choices=MODE_METHODS, default="auto",
-                   help="auto: dense for 3N <= 3000, sinvert up to 3N = 600000, then sinvert-cg")
+                   help="auto: dense for 3N <= 3000, sinvert-block up to 3N = 200000, sinvert up "
+                        "to 600000, then sinvert-cg")
     p.add_argument("--tol", type=float, default=None,
                    help="relative tolerance: for sinvert-block and lobpcg-amg the largest "
                         "||H e - lambda e|| / lambda (default 1e-9), for the SLEPc methods "
