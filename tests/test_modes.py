@@ -201,3 +201,24 @@ def test_degenerate_shells_are_the_same_subspaces_on_any_rank_count(comm, method
             assert np.abs(U @ (U.T @ W) - W).max() < 1e-6  # W lies in LAPACK's shell
     P0 = got[0] @ got[0].T
     assert np.abs(P0 - got[1] @ got[1].T).max() < 1e-6
+
+
+@pytest.mark.parametrize("phi", [0.645, 0.66])
+def test_near_jamming_block_methods_against_lapack(comm, phi):
+    """The near-jamming packings of docs/reliability.md (N = 400, z near 6, tiny
+    lambda_min): the block methods' eigenvalues equal LAPACK's to 1e-8 and the stored
+    residuals are the dense ||H e - lambda e||."""
+    p = make_packing(comm, 400, phi, seed=11)
+    H = assemble_hessian(p)
+    try:
+        dense = to_dense(H)
+        ref = np.linalg.eigvalsh(dense)
+        for method in ("sinvert-block", "lobpcg-amg"):
+            modes = lowest_modes(comm, H, 8, method=method, positions=p.positions, box=p.box)
+            assert np.allclose(modes.eigenvalues, ref[3:11], rtol=1e-8, atol=1e-12)
+            e = gather_rows(comm, modes.vectors.T)
+            true = np.linalg.norm(dense @ e - e * modes.eigenvalues, axis=0)
+            assert np.allclose(modes.residuals, true, rtol=1e-6, atol=1e-14)
+            assert np.all(modes.residuals <= 1e-9 * modes.eigenvalues * (1 + 1e-6))
+    finally:
+        H.destroy()
