@@ -4,11 +4,17 @@
         --model normal --B 1e-8 1e-6 1e-4 --steps 100000 -o scan.json
     .venv/bin/python scripts/linearity_scan.py report scan*.json --figure fig.png
 
-``run`` makes (or reuses, ``--packing``) a packing with every mode stored,
-then for each B runs ``granmpi md`` three times with the same noise seed:
-linear with the unstressed H (the paper's), linear with the stressed K, and
-the nonlinear eq. 1, each on its own copy of the file (``--work`` folder),
-and appends one record per (N, seed, model, B) to the JSON file: K_l
+``run`` makes (or reuses, in the ``--work`` folder) a packing with its
+``--nev`` lowest modes of H and of K stored (``--nev 0``: every mode, dense),
+runs ``granmpi md`` with the same noise seed linearly once per packing
+(unstressed H, the paper's, and stressed K) and nonlinearly (eq. 1) for each
+B, each on its own copy of the file, and appends one record per (N, seed,
+model, B) to the JSON file. The linear runs start from u = v = 0 and are
+linear in the noise amplitude sqrt(B): with the same noise, the trajectory
+at B is sqrt(B / B_lin) times the one at B_lin, so K_l, S_v and the kinetic
+energy scale exactly with B and Psi does not depend on it; the linear
+records of every B are the run at ``--linear-B`` rescaled (``--linear-each``
+runs them at every B instead, the check of this). Observables: K_l
 averaged over the low, middle and high thirds of the stored modes, S_v at
 the lowest shell, Psi, the kinetic energy per particle, contact statistics,
 each with its error bar. ``report`` prints the ratios nonlinear / linear
@@ -63,44 +69,75 @@ def run(args):
     comm = MPI.COMM_WORLD
     log = get_logger(comm)
     os.makedirs(args.work, exist_ok=True)
-    files = {}
+    files = {kind: os.path.join(args.work, f"N{args.n}_s{args.seed}_{kind}.h5")
+             for kind in ("unstressed", "stressed")}
+    packing = None
     for kind, stressed in (("unstressed", False), ("stressed", True)):
-        path = os.path.join(args.work, f"N{args.n}_s{args.seed}_{kind}.h5")
-        files[kind] = path
+        path = files[kind]
         if not os.path.exists(path):
-            packing = make_packing(comm, args.n, 0.74, seed=args.seed)
-            write_packing(comm, path, packing)
+            if packing is None:
+                packing = make_packing(comm, args.n, 0.74, seed=args.seed)
+            write_packing(comm, path[:-3] + ".part.h5", packing, force=True)
             with destroying(assemble_hessian(packing, stressed=stressed)) as H:
-                modes = lowest_modes(comm, H, min(args.nev, 3 * packing.n - 3), method="auto")
-            write_modes(comm, path, modes, store_vectors=True,
+                if args.nev == 0:
+                    modes = lowest_modes(comm, H, "all", method="dense")
+                else:
+                    modes = lowest_modes(comm, H, min(args.nev, 3 * packing.n - 3),
+                                         method="auto")
+            write_modes(comm, path[:-3] + ".part.h5", modes, store_vectors=True,
                         hessian="stressed" if stressed else "unstressed")
+            comm.Barrier()
+            if comm.Get_rank() == 0:
+                os.replace(path[:-3] + ".part.h5", path)
     records = []
     if comm.Get_rank() == 0 and os.path.exists(args.output):
         with open(args.output) as f:
             records = json.load(f)
+
+    def one(kind, B):
+        src = files["stressed" if kind == "stressed" else "unstressed"]
+        path = os.path.join(args.work, f"run_N{args.n}_s{args.seed}_{args.model}_{B:g}_{kind}.h5")
+        if comm.Get_rank() == 0:
+            shutil.copyfile(src, path)
+        comm.Barrier()
+        cfg = MDConfig(model=args.model, B=B, dt=args.dt, steps=args.steps, equil=args.equil,
+                       sample_every=args.sample_every, sv_every=args.sv_every,
+                       psi_every=args.sv_every, q_max=args.q_max, seed=args.noise_seed,
+                       hessian_model="stressed" if kind == "stressed" else "unstressed",
+                       dynamics="nonlinear" if kind == "nonlinear" else "linear")
+        log.info("scan: N = %d, seed %d, %s model, B = %g, %s", args.n, args.seed, args.model,
+                 B, kind)
+        out = _summary(run_md(comm, path, cfg, log, force=True))
+        comm.Barrier()
+        if comm.Get_rank() == 0:
+            os.remove(path)
+        return out
+
+    linear = {}
+    if not args.linear_each:
+        linear = {kind: one(kind, args.linear_B) for kind in KINDS[:2]}
     for B in args.B:
-        rec = dict(N=args.n, seed=args.seed, model=args.model, B=B, steps=args.steps)
+        rec = dict(N=args.n, seed=args.seed, model=args.model, B=B, steps=args.steps,
+                   dt=args.dt, nev=args.nev)
         for kind in KINDS:
-            src = files["stressed" if kind == "stressed" else "unstressed"]
-            path = os.path.join(args.work, f"run_{args.model}_{B:g}_{kind}.h5")
-            if comm.Get_rank() == 0:
-                shutil.copyfile(src, path)
-            comm.Barrier()
-            cfg = MDConfig(model=args.model, B=B, steps=args.steps, equil=args.equil,
-                           sample_every=10, sv_every=args.sv_every, psi_every=args.sv_every,
-                           q_max=args.q_max, seed=args.noise_seed,
-                           hessian_model="stressed" if kind == "stressed" else "unstressed",
-                           dynamics="nonlinear" if kind == "nonlinear" else "linear")
-            log.info("scan: N = %d, %s model, B = %g, %s", args.n, args.model, B, kind)
-            rec[kind] = _summary(run_md(comm, path, cfg, log, force=True))
-            comm.Barrier()
-            if comm.Get_rank() == 0:
-                os.remove(path)
+            if kind in linear:
+                rec[kind] = _rescaled(linear[kind], B / args.linear_B)
+                rec[kind]["rescaled_from_B"] = args.linear_B
+            else:
+                rec[kind] = one(kind, B)
         records.append(rec)
         if comm.Get_rank() == 0:
             with open(args.output + ".tmp", "w") as f:
                 json.dump(records, f, indent=1)
             os.replace(args.output + ".tmp", args.output)
+
+
+def _rescaled(rec, factor):
+    """A linear run's record at factor times its B (quadratic observables scale, Psi not)."""
+    out = dict(rec)
+    for key in ("K_low", "K_mid", "K_high", "sv_low", "kinetic"):
+        out[key] = (rec[key][0] * factor, rec[key][1] * factor)
+    return out
 
 
 def _ratio(a, b):
@@ -200,8 +237,12 @@ def main(argv=None):
     r.add_argument("--model", default="normal")
     r.add_argument("--B", type=float, nargs="+", required=True)
     r.add_argument("--steps", type=int, default=100_000)
+    r.add_argument("--dt", type=float, default=0.005)
     r.add_argument("--equil", type=int, default=-1)
-    r.add_argument("--nev", type=int, default=300)
+    r.add_argument("--nev", type=int, default=300, help="modes stored; 0: every mode (dense)")
+    r.add_argument("--sample-every", type=int, default=10)
+    r.add_argument("--linear-B", type=float, default=1e-4)
+    r.add_argument("--linear-each", action="store_true")
     r.add_argument("--sv-every", type=int, default=200)
     r.add_argument("--q-max", type=float, default=4.0)
     r.add_argument("--work", default="linearity-work")
