@@ -65,6 +65,7 @@ from .operators import Destroyable
 from .parallel import allreduce_sum_int, exact_sum, global_max
 
 __all__ = ["NonlinearIntegrator", "NonlinearObservers", "NonlinearRun", "contact_forces",
+           "kick_drift", "ActivePairs",
            "SKIN", "MAX_STEP_MOVE", "REARRANGED"]
 
 SKIN = 0.2            # sigma: pair-list skin; rebuilt after a move of half of it
@@ -74,11 +75,29 @@ QUENCH_FTOL = 1e-12   # k sigma: FIRE tolerance of the final quench
 
 
 # ---------------------------------------------------------------- the pair loop
+#
+# A pass over the listed pairs reads per pair the local indices (int32) and
+# the periodic image (int8), and forms the reference separation
+# ``c = (R_a - R_b) + (-box) img`` on the fly from the local reference
+# positions, the same operations as the build's ``c`` (so bitwise that c),
+# instead of streaming a stored c: 11 bytes a pair, not 40. The pairs in
+# contact and their normals are recorded, so the damping-only pass of
+# DPD-VV (step 5, at the same u) visits only them, with the same normals.
 
-def _forces_py(u, v, a, b, c, n_own, sigma, k, eta_n, eta_t, conservative, damped, fc, fd):
+class ActivePairs:
+    """The pairs in contact at the last full pass, and their normals (capacity: the list)."""
+
+    def __init__(self, capacity):
+        self.index = np.zeros(capacity, dtype=np.int64)
+        self.normal = np.zeros((capacity, 3))
+        self.count = -1  # no pass yet
+
+
+def _forces_py(u, v, a, b, R, img, box, n_own, sigma, k, eta_n, eta_t, conservative, damped,
+               fc, fd, act, nrm):
     d = np.empty((len(a), 3))
     for x in range(3):
-        d[:, x] = c[x] + (u[a, x] - u[b, x])
+        d[:, x] = ((R[a, x] - R[b, x]) + (-box[x]) * img[x]) + (u[a, x] - u[b, x])
     r2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
     sigma2 = (sigma * (1.0 + 1e-14)) ** 2
     keep = np.flatnonzero(r2 < sigma2)
@@ -87,41 +106,52 @@ def _forces_py(u, v, a, b, c, n_own, sigma, k, eta_n, eta_t, conservative, dampe
     keep, r = keep[inside], r[inside]
     d = d[keep]
     inv = 1.0 / r
-    nrm = d * inv[:, None]
-    pa, pb = a[keep], b[keep]
-    # scatter in pair order: +w on a, -w on b (x - w == x + (-w) exactly)
-    idx = np.empty(2 * len(keep), dtype=np.int64)
-    idx[0::2], idx[1::2] = pa, pb
-    use = idx < n_own
+    normal = d * inv[:, None]
+    act[:len(keep)] = keep
+    nrm[:len(keep)] = normal
     fc[:] = 0.0
-    fd[:] = 0.0
     if conservative:
         s = k * (sigma - r)
-        w = nrm * s[:, None]
-        vals = np.empty((2 * len(keep), 3))
-        vals[0::2], vals[1::2] = w, -w
-        np.add.at(fc, idx[use], vals[use])
-    if damped:
-        e = v[pa] - v[pb]
-        t = nrm[:, 0] * e[:, 0] + nrm[:, 1] * e[:, 1] + nrm[:, 2] * e[:, 2]
-        tn = nrm * t[:, None]
-        g = (eta_n * t)[:, None] * nrm
-        if eta_t != 0.0:
-            g = g + eta_t * (e - tn)
-        vals = np.empty((2 * len(keep), 3))
-        vals[0::2], vals[1::2] = -g, g
-        np.add.at(fd, idx[use], vals[use])
+        _scatter(a[keep], b[keep], n_own, normal * s[:, None], fc)
+    _damping_py(v, a, b, act, nrm, len(keep), n_own, eta_n, eta_t, damped, fd)
+    return len(keep)
 
 
-def _forces_body(u, v, a, b, c, n_own, sigma, k, eta_n, eta_t, conservative, damped, fc, fd):
+def _scatter(pa, pb, n_own, w, out):
+    """out[a] += w, out[b] -= w in pair order (x - w == x + (-w) exactly)."""
+    idx = np.empty(2 * len(pa), dtype=np.int64)
+    idx[0::2], idx[1::2] = pa, pb
+    use = idx < n_own
+    vals = np.empty((2 * len(pa), 3))
+    vals[0::2], vals[1::2] = w, -w
+    np.add.at(out, idx[use], vals[use])
+
+
+def _damping_py(v, a, b, act, nrm, count, n_own, eta_n, eta_t, damped, fd):
+    fd[:] = 0.0
+    if not damped:
+        return
+    keep, normal = act[:count], nrm[:count]
+    pa, pb = a[keep], b[keep]
+    e = v[pa] - v[pb]
+    t = normal[:, 0] * e[:, 0] + normal[:, 1] * e[:, 1] + normal[:, 2] * e[:, 2]
+    g = (eta_n * t)[:, None] * normal
+    if eta_t != 0.0:
+        g = g + eta_t * (e - normal * t[:, None])
+    _scatter(pa, pb, n_own, -g, fd)
+
+
+def _forces_body(u, v, a, b, R, img, box, n_own, sigma, k, eta_n, eta_t, conservative, damped,
+                 fc, fd, act, nrm):
     sigma2 = (sigma * (1.0 + 1e-14)) ** 2
+    mb0, mb1, mb2 = -box[0], -box[1], -box[2]
     fc[:, :] = 0.0
-    fd[:, :] = 0.0
+    count = 0
     for p in range(a.shape[0]):
         i, j = a[p], b[p]
-        d0 = c[0, p] + (u[i, 0] - u[j, 0])
-        d1 = c[1, p] + (u[i, 1] - u[j, 1])
-        d2 = c[2, p] + (u[i, 2] - u[j, 2])
+        d0 = ((R[i, 0] - R[j, 0]) + mb0 * img[0, p]) + (u[i, 0] - u[j, 0])
+        d1 = ((R[i, 1] - R[j, 1]) + mb1 * img[1, p]) + (u[i, 1] - u[j, 1])
+        d2 = ((R[i, 2] - R[j, 2]) + mb2 * img[2, p]) + (u[i, 2] - u[j, 2])
         r2 = d0 * d0 + d1 * d1 + d2 * d2
         if r2 >= sigma2:
             continue
@@ -130,6 +160,11 @@ def _forces_body(u, v, a, b, c, n_own, sigma, k, eta_n, eta_t, conservative, dam
             continue
         inv = 1.0 / r
         n0, n1, n2 = d0 * inv, d1 * inv, d2 * inv
+        act[count] = p
+        nrm[count, 0] = n0
+        nrm[count, 1] = n1
+        nrm[count, 2] = n2
+        count += 1
         if conservative:
             s = k * (sigma - r)
             w0, w1, w2 = n0 * s, n1 * s, n2 * s
@@ -141,47 +176,113 @@ def _forces_body(u, v, a, b, c, n_own, sigma, k, eta_n, eta_t, conservative, dam
                 fc[j, 0] -= w0
                 fc[j, 1] -= w1
                 fc[j, 2] -= w2
-        if damped:
-            e0, e1, e2 = v[i, 0] - v[j, 0], v[i, 1] - v[j, 1], v[i, 2] - v[j, 2]
-            t = n0 * e0 + n1 * e1 + n2 * e2
-            et = eta_n * t
-            g0, g1, g2 = et * n0, et * n1, et * n2
-            if eta_t != 0.0:
-                g0 = g0 + eta_t * (e0 - n0 * t)
-                g1 = g1 + eta_t * (e1 - n1 * t)
-                g2 = g2 + eta_t * (e2 - n2 * t)
-            if i < n_own:
-                fd[i, 0] -= g0
-                fd[i, 1] -= g1
-                fd[i, 2] -= g2
-            if j < n_own:
-                fd[j, 0] += g0
-                fd[j, 1] += g1
-                fd[j, 2] += g2
+    _damping_body(v, a, b, act, nrm, count, n_own, eta_n, eta_t, damped, fd)
+    return count
 
 
+def _damping_body(v, a, b, act, nrm, count, n_own, eta_n, eta_t, damped, fd):
+    fd[:, :] = 0.0
+    if not damped:
+        return
+    for q in range(count):
+        p = act[q]
+        i, j = a[p], b[p]
+        n0, n1, n2 = nrm[q, 0], nrm[q, 1], nrm[q, 2]
+        e0, e1, e2 = v[i, 0] - v[j, 0], v[i, 1] - v[j, 1], v[i, 2] - v[j, 2]
+        t = n0 * e0 + n1 * e1 + n2 * e2
+        et = eta_n * t
+        g0, g1, g2 = et * n0, et * n1, et * n2
+        if eta_t != 0.0:
+            g0 = g0 + eta_t * (e0 - n0 * t)
+            g1 = g1 + eta_t * (e1 - n1 * t)
+            g2 = g2 + eta_t * (e2 - n2 * t)
+        if i < n_own:
+            fd[i, 0] -= g0
+            fd[i, 1] -= g1
+            fd[i, 2] -= g2
+        if j < n_own:
+            fd[j, 0] += g0
+            fd[j, 1] += g1
+            fd[j, 2] += g2
+
+
+if kernels.JIT:
+    _damping_body = kernels._compiled(_damping_body)
 _forces_jit = kernels._compiled(_forces_body)
 
 
-def contact_forces(u, v, a, b, c, n_own, sigma, k, eta_n, eta_t, conservative, damped, fc, fd,
-                   jit=None):
+def contact_forces(u, v, pairs, n_own, sigma, k, eta_n, eta_t, conservative, damped, fc, fd,
+                   active, jit=None):
     """Contact forces on the owned particles into fc and the contact damping into fd.
 
     ``u``, ``v`` (n_local, 3): displacements and velocities, own rows then
-    ghosts; pairs (a, b) local indices, ``c`` (3, P) their reference
-    separations with the image shift, so ``d = c + u_a - u_b``; only pairs
-    with ``|d| < sigma`` act: ``fc_a += k (sigma - r) n``, ``fd_a -= eta_n n
-    (n . (v_a - v_b)) + eta_t (I - n n^T)(v_a - v_b)``, the opposite on b,
-    for the partners that are owned (index < n_own). ``conservative`` and
-    ``damped`` select what is computed; the other array is left at zero.
-    ``jit``: None uses the compiled loop when numba is there; False the twin.
+    ghosts; ``pairs`` = (a, b, R, img, box): the pairs' local indices, the
+    local reference positions and each pair's periodic image, so that ``d =
+    (R_a - R_b) + (-box) img + (u_a - u_b)``; only pairs with ``|d| < sigma``
+    act: ``fc_a += k (sigma - r) n``, ``fd_a -= eta_n n (n . (v_a - v_b)) +
+    eta_t (I - n n^T)(v_a - v_b)``, the opposite on b, for the partners that
+    are owned (index < n_own). ``conservative``: a full pass over the pairs,
+    forces and damping, recording the pairs in contact and their normals in
+    ``active`` (:class:`ActivePairs`); otherwise only fd, over the recorded
+    pairs (the same u as the last full pass: DPD-VV's step 5), or over all
+    pairs if none is recorded. ``damped`` False leaves fd at zero; fc is
+    zero after a damping-only call. ``jit``: None uses the compiled loop when
+    numba is there; False the twin (the same operations in the same order).
     """
-    args = (u, v, a, b, c, int(n_own), float(sigma), float(k), float(eta_n), float(eta_t),
-            bool(conservative), bool(damped), fc, fd)
-    if (kernels.JIT if jit is None else jit) and kernels.JIT:
-        _forces_jit(*args)
+    a, b, R, img, box = pairs
+    compiled = (kernels.JIT if jit is None else jit) and kernels.JIT
+    if conservative or active.count < 0:
+        f = _forces_jit if compiled else _forces_py
+        active.count = int(f(u, v, a, b, R, img, box, int(n_own), float(sigma), float(k),
+                             float(eta_n), float(eta_t), bool(conservative), bool(damped), fc,
+                             fd, active.index, active.normal))
     else:
-        _forces_py(*args)
+        fc[:] = 0.0
+        f = _damping_body if compiled else _damping_py
+        f(v, a, b, active.index, active.normal, active.count, int(n_own), float(eta_n),
+          float(eta_t), bool(damped), fd)
+
+
+def _kick_drift_py(u, v, fc, fd, fr, h, dt, u_built):
+    v += h * ((fc + fd) + fr)
+    u += dt * v
+    moved = u - u_built
+    m2 = float(np.max((moved * moved).sum(axis=1), initial=0.0))
+    v2 = float(np.max((v * v).sum(axis=1), initial=0.0))
+    return m2, v2, bool(np.all(np.isfinite(v)))
+
+
+def _kick_drift_body(u, v, fc, fd, fr, h, dt, u_built):
+    m2, v2, finite = 0.0, 0.0, True
+    for i in range(u.shape[0]):
+        for x in range(3):
+            v[i, x] += h * ((fc[i, x] + fd[i, x]) + fr[i, x])
+            u[i, x] += dt * v[i, x]
+        w = v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1] + v[i, 2] * v[i, 2]
+        if not np.isfinite(w):
+            finite = False
+        elif w > v2:
+            v2 = w
+        m0, m1, mm2 = u[i, 0] - u_built[i, 0], u[i, 1] - u_built[i, 1], u[i, 2] - u_built[i, 2]
+        w = m0 * m0 + m1 * m1 + mm2 * mm2
+        if w > m2:
+            m2 = w
+    return m2, v2, finite
+
+
+_kick_drift_jit = kernels._compiled(_kick_drift_body)
+
+
+def kick_drift(u, v, fc, fd, fr, h, dt, u_built, jit=None):
+    """DPD-VV steps 1 and 2 on the owned rows: v += h (fc + fd + fr); u += dt v.
+
+    Returns (max |u - u_built|^2, max |v|^2, whether every v is finite), for
+    the rebuild and stability checks; u and v are bitwise the same either way.
+    """
+    if (kernels.JIT if jit is None else jit) and kernels.JIT:
+        m2, v2, finite = _kick_drift_jit(u, v, fc, fd, fr, float(h), float(dt), u_built)
+        return float(m2), float(v2), bool(finite)
+    return _kick_drift_py(u, v, fc, fd, fr, h, dt, u_built)
 
 
 # ---------------------------------------------------------------- the integrator
@@ -267,9 +368,15 @@ class NonlinearIntegrator(Destroyable):
         xl = np.concatenate([x, self.halo.exchange(x)])
         Rl = np.concatenate([self.R, self.halo.exchange(self.R)])
         a, b = kernels.pair_list(wrap(xl, box), gid_l, n_own, box, cutoff)
-        shift = -box * np.rint((xl[a] - xl[b]) / box)
-        self.c = np.ascontiguousarray(((Rl[a] - Rl[b]) + shift).T)
-        self.a, self.b = a, b
+        image = np.rint((xl[a] - xl[b]) / box)
+        if len(a) and np.abs(image).max() > 127:
+            raise InputError("a pair lies more than 127 periodic images apart: wrap the packing")
+        shift = -box * image
+        self.c = np.ascontiguousarray(((Rl[a] - Rl[b]) + shift).T)  # for the observers
+        self.a, self.b = a.astype(np.int32), b.astype(np.int32)
+        self.pairs = (self.a, self.b, np.ascontiguousarray(Rl),
+                      np.ascontiguousarray(image.T.astype(np.int8)), np.asarray(box, float))
+        self.active = ActivePairs(len(a))
         self.gid_a, self.gid_b = gid_l[a], gid_l[b]
         self.u_built = self.u_a.copy()
         n_local = len(xl)
@@ -295,6 +402,8 @@ class NonlinearIntegrator(Destroyable):
             self.u_l[:n_own] = self.u_a
         if with_v:
             self.v_l[:n_own] = self.v_a
+        if self.halo.comm.Get_size() == 1:
+            return  # one rank: no ghosts (pairs take the minimum image)
         if with_u and with_v:
             both = self.halo.exchange(np.concatenate([self.u_a, self.v_a], axis=1))
             self.u_l[n_own:], self.v_l[n_own:] = both[:, :3], both[:, 3:]
@@ -308,9 +417,9 @@ class NonlinearIntegrator(Destroyable):
         self._locals(with_u=conservative, with_v=self.damped)
         if conservative or self.damped:
             fc = self.fc if conservative else self._scratch
-            contact_forces(self.u_l, self.v_l, self.a, self.b, self.c, self.n_own, self.sigma,
-                           self.k, self.eta_n, self.eta_t, conservative, self.damped, fc,
-                           self.fd)
+            contact_forces(self.u_l, self.v_l, self.pairs, self.n_own, self.sigma, self.k,
+                           self.eta_n, self.eta_t, conservative, self.damped, fc, self.fd,
+                           self.active)
         else:
             self.fd[:] = 0.0
         if self.eta_s:
@@ -333,10 +442,10 @@ class NonlinearIntegrator(Destroyable):
         """One DPD-VV step of eq. 1 (collective)."""
         if self.step_count + 1 >= 2**63:
             raise InputError("the step counter would pass 2**63")
-        self._kick()                                   # 1
-        self.u_a += self.dt * self.v_a                 # 2
+        top = kick_drift(self.u_a, self.v_a, self.fc, self.fd, self.fr, self._h,  # 1, 2
+                         self.dt, self.u_built)
         self.step_count += 1
-        self._check_and_rebuild()
+        self._check_and_rebuild(top)
         self._draw(self.step_count)                    # 3
         self._forces(conservative=True)
         self._kick()                                   # 4
@@ -344,12 +453,9 @@ class NonlinearIntegrator(Destroyable):
         self.u.stateIncrease()
         self.v.stateIncrease()
 
-    def _check_and_rebuild(self):
-        moved = self.u_a - self.u_built
-        m2 = float(np.max((moved * moved).sum(axis=1), initial=0.0))
-        v2 = float(np.max((self.v_a * self.v_a).sum(axis=1), initial=0.0))
-        finite = 0.0 if np.all(np.isfinite(self.v_a)) else math.inf
-        top = global_max(self.comm, [m2, v2, finite])
+    def _check_and_rebuild(self, local):
+        m2, v2, finite = local
+        top = global_max(self.comm, [m2, v2, 0.0 if finite else math.inf])
         step_move = math.sqrt(top[1]) * self.dt
         if not (math.isfinite(top[0]) and math.isfinite(top[2])
                 and step_move <= MAX_STEP_MOVE * self.sigma):

@@ -24,7 +24,7 @@ from granmpi.io import write_packing
 from granmpi.log import get_logger
 from granmpi.md import MDConfig, checkpoint_path, run_md
 from granmpi.noise import normal_forces
-from granmpi.nonlinear import NonlinearIntegrator, contact_forces
+from granmpi.nonlinear import ActivePairs, NonlinearIntegrator, contact_forces, kick_drift
 from granmpi.operators import contact_hessian, damping_operator, destroying
 from granmpi.packing import Packing, make_packing
 
@@ -127,17 +127,53 @@ def test_compiled_loop_and_numpy_twin_are_bitwise_equal(packing):
     with NonlinearIntegrator(packing, "tangential", 0.005, 0.0, 0, **ETA) as integ:
         _start(integ, packing, u, v)
         integ._locals()
-        args = (integ.u_l, integ.v_l, integ.a, integ.b, integ.c, integ.n_own, 1.0, 1.3, 0.4,
-                0.15)
+        ul, vl = integ.u_l, integ.v_l
+        args = (ul, vl, integ.pairs, integ.n_own, 1.0, 1.3, 0.4, 0.15)
         for conservative, damped in ((True, True), (True, False), (False, True)):
             out = []
             for jit in (True, False):
                 fc, fd = np.full((integ.n_own, 3), 7.0), np.full((integ.n_own, 3), 7.0)
-                contact_forces(*args, conservative, damped, fc, fd, jit=jit)
-                out.append((fc, fd))
+                active = ActivePairs(len(integ.a))
+                contact_forces(*args, conservative, damped, fc, fd, active, jit=jit)
+                out.append((fc, fd, active.index[:active.count].copy()))
+                if not conservative:  # the damping-only pass over the recorded pairs
+                    vl2 = vl * 1.7 - 0.01
+                    fd2 = np.full((integ.n_own, 3), 7.0)
+                    contact_forces(ul, vl2, integ.pairs, integ.n_own, 1.0, 1.3, 0.4, 0.15,
+                                   False, True, fc, fd2, active, jit=jit)
+                    full = ActivePairs(len(integ.a))  # the same from a full pass
+                    fd3 = np.full((integ.n_own, 3), 7.0)
+                    contact_forces(ul, vl2, integ.pairs, integ.n_own, 1.0, 1.3, 0.4, 0.15,
+                                   False, True, np.zeros_like(fc), fd3, full, jit=jit)
+                    assert np.array_equal(fd2, fd3) and np.abs(fd2 - fd).max() > 0
             assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
+            assert np.array_equal(out[0][2], out[1][2]) and len(out[0][2]) > 0
             assert (np.abs(out[0][0]).max() > 0) == conservative
             assert (np.abs(out[0][1]).max() > 0) == damped
+        # the separations formed in the loop are the observers' stored c
+        a, b, R, img, box = integ.pairs
+        c = (R[a] - R[b]).T + (-box)[:, None] * img
+        assert np.array_equal(c, integ.c)
+
+
+def test_kick_drift_compiled_and_twin_bitwise_equal():
+    if not kernels.JIT:
+        pytest.skip("numba not available")
+    rng = np.random.default_rng(3)
+    fc, fd, fr, ub = (rng.normal(size=(50, 3)) for _ in range(4))
+    out = []
+    for jit in (True, False):
+        u, v = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
+        u[:], v[:] = 0.5, -0.25
+        top = kick_drift(u, v, fc, fd, fr, 0.0025, 0.005, ub, jit=jit)
+        out.append((u, v, top))
+    assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
+    assert out[0][2][2] and out[1][2][2]
+    assert out[0][2][0] == pytest.approx(out[1][2][0], rel=1e-15)
+    assert out[0][2][1] == pytest.approx(out[1][2][1], rel=1e-15)
+    v = np.full((4, 3), np.nan)
+    assert not kick_drift(np.zeros((4, 3)), v, *(np.zeros((4, 3)),) * 3, 0.1, 0.1,
+                          np.zeros((4, 3)))[2]
 
 
 # ------------------------------------------------------------------ a numpy integrator
