@@ -364,6 +364,37 @@ def _run_jobs(args, comm, logger):
     return 0
 
 
+def _add_export(sub):
+    p = sub.add_parser(
+        "export", help="viewer files: XDMF (ParaView, VisIt), extended XYZ, LAMMPS dump",
+        description="Write the particles of a granmpi file for a viewer, with per-particle "
+                    "fields: contact count, Psi_i (instantaneous and averaged), the velocity "
+                    "snapshot and mode displacements where stored. xdmf writes FILE-stem.xdmf "
+                    "beside FILE, pointing at its datasets in place; extxyz (OVITO, ASE) and "
+                    "lammps-dump copy the values as text. Runs on rank 0.")
+    p.add_argument("file", help="a granmpi HDF5 file")
+    p.add_argument("--format", choices=("xdmf", "extxyz", "lammps-dump"), default="xdmf",
+                   help="output format (default xdmf)")
+    p.add_argument("--mode", type=int, action="append", default=[], metavar="L",
+                   help="add the displacement field of stored mode L (0 is the lowest above "
+                        "the translations; repeatable; needs /modes/eigenvectors)")
+    p.add_argument("--results", action="append", default=[], metavar="MODEL/METHOD",
+                   help="fields of /results/MODEL/METHOD only (repeatable; default every "
+                        "results group)")
+    p.add_argument("--out", help="output path (default FILE-stem.xdmf, .extxyz or .dump)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output")
+    p.set_defaults(func=_run_export)
+
+
+def _run_export(args, comm, logger):
+    from .export import export_file
+
+    out = export_file(comm, args.file, args.format, modes=args.mode, results=args.results,
+                      out=args.out, force=args.force)
+    logger.info("wrote %s", out)
+    return 0
+
+
 # granmpi.md.OBSERVABLES, spelled out so that the parser does not import PETSc
 OBSERVABLES = ("modes", "energy", "sv", "psi")
 
@@ -412,6 +443,7 @@ def build_parser():
     _add_sample(sub)
     _add_run(sub)
     _add_jobs(sub)
+    _add_export(sub)
     return parser
 
 
