@@ -51,7 +51,8 @@ from datetime import datetime, timezone
 import h5py
 import numpy as np
 
-SCHEMA, VERSION = "granmpi", 1
+from granmpi.schema import SCHEMA, SCHEMA_VERSION as VERSION, schema_version
+
 SUMMARY_SCHEMA, SUMMARY_VERSION = "granmpi-summary", 2
 # physics that must agree between the files of one damping model
 PHYSICS = ("B", "eta_s", "eta_n", "eta_t", "mass", "spring_constant")
@@ -76,7 +77,7 @@ def _read_file(path):
         if f.attrs.get("schema") != SCHEMA:
             raise AggregateError(f"{path}: not a granmpi result file (schema "
                                  f"{f.attrs.get('schema')!r})")
-        version = int(f.attrs.get("schema_version", -1))
+        version = schema_version(f)
         if version != VERSION:
             raise AggregateError(f"{path}: granmpi schema version {version}, this script "
                                  f"reads version {VERSION}; aggregate the versions apart")

@@ -17,7 +17,7 @@ import sys
 import h5py
 import numpy as np
 
-SCHEMA, VERSION = "granmpi", 1
+from granmpi.schema import SCHEMA_VERSION as VERSION, is_result_file
 
 
 def theory_k(model, lam, a):
@@ -32,7 +32,7 @@ def theory_k(model, lam, a):
 def runs(path):
     """(model, method, datasets, attrs) of every md or exact result in a file."""
     with h5py.File(path, "r") as f:
-        if f.attrs.get("schema") != SCHEMA or int(f.attrs.get("schema_version", -1)) != VERSION:
+        if not is_result_file(f):
             raise ValueError(f"{path}: not a granmpi schema {VERSION} file")
         for model, group in f.get("results", {}).items():
             for method in ("md", "exact"):

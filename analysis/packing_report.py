@@ -16,7 +16,8 @@ import sys
 import h5py
 import numpy as np
 
-SCHEMA, VERSION = "granmpi", 1
+from granmpi.schema import SCHEMA_VERSION as VERSION, contact_counts, is_result_file
+
 FIELDS = ("n", "n_initial", "n_rattlers", "phi_final", "z", "pressure",
           "energy_per_particle", "max_force", "q6", "minimization_iterations",
           "minimization_seconds")
@@ -25,7 +26,7 @@ FIELDS = ("n", "n_initial", "n_rattlers", "phi_final", "z", "pressure",
 def read_report(path):
     """The quality numbers of one packing file as a dict."""
     with h5py.File(path, "r") as f:
-        if f.attrs.get("schema") != SCHEMA or int(f.attrs.get("schema_version", -1)) != VERSION:
+        if not is_result_file(f):
             raise ValueError(f"{path}: not a granmpi schema {VERSION} file")
         g = f["packing"]
         n = g["positions"].shape[0]
@@ -34,7 +35,7 @@ def read_report(path):
                for k in FIELDS if k in g.attrs}
         row.update(path=path, n=n, z_from_contacts=2.0 * m / n, n_ranks=int(f.attrs["n_ranks"]),
                    command=str(f.attrs["command"]))
-        counts = np.bincount(g["contacts"][...].ravel(), minlength=n)
+        counts = contact_counts(f)
         row["min_contacts_found"] = int(counts.min()) if n else 0
     return row
 

@@ -250,7 +250,7 @@ class _Run(_RunBase):
         self.packing = read_packing(comm, path)
         check_group_free(comm, path, [self.group], force)
         require_rigid(self.packing, "exact sampling")
-        check_checkpoint(comm, self.ckpt, resume, force)
+        check_checkpoint(comm, self.ckpt, resume, force, kind="exact")
         self.resume = resume
         self.eigenvalues, self.vectors = read_modes_for(comm, path, self.packing,
                                                         config.observe)
@@ -307,7 +307,7 @@ class _Run(_RunBase):
         attrs = dict(config=self.config.as_json(), next_sample=self.next, wall_seconds=wall,
                      n_ranks=self.comm.Get_size())
         write_group(self.comm, self.ckpt, "checkpoint", data=data, attrs=attrs, rows=rows,
-                    new_file=True, command=self.command)
+                    new_file=True, command=self.command, kind="exact")
 
     def _restore(self):
         with h5_open(self.comm, self.ckpt, "r") as f:

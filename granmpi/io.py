@@ -12,6 +12,11 @@ Layout (schema version 1; ``docs/schema.md`` documents every field):
 Files are written collectively (every rank writes its own rows) into a
 temporary file beside the target, and renamed only after every rank has
 closed it, so a killed job never leaves a half-written or clobbered result.
+A group added to an existing file does not copy the file: the previous
+version stays as an immutable generation file beside it (a hard link) and
+the new version links to its datasets (``atomic_h5``; ``granmpi.schema``).
+
+The schema's names, versions and MPI-free readers live in ``granmpi.schema``.
 """
 
 import datetime
@@ -21,6 +26,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import time
 from contextlib import contextmanager
 
 import numpy as np
@@ -31,13 +37,14 @@ from .parallel import exscan_int
 
 import h5py  # noqa: E402  (after granmpi set H5PY_ALWAYS_USE_MPI)
 
+from .schema import (GENERATION_MARK, SCHEMA, SCHEMA_VERSION, check_checkpoint_file,  # noqa: F401
+                     check_schema, check_snapshot_file, checkpoint_attrs, open_result,
+                     snapshot_attrs)
+
 __all__ = ["SCHEMA", "SCHEMA_VERSION", "provenance", "check_output_path", "atomic_h5",
            "write_packing", "read_packing", "open_result", "check_group_free", "write_modes",
            "write_rows", "write_group", "h5_open", "read_mode_vectors", "read_modes_for",
-           "check_checkpoint", "check_same_config"]
-
-SCHEMA = "granmpi"
-SCHEMA_VERSION = 1
+           "check_checkpoint", "check_same_config", "checkpoint_attrs", "snapshot_attrs"]
 
 PACKING_ATTRS = ("phi", "diameter", "spring_constant", "mass", "seed", "n_initial",
                  "n_rattlers", "max_force", "energy_per_particle", "pressure", "z", "q6")
@@ -106,16 +113,24 @@ def h5_open(comm, path, mode):
 def atomic_h5(comm, path, update=False):
     """Open an HDF5 file for a collective write that appears whole or not at all.
 
-    A new file is written to a temporary name beside ``path``; with ``update``
-    the existing file is first copied there and opened for appending. Only when
-    every rank has closed it is it renamed over ``path``.
+    A new file is written to a temporary name beside ``path`` and renamed over
+    it once every rank has closed it. With ``update`` the temporary starts as
+    the next version of ``path`` without a copy of its data: rank 0 keeps the
+    current file as an immutable generation file ``path.grp-<token>`` (a hard
+    link; a copy where the file system has none) and writes to the temporary
+    its groups and attributes and an external link to each of its datasets.
+    What the caller creates is written into the temporary itself; deleting a
+    group only unlinks it. Read through ``f`` only what the caller created
+    (the linked datasets would be opened for writing): read the rest before.
+    A kill at any moment leaves ``path`` as it was or the complete new version.
     """
-    tmp = None
+    tmp = generation = None
     if comm.Get_rank() == 0:
         _remove_stale_temporaries(path)
         tmp = f"{path}.tmp-{socket.gethostname()}-{os.getpid()}"
         if update:
-            shutil.copyfile(path, tmp)
+            generation = _keep_generation(path)
+            _write_index(generation, tmp)
     tmp = comm.bcast(tmp, root=0)
     ok = False
     try:
@@ -128,9 +143,51 @@ def atomic_h5(comm, path, update=False):
         if comm.Get_rank() == 0:
             if ok:
                 os.replace(tmp, path)
-            elif os.path.exists(tmp):
-                os.remove(tmp)
+            else:
+                for name in (tmp, generation):
+                    if name and os.path.exists(name):
+                        os.remove(name)
         comm.Barrier()
+
+
+def _keep_generation(path):
+    """Give the current ``path`` a second, permanent name beside it; returns that name."""
+    name = (f"{path}{GENERATION_MARK}{socket.gethostname()}-{os.getpid()}-"
+            f"{time.time_ns():x}")
+    try:
+        os.link(path, name)
+    except OSError:  # no hard links here: a copy, complete before it gets its name
+        shutil.copyfile(path, name + ".part")
+        os.replace(name + ".part", name)
+    return name
+
+
+def _write_index(generation, tmp):
+    """Write ``tmp``: the groups and attributes of ``generation``, links to its datasets.
+
+    A dataset stored in ``generation`` becomes an external link to it (by
+    absolute path; HDF5 falls back to the same name beside the file when the
+    folder has moved); a link of ``generation`` is copied as it is, so every
+    link points straight at the file that holds the data.
+    """
+    target = os.path.abspath(generation)
+    with h5py.File(generation, "r") as old, h5py.File(tmp, "w") as new:
+        _mirror(old, new, target)
+
+
+def _mirror(old, new, target):
+    for key in old.attrs:
+        new.attrs.create(key, old.attrs[key], dtype=old.attrs.get_id(key).dtype)
+    for name in old:
+        link = old.get(name, getlink=True)
+        if isinstance(link, h5py.ExternalLink):
+            new[name] = h5py.ExternalLink(link.filename, link.path)
+        elif isinstance(link, h5py.SoftLink):
+            new[name] = h5py.SoftLink(link.path)
+        elif isinstance(old[name], h5py.Group):
+            _mirror(old[name], new.create_group(name), target)
+        else:
+            new[name] = h5py.ExternalLink(target, old[name].name)
 
 
 def _remove_stale_temporaries(path):
@@ -190,34 +247,6 @@ def write_packing(comm, path, packing, force=False, command=None):
         write_rows(comm, g, "contacts", packing.contacts[order], packing.n_contacts, np.int64)
         for key in sorted(packing.attrs):
             g.attrs[key] = packing.attrs[key]
-
-
-def open_result(path, mode="r"):
-    """Open a granmpi file for serial reading, checking its schema (no MPI needed)."""
-    if not os.path.exists(path):
-        raise InputError(f"{path}: no such file")
-    try:
-        f = h5py.File(path, mode)
-    except OSError as exc:
-        raise InputError(f"{path}: not a readable HDF5 file ({exc})") from None
-    try:
-        check_schema(f, path)
-    except InputError:
-        f.close()
-        raise
-    return f
-
-
-def check_schema(f, path):
-    if f.attrs.get("schema") != SCHEMA:
-        raise InputError(f"{path}: not a granmpi file (no schema attribute '{SCHEMA}')")
-    version = int(f.attrs.get("schema_version", -1))
-    if version != SCHEMA_VERSION:
-        raise InputError(f"{path}: schema version {version}, this granmpi reads version "
-                         f"{SCHEMA_VERSION}")
-    for required in ("packing/positions", "packing/box", "packing/contacts"):
-        if required not in f:
-            raise InputError(f"{path}: missing required dataset /{required}")
 
 
 def read_packing(comm, path):
@@ -291,8 +320,8 @@ def write_modes(comm, path, modes, moduli=None, store_vectors=False, command=Non
         g.attrs["hessian"] = hessian
         g.attrs["command"] = command if command is not None else shlex.join(sys.argv)
         if store_vectors:
-            n_dofs = 3 * f["packing/positions"].shape[0]
             local = np.ascontiguousarray(modes.vectors, dtype=np.float64)
+            n_dofs = comm.allreduce(local.shape[1])
             start = exscan_int(comm, local.shape[1])
             dset = g.create_dataset("eigenvectors", shape=(n_pairs, n_dofs), dtype=np.float64)
             if comm.Get_size() > 1:
@@ -310,13 +339,15 @@ def write_modes(comm, path, modes, moduli=None, store_vectors=False, command=Non
 
 
 def write_group(comm, path, name, data=None, attrs=None, rows=None, new_file=False,
-                command=None):
+                command=None, kind=None):
     """Write (or replace) the group ``name`` of ``path`` atomically (collective).
 
     ``data``: datasets every rank holds whole (written once, identical); ``rows``:
     name -> (this rank's rows, total rows), written in rank order; ``attrs``:
     scalars and strings. ``new_file`` makes a fresh file with provenance
     (checkpoints), else the group is added to the existing granmpi file.
+    ``kind`` (``md``, ``nonlinear``, ``exact``): the group is a checkpoint of
+    that kind of run and carries its schema, version and kind.
     """
     with atomic_h5(comm, path, update=not new_file) as f:
         if new_file:
@@ -332,6 +363,8 @@ def write_group(comm, path, name, data=None, attrs=None, rows=None, new_file=Fal
             write_rows(comm, g, key, local, total, local.dtype)
         for key, value in (attrs or {}).items():
             g.attrs[key] = value
+        if kind is not None:
+            g.attrs.update(checkpoint_attrs(kind))
 
 
 def read_mode_vectors(comm, path, lo, hi):
@@ -370,11 +403,28 @@ def read_modes_for(comm, path, packing, observe):
     return values, vectors
 
 
-def check_checkpoint(comm, path, resume, force):
-    """Refuse --resume without a checkpoint, and a fresh start over one without --force."""
+def check_checkpoint(comm, path, resume, force, kind=None, snapshots=None):
+    """Refuse --resume without a checkpoint, and a fresh start over one without --force.
+
+    With ``kind``, --resume also refuses, by name, a checkpoint (and the
+    ``snapshots`` file it continues, when it exists) of another schema
+    version or of another kind of run.
+    """
     exists = comm.bcast(os.path.exists(path) if comm.Get_rank() == 0 else None, root=0)
     if resume and not exists:
         raise InputError(f"--resume: no checkpoint {path} to resume from")
+    if resume and kind is not None:
+        problem = None
+        if comm.Get_rank() == 0:
+            try:
+                check_checkpoint_file(path, kind)
+                if snapshots and os.path.exists(snapshots):
+                    check_snapshot_file(snapshots, kind)
+            except InputError as exc:
+                problem = f"--resume: {exc}"
+        problem = comm.bcast(problem, root=0)
+        if problem:
+            raise InputError(problem)
     if exists and not resume and not force:
         raise InputError(f"a checkpoint of an earlier run exists ({path}): pass --resume to "
                          "continue it or --force to start afresh")

@@ -51,7 +51,7 @@ from mpi4py import MPI
 from .dynamics import Integrator, largest_eigenvalue, limit_from_spectrum
 from .errors import InputError
 from .io import (atomic_h5, check_checkpoint, check_group_free, check_same_config, h5_open,
-                 read_modes_for, read_modes_hessian, read_packing, write_group)
+                 read_modes_for, read_modes_hessian, read_packing, snapshot_attrs, write_group)
 from .log import Progress, WarningRecorder
 from .parallel import inject_fault
 from .observables import OBSERVABLES, Observers
@@ -276,7 +276,7 @@ class _Run(_RunBase):
         self.modes_hessian = read_modes_hessian(comm, path)
 
     def _check_files(self, resume, force):
-        check_checkpoint(self.comm, self.ckpt, resume, force)
+        check_checkpoint(self.comm, self.ckpt, resume, force, kind=self.KIND, snapshots=self.snap)
         self.resume = resume
         if self.snap and not resume:
             snap_exists = self.comm.bcast(os.path.exists(self.snap) if self.comm.Get_rank()
@@ -411,7 +411,7 @@ class _Run(_RunBase):
                 "f_r": (integ.random_force().reshape(n_own, 3), p.n)}
         rows.update(obs_rows)
         write_group(self.comm, self.ckpt, "checkpoint", data=data, attrs=attrs, rows=rows,
-                    new_file=True, command=self.command)
+                    new_file=True, command=self.command, kind=self.KIND)
 
     def _restore(self):
         p, c = self.packing, self.config
@@ -442,7 +442,7 @@ class _Run(_RunBase):
     def _create_snapshots(self):
         n, count = self.packing.n, self.n_snap_total
         with atomic_h5(self.comm, self.snap) as f:
-            f.attrs["schema"] = "granmpi-snapshots"
+            f.attrs.update(snapshot_attrs(self.KIND))
             f.attrs["source"] = os.path.abspath(self.path)
             f.attrs["config"] = self.config.as_json()
             f.create_dataset("velocity", shape=(count, n, 3), dtype=np.float64)

@@ -7,7 +7,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 DEBS="python3-petsc4py python3-slepc4py python3-mpi4py python3-h5py-mpi openmpi-bin
-      python3-numpy python3-scipy python3-matplotlib python3-numba python3-pytest python3-venv"
+      python3-numpy python3-scipy python3-matplotlib python3-numba python3-pytest python3-venv
+      python3-pygments"
 missing=""
 for p in $DEBS; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing="$missing $p"
@@ -40,6 +41,13 @@ if ! .venv/bin/python -c "import granmpi" 2>/dev/null || [ pyproject.toml -nt .v
   # --no-deps: pip must never replace Debian's numpy/scipy/h5py that petsc4py was built with
   .venv/bin/pip install -q --no-deps --no-build-isolation -e .
   touch .venv/.granmpi-installed
+fi
+# the viewer-format readers the export tests read back with (pure Python, pinned,
+# --no-deps so that pip never touches Debian's numpy/scipy/h5py)
+VIEWER_READERS="meshio==5.3.5 rich==13.9.4 markdown-it-py==3.0.0 mdurl==0.1.2 ase==3.23.0"
+if ! .venv/bin/python -c "import meshio, ase.io; assert meshio.__version__ == '5.3.5' and ase.__version__ == '3.23.0'" 2>/dev/null; then
+  echo "setup: installing $VIEWER_READERS"
+  .venv/bin/pip install -q --no-deps $VIEWER_READERS
 fi
 .venv/bin/python -c "from petsc4py import PETSc; from slepc4py import SLEPc; import mpi4py, granmpi, h5py; assert h5py.get_config().mpi, 'h5py without MPI'" \
   || { echo "setup: the environment does not import petsc4py/slepc4py/h5py-mpi" >&2; exit 1; }

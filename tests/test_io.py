@@ -77,3 +77,209 @@ def test_failed_write_leaves_previous_file_intact(comm, shared_tmp, packing):
     with open(path, "rb") as f:
         assert f.read() == before
     assert [n for n in os.listdir(shared_tmp) if ".tmp-" in n] == []
+
+
+# -- adding a group to an existing file: no copy, and a kill leaves old or new
+
+def _big_file(comm, folder, packing, name="big.h5", rows=2000):
+    """A packing file with a large /modes/eigenvectors (rows x 3N)."""
+    from granmpi.io import write_group
+
+    path = os.path.join(folder, name)
+    write_packing(comm, path, packing)
+    write_group(comm, path, "modes", data=dict(
+        eigenvectors=np.arange(rows * 3 * packing.n, dtype=np.float64).reshape(rows, -1)))
+    return path
+
+
+def test_adding_a_group_copies_no_other_dataset(comm, shared_tmp, packing):
+    from granmpi.io import write_group
+    from granmpi.schema import consolidate, generation_files
+
+    path = _big_file(comm, shared_tmp, packing)
+    big = os.path.getsize(path)
+    inode = os.stat(path).st_ino
+    assert big > 2000 * 3 * packing.n * 8  # the eigenvectors are in the file itself
+    comm.Barrier()
+    write_group(comm, path, "results/normal/md", data=dict(kinetic_energy=np.arange(7.0)),
+                attrs=dict(model="normal"))
+    # the new version holds the new group and links; the previous one is kept, not copied
+    assert os.path.getsize(path) < 100_000
+    kept = generation_files(path)
+    assert [os.stat(g).st_ino for g in kept].count(inode) == 1
+    assert os.path.getsize(path) + sum(os.path.getsize(g) for g in kept) < 3 * big
+    with h5py.File(path, "r") as f:  # plain h5py reads through the links
+        link = f["modes"].get("eigenvectors", getlink=True)
+        assert isinstance(link, h5py.ExternalLink)
+        assert f["modes/eigenvectors"][3, 5] == 3 * 3 * packing.n + 5
+        assert f["results/normal/md/kinetic_energy"][()].tolist() == list(range(7))
+        assert f["results/normal/md"].attrs["model"] == "normal"
+        assert f.attrs["schema"] == "granmpi" and f.attrs["n_ranks"] == comm.size
+    back = read_packing(comm, path)
+    assert np.array_equal(back.positions, packing.positions)
+    # replacing a group, then a self-contained copy with the same content
+    write_group(comm, path, "results/normal/md", data=dict(kinetic_energy=np.ones(2)))
+    if comm.rank == 0:
+        one = os.path.join(shared_tmp, "one.h5")
+        consolidate(path, one)
+        assert generation_files(one) == []
+        with h5py.File(one, "r") as f, h5py.File(path, "r") as g:
+            assert f["results/normal/md/kinetic_energy"][()].tolist() == [1.0, 1.0]
+            assert np.array_equal(f["modes/eigenvectors"][()], g["modes/eigenvectors"][()])
+            assert np.array_equal(f["packing/contacts"][()], g["packing/contacts"][()])
+            assert dict(f["packing"].attrs).keys() == dict(g["packing"].attrs).keys()
+    comm.Barrier()
+
+
+@pytest.mark.serial_only
+def test_a_moved_folder_still_reads(tmp_path, packing):
+    from mpi4py import MPI
+
+    from granmpi.io import write_group
+
+    comm = MPI.COMM_SELF
+    first = tmp_path / "first"
+    first.mkdir()
+    path = _big_file(comm, str(first), packing, rows=3)
+    write_group(comm, path, "results/stokes/exact", data=dict(sv=np.arange(3.0)))
+    moved = tmp_path / "moved"
+    os.rename(first, moved)  # the absolute links now miss: HDF5 looks beside the file
+    with open_result(str(moved / "big.h5")) as f:
+        assert f["modes/eigenvectors"].shape == (3, 3 * packing.n)
+        assert np.array_equal(f["packing/positions"][()], packing.positions)
+        assert f["results/stokes/exact/sv"][()].tolist() == [0.0, 1.0, 2.0]
+
+
+CHILD = r"""
+import os, signal, sys
+import numpy as np
+import h5py
+import granmpi.io as io
+from mpi4py import MPI
+
+path, where = sys.argv[1], sys.argv[2]
+comm = MPI.COMM_SELF
+
+def die(*args, **kwargs):
+    os.kill(os.getpid(), signal.SIGKILL)
+
+def after(fn):
+    def wrapped(*args, **kwargs):
+        out = fn(*args, **kwargs)
+        die()
+        return out
+    return wrapped
+
+if where == "after-link":
+    io._keep_generation = after(io._keep_generation)
+elif where == "after-index":
+    io._write_index = after(io._write_index)
+elif where == "before-rename":
+    io.os.replace = die
+elif where == "after-rename":
+    io.os.replace = after(os.replace)
+if where == "loop":  # add groups until killed, each 2 MB of its own number
+    with h5py.File(path, "r") as f:
+        start = len(f.get("results", {}))
+    for i in range(start, 10_000):
+        io.write_group(comm, path, f"results/g{i:04d}/md", attrs=dict(i=i),
+                       data=dict(a=np.full(250_000, float(i)), b=np.full(3, float(i))))
+else:
+    def rows():  # the body: killed half way through writing the new group
+        if where == "mid-body":
+            die()
+        return np.full(5, 9.0)
+    class Late(dict):
+        def items(self):
+            yield "first", np.full(4, 9.0)
+            yield "second", rows()
+    io.write_group(comm, path, "results/new/md", data=Late(first=0), attrs=dict(done=1))
+print("finished")
+"""
+
+
+def _state(path):
+    """(groups under /results, every dataset's content) read with plain h5py."""
+    with h5py.File(path, "r") as f:
+        found = {}
+        def walk(g, prefix):
+            for key in g:
+                item = g[key]
+                if isinstance(item, h5py.Group):
+                    walk(item, f"{prefix}/{key}")
+                else:
+                    found[f"{prefix}/{key}"] = item[()]
+        walk(f, "")
+        return sorted(f.get("results", {})), found
+
+
+def _child(path, where, timeout=300):
+    import subprocess
+    import sys
+
+    return subprocess.Popen([sys.executable, "-c", CHILD, path, where],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+@pytest.mark.serial_only
+@pytest.mark.parametrize("where", ["after-link", "after-index", "mid-body", "before-rename",
+                                   "after-rename"])
+def test_sigkill_at_each_step_of_an_update_leaves_old_or_new(tmp_path, packing, where):
+    import signal
+
+    from mpi4py import MPI
+
+    from granmpi.io import write_group
+
+    path = str(tmp_path / "k.h5")
+    write_packing(MPI.COMM_SELF, path, packing)
+    write_group(MPI.COMM_SELF, path, "results/old/md", data=dict(x=np.arange(3.0)))
+    groups, before = _state(path)
+    proc = _child(path, where)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == -signal.SIGKILL, err
+    groups_after, after = _state(path)
+    with open_result(path):
+        pass
+    if where == "after-rename":  # the new version is complete
+        assert groups_after == ["new", "old"]
+        assert after.pop("/results/new/md/first").tolist() == [9.0] * 4
+        assert after.pop("/results/new/md/second").tolist() == [9.0] * 5
+    else:  # the old one is intact
+        assert groups_after == ["old"]
+    assert after.keys() == before.keys()
+    for key, value in before.items():
+        assert np.array_equal(after[key], value), key
+    # and the next update works and keeps everything
+    write_group(MPI.COMM_SELF, path, "results/next/md", data=dict(y=np.ones(2)))
+    assert _state(path)[0] == sorted(set(groups_after) | {"next"})
+
+
+@pytest.mark.serial_only
+def test_sigkill_at_random_moments_of_repeated_updates(tmp_path, packing):
+    import random
+    import signal
+    import time
+
+    from mpi4py import MPI
+
+    path = str(tmp_path / "loop.h5")
+    write_packing(MPI.COMM_SELF, path, packing)
+    rng = random.Random(17)
+    seen = 0
+    for _ in range(6):
+        proc = _child(path, "loop")
+        time.sleep(rng.uniform(1.5, 4.0))  # the import takes about a second
+        proc.send_signal(signal.SIGKILL)
+        proc.communicate(timeout=60)
+        groups, data = _state(path)
+        # every group written so far, each whole, and nothing else
+        assert groups == [f"g{i:04d}" for i in range(len(groups))]
+        for i in range(len(groups)):
+            assert np.all(data[f"/results/g{i:04d}/md/a"] == i)
+            assert data[f"/results/g{i:04d}/md/a"].shape == (250_000,)
+            assert data[f"/results/g{i:04d}/md/b"].tolist() == [float(i)] * 3
+        assert np.array_equal(data["/packing/positions"], packing.positions)
+        assert len(groups) >= seen
+        seen = len(groups)
+    assert seen >= 3  # the kills did land between and during updates
