@@ -114,12 +114,13 @@ def run(args):
         return out
 
     linear = {}
-    if not args.linear_each:
+    kinds = ("nonlinear",) if args.nonlinear_only else KINDS
+    if not (args.linear_each or args.nonlinear_only):
         linear = {kind: one(kind, args.linear_B) for kind in KINDS[:2]}
     for B in args.B:
         rec = dict(N=args.n, seed=args.seed, model=args.model, B=B, steps=args.steps,
                    dt=args.dt, nev=args.nev)
-        for kind in KINDS:
+        for kind in kinds:
             if kind in linear:
                 rec[kind] = _rescaled(linear[kind], B / args.linear_B)
                 rec[kind]["rescaled_from_B"] = args.linear_B
@@ -146,51 +147,91 @@ def _ratio(a, b):
     return r, abs(r) * math.hypot(ex / x if x else 0.0, ey / y if y else 0.0)
 
 
+QUAD = ("K_low", "K_mid", "K_high", "sv_low", "kinetic")
+
+
+def combine(recs, o, ref):
+    """Ratio nonlinear / ref of observable o over packings: mean and its error.
+
+    The error is the larger of the propagated one (each packing's error bars
+    of the two runs added in quadrature, over n packings) and the scatter of
+    the packings' ratios (standard error), so that neither the sampling error
+    nor packing-to-packing variation is hidden.
+    """
+    q = np.array([_ratio(r["nonlinear"][o], r[ref][o]) for r in recs])
+    n = len(q)
+    err = math.sqrt((q[:, 1] ** 2).sum()) / n
+    if n > 1:
+        err = max(err, float(q[:, 0].std(ddof=1)) / math.sqrt(n))
+    return float(q[:, 0].mean()), err
+
+
+def combine_psi(recs, kind):
+    x = np.array([r[kind]["psi"] for r in recs])
+    n = len(x)
+    err = math.sqrt((x[:, 1] ** 2).sum()) / n
+    if n > 1:
+        err = max(err, float(x[:, 0].std(ddof=1)) / math.sqrt(n))
+    return float(x[:, 0].mean()), err
+
+
+def departs(recs, o, ref):
+    """Whether nonlinear / ref departs from 1 by more than 5 % beyond twice its error."""
+    if o == "psi":
+        (a, ea), (b, eb) = combine_psi(recs, "nonlinear"), combine_psi(recs, ref)
+        return abs(a - b) - 2 * math.hypot(ea, eb) > 0.05 * abs(b) + 0.01
+    q, e = combine(recs, o, ref)
+    return abs(q - 1) - 2 * e > 0.05
+
+
+def b_star(by_b, o, ref):
+    """The smallest B from which on (scanning down from the largest) the ratio departs."""
+    star = None
+    for B in sorted(by_b, reverse=True):
+        if not departs(by_b[B], o, ref):
+            break
+        star = B
+    return star
+
+
+def grouped(records):
+    groups = {}
+    for r in records:
+        key = (r["N"], r["model"], r.get("dt", 0.005))
+        groups.setdefault(key, {}).setdefault(r["B"], []).append(r)
+    return dict(sorted(groups.items()))
+
+
 def report(args):
     records = []
     for path in args.files:
         with open(path) as f:
             records += json.load(f)
-    records.sort(key=lambda r: (r["N"], r["model"], r["seed"], r["B"]))
     lines = []
-    groups = {}
-    for r in records:
-        groups.setdefault((r["N"], r["model"]), []).append(r)
-    for (n, model), recs in groups.items():
-        lines.append(f"\n### N = {n}, {model} model (seeds {sorted({r['seed'] for r in recs})})\n")
-        lines.append("| B | open (mean) | opened | rearranged | "
-                     + " | ".join(f"{o} nl/unstr" for o in OBS[:-1])
-                     + " | Psi unstr / str / nl | " + " | ".join(f"{o} nl/str" for o in OBS[:-1])
-                     + " |")
-        lines.append("|" + "---|" * (4 + 2 * (len(OBS) - 1) + 1))
-        for r in recs:
-            nl = r["nonlinear"]
-            cells = [f"{r['B']:.0e}", f"{nl['contacts_open_fraction_mean']:.3f}",
-                     f"{nl['contacts_opened_fraction']:.2f}", str(nl["rearranged"])]
-            for ref in ("unstressed",):
-                cells += [_fmt(*_ratio(nl[o], r[ref][o])) for o in OBS[:-1]]
-            cells.append(" / ".join(f"{r[k]['psi'][0]:.3f}" for k in KINDS))
-            cells += [_fmt(*_ratio(nl[o], r["stressed"][o])) for o in OBS[:-1]]
+    groups = grouped(records)
+    for (n, model, dt), by_b in groups.items():
+        seeds = sorted({r["seed"] for recs in by_b.values() for r in recs})
+        lines.append(f"\n### N = {n}, {model} model, dt = {dt:g} (packing seeds {seeds})\n")
+        lines.append("| B | packings | open (mean) | opened once | rearranged | rms \\|r - R\\| | "
+                     + " | ".join(f"{o} nl/str" for o in QUAD)
+                     + " | Psi unstr / str / nl | K_low nl/unstr | sv_low nl/unstr |")
+        lines.append("|" + "---|" * (6 + len(QUAD) + 3))
+        for B in sorted(by_b):
+            recs = by_b[B]
+            nl = [r["nonlinear"] for r in recs]
+            mean = lambda key: float(np.mean([x[key] for x in nl]))  # noqa: E731
+            cells = [f"{B:.0e}", str(len(recs)), f"{mean('contacts_open_fraction_mean'):.3f}",
+                     f"{mean('contacts_opened_fraction'):.2f}",
+                     f"{sum(bool(x['rearranged']) for x in nl)}/{len(nl)}",
+                     f"{mean('rms_displacement'):.2g}"]
+            cells += [_fmt(*combine(recs, o, "stressed")) for o in QUAD]
+            cells.append(" / ".join(f"{combine_psi(recs, k)[0]:.3f}" for k in KINDS))
+            cells += [_fmt(*combine(recs, o, "unstressed")) for o in ("K_low", "sv_low")]
             lines.append("| " + " | ".join(cells) + " |")
-        for ref in ("unstressed", "stressed"):
-            stars = []
-            for o in OBS:
-                star = None
-                for r in sorted(recs, key=lambda r: -r["B"]):  # from the largest B down
-                    if o == "psi":
-                        d = r["nonlinear"]["psi"][0] - r[ref]["psi"][0]
-                        e = math.hypot(r["nonlinear"]["psi"][1], r[ref]["psi"][1])
-                        off = abs(d) - 2 * e > 0.05 * abs(r[ref]["psi"][0]) + 0.01
-                    else:
-                        q, e = _ratio(r["nonlinear"][o], r[ref][o])
-                        off = abs(q - 1) - 2 * e > 0.05
-                    if off:
-                        star = r["B"]
-                    else:
-                        break
-                stars.append(f"{o}: {'none' if star is None else f'{star:.0e}'}")
-            lines.append(f"\nB* against the {ref} linearisation (smallest B from which on the "
-                         f"ratio is off by > 5 % beyond 2 sigma): " + ", ".join(stars))
+        for ref in ("stressed", "unstressed"):
+            stars = [f"{o}: {'none' if b_star(by_b, o, ref) is None else f'{b_star(by_b, o, ref):.0e}'}"
+                     for o in OBS]
+            lines.append(f"\nB* against the {ref} linearisation: " + ", ".join(stars))
     text = "\n".join(lines)
     print(text)
     if args.figure:
@@ -207,22 +248,30 @@ def _figure(groups, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(groups), figsize=(5.5 * len(groups), 4.2), squeeze=False)
-    for ax, ((n, model), recs) in zip(axes[0], groups.items()):
-        B = np.array([r["B"] for r in recs])
-        for o, mark in zip(OBS[:-1], "osd^v"):
-            q = np.array([_ratio(r["nonlinear"][o], r["stressed"][o]) for r in recs])
-            ax.errorbar(B, q[:, 0], q[:, 1], marker=mark, capsize=2, label=f"{o}, nl / stressed")
-        q = np.array([_ratio(r["nonlinear"]["K_low"], r["unstressed"]["K_low"]) for r in recs])
+    keys = list(groups)
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.6 * len(keys), 3.8), squeeze=False,
+                             sharey=True)
+    for ax, key in zip(axes[0], keys):
+        n, model, dt = key
+        by_b = groups[key]
+        B = np.array(sorted(by_b))
+        for o, mark in zip(QUAD, "osd^v"):
+            q = np.array([combine(by_b[b], o, "stressed") for b in B])
+            ax.errorbar(B, q[:, 0], q[:, 1], marker=mark, ms=4, capsize=2,
+                        label=f"{o}, nl / stressed")
+        q = np.array([combine(by_b[b], "K_low", "unstressed") for b in B])
         ax.errorbar(B, q[:, 0], q[:, 1], marker="x", ls=":", color="k", capsize=2,
                     label="K_low, nl / unstressed")
         ax.axhspan(0.95, 1.05, color="0.9")
         ax.axvline(1e-4, color="0.5", ls="--", lw=0.8)
         ax.set_xscale("log")
+        ax.set_yscale("log")
         ax.set_xlabel("B")
-        ax.set_ylabel("nonlinear / linear")
-        ax.set_title(f"N = {n}, {model}")
-        ax.legend(fontsize=7)
+        seeds = len({r["seed"] for recs in by_b.values() for r in recs})
+        ax.set_title(f"N = {n}, {model}, {seeds} packing{'s' if seeds > 1 else ''}",
+                     fontsize=9)
+    axes[0][0].set_ylabel("nonlinear / linear")
+    axes[0][0].legend(fontsize=6)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
@@ -243,6 +292,8 @@ def main(argv=None):
     r.add_argument("--sample-every", type=int, default=10)
     r.add_argument("--linear-B", type=float, default=1e-4)
     r.add_argument("--linear-each", action="store_true")
+    r.add_argument("--nonlinear-only", action="store_true",
+                   help="no linear runs (a dt or length check of the nonlinear one)")
     r.add_argument("--sv-every", type=int, default=200)
     r.add_argument("--q-max", type=float, default=4.0)
     r.add_argument("--work", default="linearity-work")

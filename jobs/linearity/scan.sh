@@ -35,8 +35,8 @@ n16000)  # the 300 lowest modes; 2 packings normal (the second in n16000b), 1 St
 n16000b) # a second packing at three values of B (the time this machine had)
     $S -n 16000 --seed 2 --model normal --B 1e-8 1e-6 1e-4 --nev 300 --dt 0.1 --steps 50000 \
        --sample-every 10 --sv-every 50 -o "$OUT/N16000_normal_s2.json" ;;
-dtcheck) # the same runs at half the dt
-    $S -n 2000 --seed 1 --model normal --B 1e-7 1e-4 --nev 0 --dt 0.05 --steps 120000 \
-       --sample-every 40 --sv-every 40 -o "$OUT/N2000_normal_s1_dt0.05.json" ;;
+dtcheck) # the nonlinear run at the paper's B at half the dt (same time spans)
+    $S -n 2000 --seed 1 --model normal --B 1e-4 --nev 0 --dt 0.05 --steps 120000 --equil 12096 \
+       --sample-every 40 --sv-every 40 --nonlinear-only -o "$OUT/N2000_normal_s1_dt0.05.json" ;;
 *) echo "unknown stream $STREAM" >&2; exit 2 ;;
 esac

@@ -1,0 +1,110 @@
+"""The linearity scan's shortcut: a linear run with the same noise is linear in sqrt(B).
+
+``scripts/linearity_scan.py`` runs each linearisation once per packing and
+rescales it to every B: a linear run starts from u = v = 0 and its noise
+is ``sqrt(2 B / dt)`` times B-independent normals, so the trajectory at B is
+sqrt(B / B0) times the one at B0, and the quadratic observables (K_l, S_v,
+the kinetic energy) scale with B while Psi (a normalised correlation) does
+not. Checked here on both linearisations by running both B, against the
+rescaling the script applies, and the nonlinear run for contrast (it is not
+linear: at B = 1e-3 it departs by far more than rounding).
+"""
+
+import importlib.util
+import os
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from granmpi.io import write_modes, write_packing
+from granmpi.log import get_logger
+from granmpi.md import MDConfig, run_md
+from granmpi.modes import lowest_modes
+from granmpi.operators import assemble_hessian, destroying
+from granmpi.packing import make_packing
+
+from conftest import copy_shared
+
+COMM = MPI.COMM_WORLD
+LOG = get_logger(COMM)
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _scan_module():
+    spec = importlib.util.spec_from_file_location(
+        "linearity_scan", os.path.join(HERE, "..", "scripts", "linearity_scan.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def files(module_tmp):
+    packing = make_packing(COMM, 64, 0.74, seed=5)
+    out = {}
+    for kind, stressed in (("unstressed", False), ("stressed", True)):
+        path = os.path.join(module_tmp, f"lin_{kind}.h5")
+        write_packing(COMM, path, packing)
+        with destroying(assemble_hessian(packing, stressed=stressed)) as H:
+            modes = lowest_modes(COMM, H, "all", method="dense")
+        write_modes(COMM, path, modes, store_vectors=True, hessian=kind)
+        out[kind] = path
+    return module_tmp, out
+
+
+def _run(folder, src, name, B, kind, dynamics="linear"):
+    path = copy_shared(src, folder, name)
+    cfg = MDConfig(model="normal", B=B, steps=1500, equil=300, sample_every=10, sv_every=50,
+                   psi_every=50, q_max=3.0, seed=11, hessian_model=kind, dynamics=dynamics)
+    return run_md(COMM, path, cfg, LOG, force=True)
+
+
+@pytest.mark.parametrize("kind", ["unstressed", "stressed"])
+def test_linear_run_scales_exactly_with_B(files, kind):
+    folder, src = files
+    scan = _scan_module()
+    a = _run(folder, src[kind], f"a_{kind}.h5", 1e-4, kind)
+    b = _run(folder, src[kind], f"b_{kind}.h5", 4e-4, kind)
+    for key in ("kinetic_energy", "sv"):
+        x, y = np.asarray(a["data"][key]), np.asarray(b["data"][key])
+        assert np.abs(x).max() > 0
+        np.testing.assert_allclose(y, 4 * x, rtol=1e-10, atol=0)
+    assert b["attrs"]["psi_mean"] == pytest.approx(a["attrs"]["psi_mean"], rel=1e-10)
+    # the script's rescaled record equals the record of the run at 4 B
+    rescaled = scan._rescaled(scan._summary(a), 4.0)
+    direct = scan._summary(b)
+    for key in ("K_low", "K_mid", "K_high", "sv_low", "kinetic", "psi"):
+        assert rescaled[key][0] == pytest.approx(direct[key][0], rel=1e-10), key
+        assert np.isclose(rescaled[key][1], direct[key][1], rtol=1e-8, atol=0,
+                          equal_nan=True), key
+
+
+def test_nonlinear_run_is_not_linear_in_sqrt_B(files):
+    folder, src = files
+    a = _run(folder, src["unstressed"], "nl_a.h5", 1e-5, "unstressed", "nonlinear")
+    b = _run(folder, src["unstressed"], "nl_b.h5", 1e-3, "unstressed", "nonlinear")
+    x, y = np.asarray(a["data"]["kinetic_energy"]), np.asarray(b["data"]["kinetic_energy"])
+    assert np.abs(y / (100 * x) - 1).max() > 0.05
+
+
+def test_combined_ratio_error_is_the_larger_of_propagated_and_scatter():
+    scan = _scan_module()
+
+    def rec(nl, lin, e):
+        return {"nonlinear": {"K_low": (nl, e)}, "stressed": {"K_low": (lin, 0.0)}}
+
+    # two packings agreeing within tiny errors: the scatter (0.1 / 2 / sqrt 2 * sqrt 2) rules
+    q, err = scan.combine([rec(1.0, 1.0, 1e-6), rec(1.1, 1.0, 1e-6)], "K_low", "stressed")
+    assert q == pytest.approx(1.05) and err == pytest.approx(0.05)
+    # identical packings with large errors: the propagated error, sqrt(2) * 0.1 / 2
+    q, err = scan.combine([rec(1.0, 1.0, 0.1), rec(1.0, 1.0, 0.1)], "K_low", "stressed")
+    assert q == pytest.approx(1.0) and err == pytest.approx(0.1 / np.sqrt(2))
+    # B*: the ratio departs at the two largest B only
+    by_b = {1e-6: [rec(1.01, 1.0, 0.01)], 1e-5: [rec(0.8, 1.0, 0.01)],
+            1e-4: [rec(0.5, 1.0, 0.01)]}
+    assert scan.b_star(by_b, "K_low", "stressed") == 1e-5
+    by_b[1e-6] = [rec(0.9, 1.0, 0.01)]
+    assert scan.b_star(by_b, "K_low", "stressed") == 1e-6
+    by_b[1e-4] = [rec(1.0, 1.0, 0.01)]  # in line at the largest B: no B*
+    assert scan.b_star(by_b, "K_low", "stressed") is None
