@@ -237,9 +237,10 @@ def _add_sample(sub):
     p.add_argument("--q-max", type=float, default=2 * pi, help="largest |q| (default 2 pi)")
     p.add_argument("--sv-shells", type=int, default=10, help="exact |n|^2 shells (default 10)")
     p.add_argument("--sv-per-bin", type=int, default=64, help="vectors per bin (default 64)")
-    p.add_argument("--expected-sv", choices=("all", "shells", "lowest", "none"), default="all",
-                   help="exact S_v for every group (default), the exact |n|^2 shells only, "
-                        "the lowest shell only, or none: 6 CG solves per wave vector")
+    p.add_argument("--expected-sv", choices=("all", "shells", "lowest", "none"), default="lowest",
+                   help="exact S_v for the lowest shell only (default: what the collapse check "
+                        "needs), the exact |n|^2 shells, every group, or none: 6 CG solves per "
+                        "wave vector (docs/sampling.md)")
     p.add_argument("--snapshot", action="store_true",
                    help="store the last sample's velocities and instantaneous Psi_i")
     p.add_argument("--hessian-model", choices=("unstressed", "stressed"), default="unstressed",

@@ -11,12 +11,15 @@ as ``granmpi md``, so ``/results/<model>/exact/`` has the same datasets as
   ``(B k / (m eta_n N)) sum_a w_a^H H^+ w_a`` and mixed ``(B / (m N)) sum_a
   w_a^H Gamma^-1 w_a`` with ``w_a = e_a exp(-i q.R)``, two real CG solves
   (cosine and sine parts) per wave vector and polarisation, averaged over
-  each group's vectors (the same vectors the samples use); for every group
-  by default, for the exact |n|^2 shells only with ``expected_sv='shells'``
-  (nan elsewhere: at N = 64000 and q_max = 2 pi the binned groups hold about
-  2000 vectors, 12000 solves), for the lowest shell |n|^2 = 1 only
-  ('lowest': 18 solves in a cube, what the low-q collapse check needs), or
-  not at all ('none').
+  each group's vectors (the same vectors the samples use). By default
+  (``EXPECTED_SV_DEFAULT`` = 'lowest') only for the lowest shell |n|^2 = 1
+  (18 solves in a cube: what the low-q collapse check needs; nan
+  elsewhere), because the solves, not the samples, are the cost: every
+  group ('all') is 6 solves for each of about 1000 wave vectors at N = 8000
+  and q_max = 2 pi (hours on 2 ranks, against seconds for a few samples),
+  the exact |n|^2 shells ('shells') 85 vectors there; 'none' skips them.
+  The stage logs its own estimate (solves times the cost of one) before
+  the rest of its solves run.
 
 With ``snapshot=True`` the last sample's velocities and instantaneous Psi_i
 (paper eq. 16) are stored as ``velocity_snapshot`` (N, 3) and
@@ -28,7 +31,8 @@ for small N (``DENSE_LYAPUNOV_N``) on the complement of the translations; the
 samples are then drawn from it (a Cholesky factor) and the expected values are
 read from it. That is the ground truth the dynamics must reproduce.
 
-Checkpoints (sample index and every accumulator) are written atomically
+The run is a :class:`granmpi.runs.Run` whose tick is one sample:
+checkpoints (sample index and every accumulator) are written atomically
 every ``checkpoint_every`` seconds and on SIGTERM/SIGUSR1; ``resume=True``
 continues, bitwise on the same rank count.
 """
@@ -45,19 +49,21 @@ from .errors import ConvergenceError, InputError
 from .io import (check_checkpoint, check_group_free, check_same_config, h5_open,
                  read_modes_for, read_packing, write_group)
 from .log import Progress
-from .md import HESSIAN_MODELS, _RunBase, _Signals, _datasets
+from .md import HESSIAN_MODELS
 from .noise import normal_forces
 from .observables import OBSERVABLES, Observers
 from .operators import (DAMPING_MODELS, assemble_hessian, cg_solver, damping_operator,
                         require_rigid, to_dense)
+from .runs import Estimate, Run, read_data
 from .sampling import COMMUTING_MODELS, ExactSampler
 from .theory import kinetic_energy, sv_stokes
 
-__all__ = ["ExactConfig", "run_exact", "expected_sv", "dense_lyapunov",
-           "DENSE_LYAPUNOV_N", "EXIT_INTERRUPTED", "EXPECTED_SV"]
+__all__ = ["ExactConfig", "ExactRun", "run_exact", "expected_sv", "dense_lyapunov",
+           "DENSE_LYAPUNOV_N", "EXIT_INTERRUPTED", "EXPECTED_SV", "EXPECTED_SV_DEFAULT"]
 
 EXIT_INTERRUPTED = 3
 EXPECTED_SV = ("all", "shells", "lowest", "none")
+EXPECTED_SV_DEFAULT = "lowest"  # 6 CG solves per wave vector: every group is opt-in
 # particles: a dense Lyapunov solve of order 2 (3N - 3), O(N^3) time, 2 x 288 N^2 bytes;
 # N = 2000 takes about half an hour and 2.3 GB on one core
 DENSE_LYAPUNOV_N = 2000
@@ -79,7 +85,7 @@ class ExactConfig:
     sv_shells: int = 10
     sv_per_bin: int = 64
     rtol: float = 1e-10
-    expected_sv: str = "all"      # all groups, exact 'shells', the 'lowest' shell, or 'none'
+    expected_sv: str = EXPECTED_SV_DEFAULT  # 'lowest' shell, exact 'shells', 'all', 'none'
     snapshot: bool = False        # store the last sample's v and instantaneous Psi_i
     hessian_model: str = "unstressed"  # or "stressed": K with the prestress (Stokes only)
 
@@ -148,6 +154,10 @@ def expected_sv(packing, H, damping, B, waves, groups, rtol=1e-10, logger=None):
     done = 0
     total = int(sum(waves.counts[g] for g in groups))
     progress = Progress(logger, "expected S_v wave vectors", total=total) if logger else None
+    # the work count: 6 solves per wave vector; the second solve's cost (the first sets
+    # up the preconditioner) times the solves left, logged before they run
+    estimate = Estimate(packing.comm, logger, "expected S_v", "CG solves")
+    solves = 0
     try:
         for g in groups:
             acc = 0.0
@@ -158,7 +168,12 @@ def expected_sv(packing, H, damping, B, waves, groups, rtol=1e-10, logger=None):
                         w[:, a] = part
                         rhs.setArray(w.ravel())
                         x.set(0.0)
+                        if solves == 1:
+                            estimate.start()
                         ksp.solve(rhs, x)
+                        solves += 1
+                        if solves == 2 and 6 * total > 2:
+                            estimate.first_done(6 * total - 2, 6 * total)
                         if ksp.getConvergedReason() <= 0:
                             raise ConvergenceError(
                                 f"the expected-S_v CG solve did not converge (reason "
@@ -237,14 +252,23 @@ class _DenseSampler:
 
 # ---------------------------------------------------------------- the run
 
-class _Run(_RunBase):
-    """One exact-sampling run on one file (collective)."""
+class ExactRun(Run):
+    """One exact-sampling run on one file (collective).
+
+    The tick is one sample; the loop, checkpoint vote, signals and resume
+    are :class:`granmpi.runs.Run`'s; ``extra_observables`` as in
+    :class:`granmpi.md.MDRun`.
+    """
 
     OWNED = ("obs", "sampler", "damping", "H")
+    LABEL, TICKS = "sample", "samples"
+    PROGRESS = "samples"
 
-    def __init__(self, comm, path, config, logger, resume, force, checkpoint, command):
+    def __init__(self, comm, path, config, logger, resume, force, checkpoint, command,
+                 extra_observables=()):
         self.comm, self.path, self.config, self.logger = comm, path, config.check(), logger
         self.command = command
+        self.extra_observables = tuple(extra_observables)
         self.group = f"results/{config.model}/exact"
         self.ckpt = checkpoint or checkpoint_path(path, config.model)
         self.packing = read_packing(comm, path)
@@ -266,43 +290,25 @@ class _Run(_RunBase):
         else:
             self.sampler = _DenseSampler(self.comm, p, self.H, self.damping, c.B, c.seed)
         self.obs = Observers(self.comm, p, self.vectors, c.observe, c.q_max, c.sv_shells,
-                             c.sv_per_bin, (1, 1, 1), potential=self.H if stressed else None)
-        self.next, self.wall = 0, 0.0
+                             c.sv_per_bin, (1, 1, 1), potential=self.H if stressed else None,
+                             extra=self.extra_observables)
+        self.next, self.wall, self.total = 0, 0.0, c.samples
         self.logger.info("sample: %s model, N = %d, %d samples, B = %g, seed %d", c.model, p.n,
                          c.samples, c.B, c.seed)
         if self.resume:
             self._restore()
 
-    def loop(self, stop_at=None):
-        start = time.perf_counter()
-        last = start
-        first = self.next
-        progress = Progress(self.logger, "samples", total=self.config.samples - first)
-        interrupted = None
-        with _Signals() as signals:
-            while self.next < self.config.samples:
-                self.sampler.sample(self.next)
-                self.next += 1
-                self.obs.sample(self.sampler.u, self.sampler.v, self.next)
-                if stop_at is not None and self.next == stop_at:
-                    signals.caught = signals.caught or "stop_at"
-                now = time.perf_counter()
-                caught, due = self.vote(signals, last, now)
-                if (caught or due) and self.next < self.config.samples:
-                    self._write_checkpoint(self.wall + now - start)
-                    last = time.perf_counter()
-                    if caught:
-                        interrupted = signals.caught or "a signal on another rank"
-                        break
-                progress.update(self.next - first)
-        self.wall += time.perf_counter() - start
-        if interrupted:
-            self.logger.warning("sample: stopped by %s after %d of %d samples; checkpoint %s "
-                                "written; continue with --resume", interrupted, self.next,
-                                self.config.samples, self.ckpt)
-        return interrupted
+    # -- the loop (granmpi.runs.Run.loop)
 
-    def _write_checkpoint(self, wall):
+    def position(self):
+        return self.next
+
+    def advance(self):
+        self.sampler.sample(self.next)
+        self.next += 1
+        self.obs.sample(self.sampler.u, self.sampler.v, self.next)
+
+    def write_checkpoint(self, wall):
         data, rows = self.obs.state()
         attrs = dict(config=self.config.as_json(), next_sample=self.next, wall_seconds=wall,
                      n_ranks=self.comm.Get_size())
@@ -313,7 +319,7 @@ class _Run(_RunBase):
         with h5_open(self.comm, self.ckpt, "r") as f:
             g = f["checkpoint"]
             check_same_config(self.ckpt, g.attrs["config"], self.config.as_json())
-            data = {k: g[k][()] for k in _datasets(g) if k.startswith("observers/")}
+            data = read_data(g, "observers/")
             rows = self.obs.read_rows(g)
             self.next, self.wall = int(g.attrs["next_sample"]), float(g.attrs["wall_seconds"])
         self.obs.restore(data, rows)
@@ -388,7 +394,8 @@ class _Run(_RunBase):
 
 
 def run_exact(comm, path, config, logger, resume=False, force=False, checkpoint=None,
-              checkpoint_every=600.0, command=None, stop_at=None):
+              checkpoint_every=600.0, command=None, stop_at=None, extra_observables=()):
     """Run (or resume) exact sampling on ``path``; the results, or None if interrupted."""
-    run = _Run(comm, path, config, logger, resume, force, checkpoint, command)
+    run = ExactRun(comm, path, config, logger, resume, force, checkpoint, command,
+                   extra_observables)
     return run.drive(checkpoint_every, stop_at)

@@ -16,7 +16,9 @@ slowest relaxation time of the stored modes (:func:`granmpi.theory.relaxation_ti
 ``equil = -1`` means five of them; a run whose equilibration is shorter than
 three says so in its log and in its results (``equilibrated`` = False).
 
-Checkpoints. Every ``checkpoint_every`` seconds of wall time, on SIGTERM or
+Checkpoints (the loop, the vote, the signals and resume are
+:class:`granmpi.runs.Run`'s; a tick is one step). Every ``checkpoint_every``
+seconds of wall time, on SIGTERM or
 SIGUSR1 (checked every ``CHECK_EVERY`` steps, collectively), the state (u, v,
 the random force, step, every accumulator, the contact-opening record, the
 snapshot count) is written atomically to the checkpoint file. A signal ends
@@ -41,27 +43,22 @@ and observers; results in ``/results/<model>/nonlinear/``).
 import json
 import math
 import os
-import signal
-import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from mpi4py import MPI
 
 from .dynamics import Integrator, largest_eigenvalue, limit_from_spectrum
 from .errors import InputError
 from .io import (atomic_h5, check_checkpoint, check_group_free, check_same_config, h5_open,
                  read_modes_for, read_modes_hessian, read_packing, snapshot_attrs, write_group)
-from .log import Progress, WarningRecorder
-from .parallel import inject_fault
 from .observables import OBSERVABLES, Observers
-from .operators import (DAMPING_MODELS, Destroyable, assemble_hessian, contact_hessian,
-                        damping_operator, require_rigid)
+from .operators import (DAMPING_MODELS, assemble_hessian, contact_hessian, damping_operator,
+                        require_rigid)
+from .runs import Run, put_rows, read_data
 from .theory import relaxation_time
 
-__all__ = ["MDConfig", "run_md", "OBSERVABLES", "HESSIANS", "HESSIAN_MODELS", "DYNAMICS",
-           "EXIT_INTERRUPTED", "checkpoint_path",
-           "snapshot_path"]
+__all__ = ["MDConfig", "MDRun", "run_md", "OBSERVABLES", "HESSIANS", "HESSIAN_MODELS",
+           "DYNAMICS", "EXIT_INTERRUPTED", "checkpoint_path", "snapshot_path"]
 
 EXIT_INTERRUPTED = 3
 CHECK_EVERY = 100          # steps between collective checks for signals and checkpoint time
@@ -158,64 +155,6 @@ def snapshot_path(path, model, kind="md"):
     return f"{os.path.splitext(path)[0]}.{model}-{kind}.snapshots.h5"
 
 
-class _Signals:
-    """Remember SIGTERM/SIGUSR1 instead of dying; restore the old handlers on exit."""
-
-    NAMES = ("SIGTERM", "SIGUSR1")
-
-    def __init__(self):
-        self.caught = None
-
-    def __enter__(self):
-        self._old = {}
-        for name in self.NAMES:
-            sig = getattr(signal, name)
-            self._old[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def _handle(self, signum, frame):
-        self.caught = signal.Signals(signum).name
-
-    def __exit__(self, *exc):
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-
-
-class _RunBase(Destroyable):
-    """What md and exact runs share: the stop/checkpoint vote, clean-up, the driver.
-
-    A subclass sets ``OWNED`` (what ``destroy`` frees at the end, in order) and
-    defines ``prepare``, ``loop(stop_at)`` (returns why it stopped early, or
-    None) and ``results``.
-    """
-
-    def vote(self, signals, last_checkpoint, now):
-        """(a signal was caught on some rank, a checkpoint is due) -- the same on all ranks."""
-        due = self.comm.Get_rank() == 0 and now - last_checkpoint > self.checkpoint_every
-        flags = np.zeros(2, dtype=np.int64)
-        self.comm.Allreduce(np.array([bool(signals.caught), due], np.int64), flags, op=MPI.MAX)
-        return bool(flags[0]), bool(flags[1])
-
-    def remove_checkpoint(self):
-        """The results are written: the checkpoint has served (collective)."""
-        self.comm.Barrier()
-        if self.comm.Get_rank() == 0 and os.path.exists(self.ckpt):
-            os.remove(self.ckpt)
-        self.comm.Barrier()
-
-    def drive(self, checkpoint_every, stop_at):
-        """prepare, loop, results; None if stopped early (collective)."""
-        self.checkpoint_every = float(checkpoint_every)
-        try:
-            with WarningRecorder(self.logger) as self.warnings:
-                self.prepare()
-                if self.loop(stop_at):
-                    return None
-                return self.results()
-        finally:
-            self.destroy()
-
-
 def _slowest_time(comm, config, packing, eigenvalues, vectors, damping, H, logger):
     """(per-mode relaxation times or None, the slowest, how it was found)."""
     m, k = packing.attrs["mass"], packing.attrs["spring_constant"]
@@ -252,16 +191,27 @@ def _slowest_time(comm, config, packing, eigenvalues, vectors, damping, H, logge
     return taus, slowest, how
 
 
-class _Run(_RunBase):
-    """One md run on one file: set-up, the loop, checkpoints, results (collective)."""
+class MDRun(Run):
+    """One md run on one file: set-up, the loop, checkpoints, results (collective).
+
+    The tick is one DPD-VV step; the loop, checkpoint vote, signals and
+    resume are :class:`granmpi.runs.Run`'s. ``extra_observables``: callables
+    of a :class:`granmpi.observables.Setup` returning more observables
+    (:class:`granmpi.observables.Observable`), sampled, checkpointed and
+    written with the built-in ones.
+    """
 
     OWNED = ("obs", "integ", "damping", "H")
     KIND = "md"  # results/<model>/<KIND>, FILE-stem.<model>-<KIND>.ckpt.h5
+    LABEL, TICKS = "md", "steps"
+    CHECK_EVERY = CHECK_EVERY
+    FAULT_POINT = "md-loop"
 
     def __init__(self, comm, path, config, logger, resume, force, checkpoint, snapshots,
-                 command):
+                 command, extra_observables=()):
         self.comm, self.path, self.config, self.logger = comm, path, config.check(), logger
         self.command = command
+        self.extra_observables = tuple(extra_observables)
         self.group = f"results/{config.model}/{self.KIND}"
         self.ckpt = checkpoint or checkpoint_path(path, config.model, self.KIND)
         self.snap = (snapshots or snapshot_path(path, config.model, self.KIND)) \
@@ -355,55 +305,37 @@ class _Run(_RunBase):
         c = self.config
         return Observers(self.comm, self.packing, self.vectors, c.observe, c.q_max,
                          c.sv_shells, c.sv_per_bin, (c.sample_every, c.sv_every, c.psi_every),
-                         potential=self.H if c.hessian_model == "stressed" else None)
+                         potential=self.H if c.hessian_model == "stressed" else None,
+                         extra=self.extra_observables)
 
-    # -- the loop
+    # -- the loop (granmpi.runs.Run.loop)
 
-    def loop(self, stop_at=None):
-        c, integ = self.config, self.integ
-        start = time.perf_counter()
-        last_ckpt = start
-        first = integ.step_count
-        progress = Progress(self.logger, "md steps", total=self.total - first, interval=10.0)
-        interrupted = None
-        with _Signals() as signals:
-            while integ.step_count < self.total:
-                integ.step()
-                s = integ.step_count
-                since = s - self.equil
-                if since > 0:
-                    self.obs.sample(integ.u, integ.v, since)
-                if self.snap and since > 0 and since % c.snapshot_every == 0:
-                    self._write_snapshot()
-                if stop_at is not None and s == stop_at:
-                    signals.caught = signals.caught or "stop_at"
-                if s % CHECK_EVERY == 0 or s == stop_at:
-                    inject_fault(self.comm, "md-loop")
-                    now = time.perf_counter()
-                    caught, due = self.vote(signals, last_ckpt, now)
-                    if (caught or due) and s < self.total:
-                        self.wall_now = self.wall + now - start
-                        self._write_checkpoint()
-                        last_ckpt = time.perf_counter()
-                        if caught:
-                            interrupted = signals.caught or "a signal on another rank"
-                            break
-                progress.update(s - first, f"(step {s} of {self.total}, "
-                                + ("equilibration)" if since <= 0 else "production)"))
-        self.wall += time.perf_counter() - start
-        if interrupted:
-            self.logger.warning("md: stopped by %s at step %d of %d; checkpoint %s written; "
-                                "continue with --resume", interrupted, integ.step_count,
-                                self.total, self.ckpt)
-        return interrupted
+    def position(self):
+        return self.integ.step_count
+
+    def advance(self):
+        self.integ.step()
+        since = self.integ.step_count - self.equil
+        if since > 0:
+            self.obs.sample(self.integ.u, self.integ.v, since)
+            if self.snap and since % self.config.snapshot_every == 0:
+                self._write_snapshot()
+
+    def progress_note(self, s):
+        return f"(step {s} of {self.total}, " + ("equilibration)" if s <= self.equil
+                                                  else "production)")
+
+    def stopped_message(self, why):
+        return (f"md: stopped by {why} at step {self.integ.step_count} of {self.total}; "
+                f"checkpoint {self.ckpt} written; continue with --resume")
 
     # -- checkpoints
 
-    def _write_checkpoint(self):
+    def write_checkpoint(self, wall):
         integ, p = self.integ, self.packing
         data, obs_rows = self.obs.state()
         attrs = dict(config=self.config.as_json(), step=integ.step_count, equil=self.equil,
-                     wall_seconds=self.wall_now, n_snapshots=self.n_snap,
+                     wall_seconds=wall, n_snapshots=self.n_snap,
                      n_ranks=self.comm.Get_size())
         n_own = len(p.positions)
         rows = {"u": (integ.u.getArray().reshape(n_own, 3), p.n),
@@ -423,7 +355,7 @@ class _Run(_RunBase):
                 raise InputError("--resume: the checkpoint's equilibration length differs")
             state = dict(u=g["u"][lo:lo + n_own], v=g["v"][lo:lo + n_own],
                          f_r=g["f_r"][lo:lo + n_own], step=int(g.attrs["step"]))
-            data = {k: g[k][()] for k in _datasets(g) if k.startswith("observers/")}
+            data = read_data(g, "observers/")
             obs_rows = self.obs.read_rows(g)
             self.wall = float(g.attrs["wall_seconds"])
             self.n_snap = int(g.attrs["n_snapshots"])
@@ -457,9 +389,9 @@ class _Run(_RunBase):
         v = self.integ.v.getArray(readonly=True).reshape(n_own, 3)
         psi = self.obs.align.sample(self.integ.v) if self.obs.align is not None else None
         with h5_open(self.comm, self.snap, "r+") as f:
-            _put(self.comm, f["velocity"], (i, slice(lo, lo + n_own)), v)
+            put_rows(self.comm, f["velocity"], (i, slice(lo, lo + n_own)), v)
             if psi is not None:
-                _put(self.comm, f["psi"], (i, slice(lo, lo + n_own)), psi)
+                put_rows(self.comm, f["psi"], (i, slice(lo, lo + n_own)), psi)
         self.n_snap += 1
 
     # -- results
@@ -500,35 +432,18 @@ class _Run(_RunBase):
         return dict(data=data, attrs=attrs)
 
 
-def _datasets(group, prefix=""):
-    out = []
-    for key, item in group.items():
-        name = f"{prefix}{key}"
-        if hasattr(item, "items"):
-            out += _datasets(item, name + "/")
-        else:
-            out.append(name)
-    return out
-
-
-def _put(comm, dset, where, values):
-    """Collective write of this rank's slab (every rank takes part)."""
-    if comm.Get_size() == 1:
-        dset[where] = values
-        return
-    with dset.collective:
-        dset[where] = values
-
-
 def run_md(comm, path, config, logger, resume=False, force=False, checkpoint=None,
-           snapshots=None, checkpoint_every=600.0, command=None, stop_at=None):
+           snapshots=None, checkpoint_every=600.0, command=None, stop_at=None,
+           extra_observables=()):
     """Run (or resume) md on ``path``; returns the results, or None if interrupted.
 
-    ``stop_at``: behave as if SIGTERM arrived at that step (for tests).
+    ``stop_at``: behave as if SIGTERM arrived at that step (for tests);
+    ``extra_observables``: see :class:`MDRun`.
     """
     if config.dynamics == "nonlinear":
         from .nonlinear import NonlinearRun as run_class
     else:
-        run_class = _Run
-    run = run_class(comm, path, config, logger, resume, force, checkpoint, snapshots, command)
+        run_class = MDRun
+    run = run_class(comm, path, config, logger, resume, force, checkpoint, snapshots, command,
+                    extra_observables)
     return run.drive(checkpoint_every, stop_at)

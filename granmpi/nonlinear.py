@@ -58,14 +58,15 @@ from . import kernels
 from .decomposition import Halo, wrap
 from .dynamics import _integer, _mean_rows, _number
 from .errors import InputError
-from .md import _Run
+from .md import MDRun
 from .noise import normal_forces
-from .observables import BlockAverage, Observers
+from .observables import BlockAverage, Observable, Observers
 from .operators import Destroyable
 from .parallel import allreduce_sum_int, exact_sum, global_max
 
 __all__ = ["NonlinearIntegrator", "NonlinearObservers", "NonlinearRun", "contact_forces",
-           "kick_drift", "ActivePairs",
+           "kick_drift", "ActivePairs", "NonlinearContacts", "NonlinearEnergy", "CurrentPsi",
+           "Quench", "current_psi",
            "SKIN", "MAX_STEP_MOVE", "REARRANGED"]
 
 SKIN = 0.2            # sigma: pair-list skin; rebuilt after a move of half of it
@@ -539,139 +540,201 @@ class NonlinearIntegrator(Destroyable):
 
 # ---------------------------------------------------------------- observers
 
+class NonlinearContacts(Observable):
+    """Reference contacts open (``r >= sigma``), new contacts per reference contact, the
+    rms displacement from R; ``contacts_opened_fraction`` and
+    ``contacts_open_fraction_mean`` keep md's names but count real openings (md's
+    linear check is kept as ``linear_contacts_opened_fraction``)."""
+
+    name = "nl_contacts"
+    ROWS = {"ref_ever_opened": "contacts"}
+
+    def __init__(self, setup):
+        self.integ, self.comm, self.packing = setup.integ, setup.comm, setup.packing
+        self.every, self.n = setup.every[0], setup.packing.n
+        self.linear = setup.contacts
+        self.blocks = {name: BlockAverage(()) for name in ("nl_open", "nl_new", "nl_rms")}
+        self.ref_ever_opened = np.zeros(len(self.integ.ref_pair), dtype=bool)
+        self.max_new = 0
+
+    def sample(self, now):
+        it = self.integ
+        r, _ = it.pair_geometry()
+        now.pair_r = r
+        touching = r < it.sigma
+        closed = np.zeros(len(it.ref_pair), dtype=bool)
+        listed = it.ref_pair >= 0
+        closed[listed] = touching[it.ref_pair[listed]]
+        self.ref_ever_opened |= ~closed
+        n_ref = max(self.packing.n_contacts, 1)
+        n_open = allreduce_sum_int(self.comm, int((~closed).sum()))
+        n_new = allreduce_sum_int(self.comm, int((touching & it.counted
+                                                  & ~it.is_reference).sum()))
+        self.max_new = max(self.max_new, n_new)
+        self.blocks["nl_open"].add(np.array(n_open / n_ref))
+        self.blocks["nl_new"].add(np.array(n_new / n_ref))
+        ua = it.u_a
+        self.blocks["nl_rms"].add(np.array(math.sqrt(
+            float(exact_sum(self.comm, (ua * ua).ravel())[0]) / self.n)))
+
+    def state(self):
+        data, rows = super().state()
+        data["nl_max_new"] = np.int64(self.max_new)
+        rows["ref_ever_opened"] = self.ref_ever_opened.astype(np.uint8)
+        return data, rows
+
+    def restore(self, data, rows):
+        super().restore(data, rows)
+        self.max_new = int(data["nl_max_new"])
+        self.ref_ever_opened = np.asarray(rows["ref_ever_opened"]).astype(bool)
+
+    def result(self):
+        attrs = _scalar_attrs(self.blocks, (("nl_open", "contacts_open_fraction_mean"),
+                                            ("nl_new", "new_contacts_per_contact"),
+                                            ("nl_rms", "rms_displacement")))
+        attrs["contacts_opened_fraction"] = allreduce_sum_int(
+            self.comm, int(self.ref_ever_opened.sum())) / max(self.packing.n_contacts, 1)
+        attrs["linear_contacts_opened_fraction"] = self.linear.strain.opened_fraction()
+        attrs["max_new_contacts"] = int(self.max_new)
+        attrs["pair_list_rebuilds"] = int(self.integ.rebuilds)
+        return {}, attrs, {}
+
+
+def _scalar_attrs(blocks, names):
+    """attrs ``key`` and ``key_err`` of scalar series (nan before the first sample)."""
+    attrs = {}
+    for name, key in names:
+        res = blocks[name].result() if blocks[name].count else None
+        attrs[key] = float(res["mean"]) if res else float("nan")
+        attrs[f"{key}_err"] = float(res["err"]) if res else float("nan")
+    return attrs
+
+
+class NonlinearEnergy(Observable):
+    """Kinetic energy, and the harmonic energy at the current positions less that of R,
+    per particle: md's ``*_energy_per_particle`` attributes (after
+    :class:`NonlinearContacts` in a tick, whose pair distances it reuses)."""
+
+    name = "nl_energy"
+
+    def __init__(self, setup):
+        self.integ, self.comm, self.every = setup.integ, setup.comm, setup.every[0]
+        self.n, self.mass = setup.packing.n, setup.packing.attrs["mass"]
+        self.e_ref = self.integ.potential_energy()
+        self.blocks = {"nl_energy": BlockAverage((2,))}
+
+    def sample(self, now):
+        it = self.integ
+        r = getattr(now, "pair_r", None)
+        if r is None:
+            r, _ = it.pair_geometry()
+        va = it.v_a
+        kinetic = 0.5 * self.mass * float(exact_sum(self.comm, va.ravel() ** 2)[0]) / self.n
+        potential = (it.potential_energy(r) - self.e_ref) / self.n
+        self.blocks["nl_energy"].add(np.array([kinetic, potential]))
+
+    def result(self):
+        block = self.blocks["nl_energy"]
+        if not block.count:
+            return {}, {}, {}
+        attrs = {}
+        r = block.result()
+        for i, what in enumerate(("kinetic", "potential")):
+            attrs[f"{what}_energy_per_particle"] = float(r["mean"][i])
+            attrs[f"{what}_energy_per_particle_err"] = float(r["err"][i])
+        return {}, attrs, {}
+
+
+class CurrentPsi(Observable):
+    """Psi_i over the contacts at the current positions (``psi_current``, its mean over
+    particles ``psi_current_mean``), on Psi's cadence."""
+
+    name = "nl_psi_current"
+    ROWS = {"psi_current_sum": "particles"}
+
+    def __init__(self, setup):
+        self.integ, self.comm, self.every = setup.integ, setup.comm, setup.every[2]
+        self.n = setup.packing.n
+        self.psi_current_sum = np.zeros(len(setup.packing.positions))
+        self.blocks = {"nl_psi_current": BlockAverage(())}
+
+    def sample(self, now):
+        psi = current_psi(self.integ)
+        self.psi_current_sum += psi
+        self.blocks["nl_psi_current"].add(np.array(float(exact_sum(self.comm, psi)[0]) / self.n))
+
+    def state(self):
+        data, rows = super().state()
+        rows["psi_current_sum"] = self.psi_current_sum
+        return data, rows
+
+    def restore(self, data, rows):
+        super().restore(data, rows)
+        self.psi_current_sum = np.asarray(rows["psi_current_sum"], dtype=np.float64).copy()
+
+    def result(self):
+        attrs = _scalar_attrs(self.blocks, (("nl_psi_current", "psi_current_mean"),))
+        count = max(self.blocks["nl_psi_current"].count, 1)
+        return {}, attrs, dict(psi_current=(self.psi_current_sum / count, self.n))
+
+
+class Quench(Observable):
+    """No samples: at the end, FIRE-quench the state and compare the minimum with R
+    (:func:`quench`)."""
+
+    name = "quench"
+    every = 0
+
+    def __init__(self, setup):
+        self.integ = setup.integ
+
+    def result(self):
+        return {}, quench(self.integ), {}
+
+
+def current_psi(it):
+    """Psi_i over the contacts at the current positions of a :class:`NonlinearIntegrator`
+    (n_own,)."""
+    r, _ = it.pair_geometry()
+    vl = it.ghost_velocities()
+    norm = np.sqrt((vl * vl).sum(axis=1))
+    vhat = np.zeros_like(vl)
+    moving = norm > 0
+    vhat[moving] = vl[moving] / norm[moving, None]
+    on = np.flatnonzero(r < it.sigma)
+    a, b = it.a[on], it.b[on]
+    dots = (vhat[a] * vhat[b]).sum(axis=1)
+    total = np.zeros(it.n_own)
+    count = np.zeros(it.n_own)
+    for ends in (a, b):
+        own = ends < it.n_own
+        np.add.at(total, ends[own], dots[own])
+        np.add.at(count, ends[own], 1.0)
+    return np.divide(total, count, out=np.zeros_like(total), where=count > 0)
+
+
 class NonlinearObservers(Observers):
     """md's observers on the nonlinear state, and what only the nonlinear run has (collective).
 
     K_l on the stored modes, S_v(q) with the reference positions R, Psi_i over
     the reference contacts are md's (:class:`~granmpi.observables.Observers`);
-    the potential energy is the harmonic energy at the current positions
-    less that of R; also Psi over the current contacts (``psi_current``), the
-    fraction of reference contacts open (``r >= sigma``), new contacts (in
-    contact now, not in R) per reference contact, and the rms displacement
-    from R. ``contacts_opened_fraction`` and ``contacts_open_fraction_mean``
-    keep md's names but count real openings.
+    'energy' is :class:`NonlinearEnergy` (the potential energy at the current
+    positions less that of R) instead of md's; :class:`NonlinearContacts`
+    always, :class:`CurrentPsi` with 'psi', and the final :class:`Quench`.
     """
 
-    NL = ("nl_energy", "nl_open", "nl_new", "nl_rms", "nl_psi_current")
-
-    def __init__(self, comm, packing, vectors, observe, q_max, shells, per_bin, every, integ):
+    def __init__(self, comm, packing, vectors, observe, q_max, shells, per_bin, every, integ,
+                 extra=()):
         self.integ = integ
-        self.want_energy = "energy" in observe
+        mine = [NonlinearContacts] + ([NonlinearEnergy] if "energy" in observe else []) \
+            + ([CurrentPsi] if "psi" in observe else [])
         super().__init__(comm, packing, vectors, tuple(o for o in observe if o != "energy"),
-                         q_max, shells, per_bin, every)
-        for name in ("nl_open", "nl_new", "nl_rms"):
-            self.blocks[name] = BlockAverage(())
-        if self.want_energy:
-            self.blocks["nl_energy"] = BlockAverage((2,))
-        if self.align is not None:
-            self.blocks["nl_psi_current"] = BlockAverage(())
-        self.e_ref = integ.potential_energy()
-        self.ref_ever_opened = np.zeros(len(integ._ref_keys), dtype=bool)
-        self.max_new = 0
-        self.psi_current_sum = np.zeros(len(packing.positions))
-
-    def sample(self, u, v, tick):
-        super().sample(u, v, tick)
-        it = self.integ
-        if tick % self.every[0] == 0:
-            r, _ = it.pair_geometry()
-            touching = r < it.sigma
-            closed = np.zeros(len(it.ref_pair), dtype=bool)
-            listed = it.ref_pair >= 0
-            closed[listed] = touching[it.ref_pair[listed]]
-            self.ref_ever_opened |= ~closed
-            n_ref = max(self.packing.n_contacts, 1)
-            n_open = allreduce_sum_int(self.comm, int((~closed).sum()))
-            n_new = allreduce_sum_int(self.comm, int((touching & it.counted
-                                                      & ~it.is_reference).sum()))
-            self.max_new = max(self.max_new, n_new)
-            self.blocks["nl_open"].add(np.array(n_open / n_ref))
-            self.blocks["nl_new"].add(np.array(n_new / n_ref))
-            ua = it.u_a
-            self.blocks["nl_rms"].add(np.array(math.sqrt(
-                float(exact_sum(self.comm, (ua * ua).ravel())[0]) / self.n)))
-            if self.want_energy:
-                va = it.v_a
-                kinetic = 0.5 * self.mass * float(exact_sum(self.comm, va.ravel() ** 2)[0]) / self.n
-                potential = (it.potential_energy(r) - self.e_ref) / self.n
-                self.blocks["nl_energy"].add(np.array([kinetic, potential]))
-        if self.align is not None and tick % self.every[2] == 0:
-            psi = self.current_psi()
-            self.psi_current_sum += psi
-            self.blocks["nl_psi_current"].add(
-                np.array(float(exact_sum(self.comm, psi)[0]) / self.n))
+                         q_max, shells, per_bin, every, extra=mine + [Quench] + list(extra),
+                         integ=integ)
 
     def current_psi(self):
         """Psi_i over the contacts at the current positions (n_own,)."""
-        it = self.integ
-        r, _ = it.pair_geometry()
-        vl = it.ghost_velocities()
-        norm = np.sqrt((vl * vl).sum(axis=1))
-        vhat = np.zeros_like(vl)
-        moving = norm > 0
-        vhat[moving] = vl[moving] / norm[moving, None]
-        on = np.flatnonzero(r < it.sigma)
-        a, b = it.a[on], it.b[on]
-        dots = (vhat[a] * vhat[b]).sum(axis=1)
-        total = np.zeros(it.n_own)
-        count = np.zeros(it.n_own)
-        for ends in (a, b):
-            own = ends < it.n_own
-            np.add.at(total, ends[own], dots[own])
-            np.add.at(count, ends[own], 1.0)
-        return np.divide(total, count, out=np.zeros_like(total), where=count > 0)
-
-    # -- checkpoints
-
-    def state(self):
-        data, rows = super().state()
-        data["observers/nl_max_new"] = np.int64(self.max_new)
-        rows["ref_ever_opened"] = (self.ref_ever_opened.astype(np.uint8), self.packing.n_contacts)
-        rows["psi_current_sum"] = (self.psi_current_sum, self.packing.n)
-        return data, rows
-
-    def read_rows(self, group):
-        out = super().read_rows(group)
-        p = self.packing
-        c0 = self.comm.exscan(len(p.contacts)) or 0
-        out["ref_ever_opened"] = group["ref_ever_opened"][c0:c0 + len(p.contacts)]
-        out["psi_current_sum"] = group["psi_current_sum"][p.offset:p.offset + len(p.positions)]
-        return out
-
-    def restore(self, data, rows):
-        super().restore(data, rows)
-        self.max_new = int(data["observers/nl_max_new"])
-        self.ref_ever_opened = np.asarray(rows["ref_ever_opened"]).astype(bool)
-        self.psi_current_sum = np.asarray(rows["psi_current_sum"], dtype=np.float64).copy()
-
-    # -- results
-
-    def summary(self):
-        mine = {name: self.blocks.pop(name) for name in self.NL if name in self.blocks}
-        try:
-            data, attrs, rows = super().summary()
-        finally:
-            self.blocks.update(mine)
-        res = {name: block.result() for name, block in mine.items() if block.count}
-        if "nl_energy" in res:
-            for i, what in enumerate(("kinetic", "potential")):
-                attrs[f"{what}_energy_per_particle"] = float(res["nl_energy"]["mean"][i])
-                attrs[f"{what}_energy_per_particle_err"] = float(res["nl_energy"]["err"][i])
-        for name, key in (("nl_open", "contacts_open_fraction_mean"),
-                          ("nl_new", "new_contacts_per_contact"),
-                          ("nl_rms", "rms_displacement"), ("nl_psi_current", "psi_current_mean")):
-            if name in mine:
-                attrs[key] = float(res[name]["mean"]) if name in res else float("nan")
-                attrs[f"{key}_err"] = float(res[name]["err"]) if name in res else float("nan")
-        attrs["contacts_opened_fraction"] = allreduce_sum_int(
-            self.comm, int(self.ref_ever_opened.sum())) / max(self.packing.n_contacts, 1)
-        attrs["linear_contacts_opened_fraction"] = self.strain.opened_fraction()
-        attrs["max_new_contacts"] = int(self.max_new)
-        attrs["pair_list_rebuilds"] = int(self.integ.rebuilds)
-        if self.align is not None:
-            rows["psi_current"] = (self.psi_current_sum / max(int(self.counts[1]), 1), self.n)
-        attrs.update(quench(self.integ))
-        return data, attrs, rows
+        return current_psi(self.integ)
 
     @staticmethod
     def warn_if_open(logger, attrs, threshold, B):
@@ -704,7 +767,7 @@ def quench(integ, ftol=QUENCH_FTOL):
 
 # ---------------------------------------------------------------- the run
 
-class NonlinearRun(_Run):
+class NonlinearRun(MDRun):
     """``granmpi md --dynamics nonlinear``: md's set-up, loop, checkpoints and results
     (``/results/<model>/nonlinear``) with :class:`NonlinearIntegrator` and
     :class:`NonlinearObservers` (collective)."""
@@ -721,4 +784,5 @@ class NonlinearRun(_Run):
         c = self.config
         return NonlinearObservers(self.comm, self.packing, self.vectors, c.observe, c.q_max,
                                   c.sv_shells, c.sv_per_bin,
-                                  (c.sample_every, c.sv_every, c.psi_every), self.integ)
+                                  (c.sample_every, c.sv_every, c.psi_every), self.integ,
+                                  extra=self.extra_observables)

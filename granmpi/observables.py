@@ -26,6 +26,16 @@ particles [offset, offset + n_own). The paper's observables:
 :class:`BlockAverage` gives the mean, error bar and integrated autocorrelation
 time of any such series in bounded memory, and checkpoints exactly.
 
+What a run samples is a list of :class:`Observable` objects (name, cadence,
+``sample``, ``state``/``restore`` for checkpoints, ``result``) that
+:class:`Observers` loops over: :class:`ContactCheck` always, then
+:class:`KineticModes` ('modes'), :class:`Energy` ('energy'),
+:class:`StructureFactor` ('sv') and :class:`PsiField` ('psi') as asked
+(:data:`BUILTIN`), then any extra ones; a new observable is one class (see
+:class:`Observable`), passed to ``run_md`` or ``run_exact`` as
+``extra_observables``. The nonlinear run's own observables are classes of
+:mod:`granmpi.nonlinear` on the same protocol.
+
 Collective: every rank calls every constructor and ``sample`` in the same
 order; BlockAverage and WaveVectors communicate nothing. ``sample`` returns
 the same values on every rank, from one reduction each: ContactStrain's
@@ -50,8 +60,9 @@ from .operators import Destroyable, compatibility_matrix, contact_geometry, cont
 from .parallel import allreduce_sum_int, exact_sum, global_max
 
 __all__ = ["BlockAverage", "ModeProjection", "WaveVectors", "VelocityStructure",
-           "Alignment", "ContactStrain", "Observers", "OBSERVABLES", "MAX_WAVE_VECTORS",
-           "MAX_ENUMERATED"]
+           "Alignment", "ContactStrain", "Observable", "Setup", "Tick", "ContactCheck",
+           "KineticModes", "Energy", "StructureFactor", "PsiField", "Observers", "BUILTIN",
+           "OBSERVABLES", "MAX_WAVE_VECTORS", "MAX_ENUMERATED"]
 
 MAX_WAVE_VECTORS = 10**6  # WaveVectors refuses to keep more
 MAX_ENUMERATED = 10**8    # ... or to enumerate a half-space grid larger than this
@@ -563,150 +574,428 @@ class ContactStrain(Destroyable):
 
 
 
+# ------------------------------------------------------------------ the protocol
+
+class Tick:
+    """What one tick hands its observables: ``u``, ``v`` (PETSc Vecs), ``va`` (v's local
+    entries, read-only), ``tick`` (>= 1); observables may leave results for later ones
+    (the contact check leaves ``strain``, :meth:`ContactStrain.sample`'s dict)."""
+
+    def __init__(self, u, v, tick):
+        self.u, self.v, self.tick = u, v, tick
+        self.va = v.getArray(readonly=True)
+        self.strain = None
+
+
+class Setup:
+    """What an observable may need to build itself: the communicator, the packing, this
+    rank's stored eigenvector columns (``vectors``, or None), the S_v grid (``q_max``,
+    ``shells``, ``per_bin``), the cadences ``every`` = (contact check / modes / energy,
+    S_v, Psi) in ticks, ``potential`` (the Mat of u.K u / 2, or None), ``integ`` (the
+    integrator, for observables of the nonlinear state) and ``contacts`` (the run's
+    :class:`ContactCheck`, built first)."""
+
+    def __init__(self, comm, packing, vectors, q_max, shells, per_bin, every, potential=None,
+                 integ=None):
+        self.comm, self.packing, self.vectors = comm, packing, vectors
+        self.q_max, self.shells, self.per_bin = q_max, shells, per_bin
+        self.every = tuple(int(e) for e in every)
+        self.potential, self.integ, self.contacts = potential, integ, None
+
+
+class Observable:
+    """One observable of a run: the protocol :class:`Observers` loops over.
+
+    - ``name``: unique in a run;
+    - ``every``: the cadence in ticks (md steps, exact samples); 0: never
+      sampled, only :meth:`result` (e.g. a final quench);
+    - :meth:`sample` (collective) accumulates one sample from a :class:`Tick`;
+    - :meth:`state` / :meth:`restore`: ``(data, rows)``, data a dict of
+      arrays every rank holds whole (the checkpoint's ``observers/<key>``),
+      rows a dict of this rank's rows (the checkpoint's ``<key>``), each
+      declared in ``ROWS`` as indexing 'particles' or 'contacts'; keys are
+      the observable's own (its name or its blocks' names as a prefix: a
+      key written twice is an error), so that the layout of the checkpoints
+      is the same as before observables were classes; ``restore`` gets every
+      observer's data and picks its own; a restored observable continues
+      bitwise;
+    - :meth:`result` (collective): ``(datasets, attributes, rows)`` of the
+      results group, rows as (this rank's rows, total rows).
+
+    ``blocks`` (name -> :class:`BlockAverage`, names unique in a run) are
+    checkpointed by the base class, as ``<block name>/...``. Adding an observable is one class::
+
+        class MaxSpeed(Observable):
+            '''The largest |v_i| at each sample, averaged.'''
+            name = "max_speed"
+
+            def __init__(self, setup):
+                self.comm, self.every = setup.comm, setup.every[0]
+                self.blocks = {"max_speed": BlockAverage(())}  # checkpointed
+
+            def sample(self, now):
+                v2 = (now.va.reshape(-1, 3) ** 2).sum(axis=1).max(initial=0.0)
+                top = self.comm.allreduce(float(v2), op=MPI.MAX)
+                self.blocks["max_speed"].add(np.array(math.sqrt(top)))
+
+            def result(self):
+                r = self.blocks["max_speed"].result()
+                return {}, dict(max_speed=float(r["mean"])), {}
+
+    and passed to a run as ``extra_observables=[MaxSpeed]`` (any callable of a
+    :class:`Setup`); the built-in ones are in :data:`BUILTIN`, keyed by
+    their ``--observe`` names.
+    """
+
+    name = None
+    every = 1
+    ROWS = {}
+
+    def due(self, tick):
+        return bool(self.every) and tick % self.every == 0
+
+    def sample(self, now):
+        pass
+
+    def state(self):
+        blocks = getattr(self, "blocks", {})
+        data = {f"{name}/{key}": value for name, block in blocks.items()
+                for key, value in block.state().items()}
+        return data, {}
+
+    def restore(self, data, rows):
+        for name in getattr(self, "blocks", {}):
+            prefix = f"{name}/"
+            self.blocks[name] = BlockAverage.from_state(
+                {k[len(prefix):]: v for k, v in data.items() if k.startswith(prefix)})
+
+    def result(self):
+        return {}, {}, {}
+
+    def destroy(self):
+        pass
+
+
+def _series(name, block):
+    """The datasets of a vector-valued series: mean, err, tau, reliable."""
+    r = block.result()
+    return {name: r["mean"], f"{name}_err": r["err"], f"{name}_tau": r["tau"],
+            f"{name}_reliable": r["reliable"]}
+
+
+# ------------------------------------------------------------------ the built-in observables
+
+class ContactCheck(Observable):
+    """The linearisation check, at every sample whatever is asked (:class:`ContactStrain`):
+    contacts opened at least once, the mean fraction open, the largest stretch."""
+
+    name = "contacts"
+    ROWS = {"ever_opened": "contacts"}
+
+    def __init__(self, setup):
+        self.every, self.packing = setup.every[0], setup.packing
+        self.strain = ContactStrain(setup.packing)
+        self.checks, self.opened = 0, 0  # contact checks, open contacts summed over them
+
+    def sample(self, now):
+        now.strain = self.strain.sample(now.u)
+        self.checks += 1
+        self.opened += now.strain["n_open"]
+
+    def state(self):
+        s = self.strain.state()
+        data = dict(max_ratio_seen=s["max_ratio_seen"],
+                    contact_counts=np.array([self.checks, self.opened], dtype=np.int64))
+        return data, dict(ever_opened=s["ever_opened"])
+
+    def restore(self, data, rows):
+        self.strain.restore(dict(ever_opened=rows["ever_opened"],
+                                 max_ratio_seen=data["max_ratio_seen"]))
+        if "contact_counts" in data:
+            self.checks, self.opened = (int(c) for c in np.asarray(data["contact_counts"]))
+        else:  # written before observables were classes: (checks, Psi samples, open)
+            counts = np.asarray(data["counts"])
+            self.checks, self.opened = int(counts[0]), int(counts[2])
+
+    def result(self):
+        checks = max(self.checks * self.packing.n_contacts, 1)
+        return {}, dict(contacts_opened_fraction=self.strain.opened_fraction(),
+                        contacts_open_fraction_mean=self.opened / checks,
+                        max_normal_displacement_over_overlap=self.strain.max_ratio_seen,
+                        n_samples=self.checks), {}
+
+    def destroy(self):
+        self.strain.destroy()
+
+
+class KineticModes(Observable):
+    """K_l of the stored modes (:class:`ModeProjection`): datasets ``kinetic_energy*``."""
+
+    name = "modes"
+
+    def __init__(self, setup):
+        self.every = setup.every[0]
+        self.projection = ModeProjection(setup.comm, setup.vectors,
+                                         setup.packing.attrs["mass"])
+        self.blocks = {"kinetic_energy": BlockAverage((setup.vectors.shape[0],))}
+
+    def sample(self, now):
+        self.blocks["kinetic_energy"].add(self.projection.sample(now.va))
+
+    def result(self):
+        return _series("kinetic_energy", self.blocks["kinetic_energy"]), {}, {}
+
+
+class Energy(Observable):
+    """Kinetic and potential energy per particle (attributes ``*_energy_per_particle``).
+
+    The potential energy is the check's ``k |A u|^2 / 2N`` (so :class:`ContactCheck`
+    samples first), or ``u.K u / 2N`` with ``setup.potential`` K (one product)."""
+
+    name = "energy"
+
+    def __init__(self, setup):
+        self.every, self.comm = setup.every[0], setup.comm
+        self.n, self.mass = setup.packing.n, setup.packing.attrs["mass"]
+        self.potential_op = setup.potential
+        self._ku = setup.potential.createVecLeft() if setup.potential is not None else None
+        self.blocks = {"energy": BlockAverage((2,))}
+
+    def sample(self, now):
+        va, u = now.va, now.u
+        kinetic = 0.5 * self.mass * float(exact_sum(self.comm, va * va)[0]) / self.n
+        potential = now.strain["potential"]
+        if self.potential_op is not None:
+            self.potential_op.mult(u, self._ku)
+            terms = u.getArray(readonly=True) * self._ku.getArray(readonly=True)
+            potential = 0.5 * float(exact_sum(self.comm, terms)[0]) / self.n
+        self.blocks["energy"].add(np.array([kinetic, potential]))
+
+    def result(self):
+        return {}, _energy_attrs(self.blocks["energy"].result()), {}
+
+    def destroy(self):
+        if self._ku is not None:
+            self._ku.destroy()
+            self._ku = None
+
+
+def _energy_attrs(r):
+    attrs = {}
+    for i, what in enumerate(("kinetic", "potential")):
+        attrs[f"{what}_energy_per_particle"] = float(r["mean"][i])
+        attrs[f"{what}_energy_per_particle_err"] = float(r["err"][i])
+    return attrs
+
+
+class StructureFactor(Observable):
+    """S_v(q) on the groups of a :class:`WaveVectors` (:class:`VelocityStructure`)."""
+
+    name = "sv"
+
+    def __init__(self, setup):
+        p = setup.packing
+        self.every = setup.every[1]
+        self.waves = WaveVectors(p.box, setup.q_max, setup.shells, setup.per_bin)
+        self.structure = VelocityStructure(setup.comm, p.positions, p.box, self.waves, p.n)
+        self.blocks = {"sv": BlockAverage((len(self.waves.q),))}
+
+    def sample(self, now):
+        self.blocks["sv"].add(self.structure.sample(now.va))
+
+    def result(self):
+        w, block = self.waves, self.blocks["sv"]
+        data = _series("sv", block)
+        data.update(sv_q=w.q, sv_counts=w.counts, sv_exact_shell=w.exact)
+        return data, dict(n_sv_samples=block.count), {}
+
+
+class PsiField(Observable):
+    """Psi_i (:class:`Alignment`): its time average per particle, the histogram of the
+    instantaneous values, and the mean over particles as a series."""
+
+    name = "psi"
+    ROWS = {"psi_sum": "particles"}
+
+    def __init__(self, setup):
+        p = setup.packing
+        self.every, self.comm, self.n = setup.every[2], setup.comm, p.n
+        self.align = Alignment(p)
+        self.psi_sum = np.zeros(len(p.positions))
+        # every particle's instantaneous Psi_i at every Psi sample, counted (all ranks)
+        self.hist = np.zeros(len(PSI_HISTOGRAM_EDGES) - 1, dtype=np.int64)
+        self.blocks = {"psi_mean": BlockAverage(())}
+
+    @property
+    def count(self):
+        """Psi samples so far."""
+        return self.blocks["psi_mean"].count
+
+    def sample(self, now):
+        psi = self.align.sample(now.v)
+        self.psi_sum += psi
+        local = np.histogram(np.clip(psi, -1.0, 1.0), PSI_HISTOGRAM_EDGES)[0]
+        self.hist += self.comm.allreduce(local.astype(np.int64))
+        self.blocks["psi_mean"].add(np.array(float(exact_sum(self.comm, psi)[0]) / self.n))
+
+    def state(self):
+        data, rows = super().state()
+        data["psi_hist"] = self.hist.copy()
+        rows["psi_sum"] = self.psi_sum
+        return data, rows
+
+    def restore(self, data, rows):
+        super().restore(data, rows)
+        self.hist = np.asarray(data["psi_hist"], dtype=np.int64).copy()
+        self.psi_sum = np.asarray(rows["psi_sum"], dtype=np.float64).copy()
+
+    def result(self):
+        r = self.blocks["psi_mean"].result()
+        data = dict(psi_hist=self.hist.copy(), psi_hist_edges=PSI_HISTOGRAM_EDGES)
+        attrs = dict(psi_mean=float(r["mean"]), psi_mean_err=float(r["err"]),
+                     n_psi_samples=self.count)
+        return data, attrs, dict(psi=(self.psi_sum / max(self.count, 1), self.n))
+
+    def destroy(self):
+        self.align.destroy()
+
+
 # ------------------------------------------------------------------ the set a run asks for
 
-OBSERVABLES = ("modes", "energy", "sv", "psi")
+# the --observe names and their classes, in the order they are sampled
+BUILTIN = {"modes": KineticModes, "energy": Energy, "sv": StructureFactor, "psi": PsiField}
+OBSERVABLES = tuple(BUILTIN)
 # the distribution of the instantaneous Psi_i, which lies in [-1, 1]: counts in equal bins
 PSI_HISTOGRAM_EDGES = np.linspace(-1.0, 1.0, 41)
 
 
 class Observers(Destroyable):
-    """The observables a run asks for, sampled on their own cadences (collective).
+    """The observables a run asks for, looped over on their own cadences (collective).
 
     ``observe`` is a subset of :data:`OBSERVABLES`; ``vectors`` this rank's
     columns of the stored eigenvectors (needed for 'modes'); ``every`` the
     intervals (in ticks: steps for md, samples for exact sampling) of
-    (modes/energy/contact check, S_v, Psi). The contact check runs whatever is
-    asked. The same code path serves ``granmpi md`` and ``granmpi sample``, so
-    both write the same datasets (:meth:`summary`). ``potential``: None (the
+    (modes/energy/contact check, S_v, Psi). The contact check
+    (:class:`ContactCheck`) runs first whatever is asked; then the built-in
+    observables in the order of :data:`BUILTIN`, then ``extra``: callables
+    of a :class:`Setup` returning an :class:`Observable` (a class will do).
+    The same code path serves ``granmpi md`` and ``granmpi sample``, so both
+    write the same datasets (:meth:`summary`). ``potential``: None (the
     potential energy is the unstressed ``k |A u|^2 / 2``), or the Mat of the
     dynamics (the stressed K), whose ``u . K u / 2`` it then is (one product
     per sample).
     """
 
-    OWNED = ("align", "strain", "_ku")
-
     def __init__(self, comm, packing, vectors, observe, q_max, shells, per_bin, every,
-                 potential=None):
+                 potential=None, extra=(), integ=None):
         self.comm, self.packing, self.n = comm, packing, packing.n
-        self.potential_op = potential
-        self._ku = potential.createVecLeft() if potential is not None else None
-        self.mass = packing.attrs["mass"]
-        self.every = tuple(int(e) for e in every)
+        self.setup = Setup(comm, packing, vectors, q_max, shells, per_bin, every, potential,
+                           integ)
+        self.every = self.setup.every
         want = set(observe)
-        self.strain = ContactStrain(packing)
-        self.modes = ModeProjection(comm, vectors, self.mass) if "modes" in want else None
-        self.waves = self.sv = None
-        if "sv" in want:
-            self.waves = WaveVectors(packing.box, q_max, shells, per_bin)
-            self.sv = VelocityStructure(comm, packing.positions, packing.box, self.waves,
-                                        packing.n)
-        self.align = Alignment(packing) if "psi" in want else None
-        self.blocks = {}
-        if self.modes is not None:
-            self.blocks["kinetic_energy"] = BlockAverage((vectors.shape[0],))
-        if "energy" in want:
-            self.blocks["energy"] = BlockAverage((2,))
-        if self.sv is not None:
-            self.blocks["sv"] = BlockAverage((len(self.waves.q),))
-        if self.align is not None:
-            self.blocks["psi_mean"] = BlockAverage(())
-        self.psi_sum = np.zeros(len(packing.positions))
-        # every particle's instantaneous Psi_i at every Psi sample, counted (all ranks)
-        self.psi_hist = np.zeros(len(PSI_HISTOGRAM_EDGES) - 1, dtype=np.int64)
-        self.counts = np.zeros(3, dtype=np.int64)  # contact checks, psi samples, open contacts
+        self.items = []
+        try:
+            self.setup.contacts = self._add(ContactCheck(self.setup))
+            for name, cls in BUILTIN.items():
+                if name in want:
+                    self._add(cls(self.setup))
+            for make in extra:
+                self._add(make(self.setup))
+        except BaseException:
+            self.destroy()
+            raise
+
+    def _add(self, item):
+        if not item.name or any(other.name == item.name for other in self.items):
+            raise InputError(f"an observable needs a name of its own, not {item.name!r}")
+        self.items.append(item)
+        return item
+
+    def get(self, name):
+        """The observable called ``name``, or None."""
+        return next((item for item in self.items if item.name == name), None)
+
+    def part(self, name, attr):
+        """Attribute ``attr`` of the observable ``name``, or None when it is not observed."""
+        item = self.get(name)
+        return getattr(item, attr) if item is not None else None
+
+    # what the runs and benchmarks read: the primitives, or None when not observed
+    strain = property(lambda self: self.setup.contacts.strain, doc="the ContactStrain")
+    modes = property(lambda self: self.part("modes", "projection"), doc="ModeProjection")
+    sv = property(lambda self: self.part("sv", "structure"), doc="VelocityStructure")
+    waves = property(lambda self: self.part("sv", "waves"), doc="WaveVectors")
+    align = property(lambda self: self.part("psi", "align"), doc="Alignment")
 
     def sample(self, u, v, tick):
         """Accumulate what is due at ``tick`` (>= 1); u, v PETSc Vecs (collective)."""
-        va = v.getArray(readonly=True)
-        if tick % self.every[0] == 0:
-            strain = self.strain.sample(u)
-            self.counts[0] += 1
-            self.counts[2] += strain["n_open"]
-            if self.modes is not None:
-                self.blocks["kinetic_energy"].add(self.modes.sample(va))
-            if "energy" in self.blocks:
-                kinetic = 0.5 * self.mass * float(exact_sum(self.comm, va * va)[0]) / self.n
-                potential = strain["potential"]
-                if self.potential_op is not None:
-                    self.potential_op.mult(u, self._ku)
-                    terms = u.getArray(readonly=True) * self._ku.getArray(readonly=True)
-                    potential = 0.5 * float(exact_sum(self.comm, terms)[0]) / self.n
-                self.blocks["energy"].add(np.array([kinetic, potential]))
-        if self.sv is not None and tick % self.every[1] == 0:
-            self.blocks["sv"].add(self.sv.sample(va))
-        if self.align is not None and tick % self.every[2] == 0:
-            psi = self.align.sample(v)
-            self.psi_sum += psi
-            self.counts[1] += 1
-            local = np.histogram(np.clip(psi, -1.0, 1.0), PSI_HISTOGRAM_EDGES)[0]
-            self.psi_hist += self.comm.allreduce(local.astype(np.int64))
-            self.blocks["psi_mean"].add(np.array(float(exact_sum(self.comm, psi)[0]) / self.n))
+        now = Tick(u, v, tick)
+        for item in self.items:
+            if item.due(tick):
+                item.sample(now)
 
     # -- checkpoints
 
+    def _totals(self):
+        return dict(particles=self.packing.n, contacts=self.packing.n_contacts)
+
     def state(self):
-        """(replicated datasets named ``observers/...``, rows: name -> (local, total))."""
-        data = {f"observers/{name}/{key}": value for name, block in self.blocks.items()
-                for key, value in block.state().items()}
-        strain = self.strain.state()
-        data["observers/max_ratio_seen"] = strain["max_ratio_seen"]
-        data["observers/counts"] = self.counts.copy()
-        data["observers/psi_hist"] = self.psi_hist.copy()
-        p = self.packing
-        rows = {"ever_opened": (strain["ever_opened"], p.n_contacts),
-                "psi_sum": (self.psi_sum, p.n)}
+        """(replicated datasets ``observers/<key>``, rows ``<key>``: (local, total))."""
+        data, rows, totals = {}, {}, self._totals()
+        for item in self.items:
+            d, r = item.state()
+            for out, new in ((data, {f"observers/{k}": v for k, v in d.items()}),
+                             (rows, {k: (v, totals[item.ROWS[k]]) for k, v in r.items()})):
+                clash = set(out) & set(new)
+                if clash:
+                    raise InputError(f"observable {item.name!r} writes {sorted(clash)}, "
+                                     "which another observable writes too")
+                out.update(new)
         return data, rows
 
     def read_rows(self, group):
         """This rank's rows of :meth:`state` from an open HDF5 group (collective open)."""
         p = self.packing
         c0 = self.comm.exscan(len(p.contacts)) or 0
-        lo = p.offset
-        return dict(ever_opened=group["ever_opened"][c0:c0 + len(p.contacts)],
-                    psi_sum=group["psi_sum"][lo:lo + len(p.positions)])
+        where = dict(particles=slice(p.offset, p.offset + len(p.positions)),
+                     contacts=slice(c0, c0 + len(p.contacts)))
+        out = {}
+        for item in self.items:
+            for key, kind in item.ROWS.items():
+                if key not in group:
+                    raise InputError(f"the checkpoint has no {key} (observable {item.name!r}): "
+                                     "it was written for other observables")
+                out[key] = group[key][where[kind]]
+        return out
 
     def restore(self, data, rows):
-        """Continue exactly from :meth:`state` (``data`` keys as written)."""
-        for name in self.blocks:
-            prefix = f"observers/{name}/"
-            self.blocks[name] = BlockAverage.from_state(
-                {k[len(prefix):]: v for k, v in data.items() if k.startswith(prefix)})
-        self.strain.restore(dict(ever_opened=rows["ever_opened"],
-                                 max_ratio_seen=data["observers/max_ratio_seen"]))
-        self.counts = np.asarray(data["observers/counts"], dtype=np.int64).copy()
-        self.psi_hist = np.asarray(data["observers/psi_hist"], dtype=np.int64).copy()
-        self.psi_sum = np.asarray(rows["psi_sum"], dtype=np.float64).copy()
+        """Continue exactly from :meth:`state` (``data`` and ``rows`` keys as written)."""
+        prefix = "observers/"
+        mine = {k[len(prefix):]: v for k, v in data.items() if k.startswith(prefix)}
+        for item in self.items:
+            try:
+                item.restore(mine, {key: rows[key] for key in item.ROWS})
+            except (KeyError, InputError) as err:
+                raise InputError(f"the checkpoint has no usable state of observable "
+                                 f"{item.name!r} ({err}): it was written for other "
+                                 "observables") from None
 
     # -- results
 
     def summary(self):
-        """(datasets, attributes, rows) of the results (collective)."""
-        data, attrs, rows = {}, {}, {}
-        for name, block in self.blocks.items():
-            r = block.result()
-            if name == "energy":
-                for i, what in enumerate(("kinetic", "potential")):
-                    attrs[f"{what}_energy_per_particle"] = float(r["mean"][i])
-                    attrs[f"{what}_energy_per_particle_err"] = float(r["err"][i])
-            elif name == "psi_mean":
-                attrs["psi_mean"], attrs["psi_mean_err"] = float(r["mean"]), float(r["err"])
-            else:
-                data.update({name: r["mean"], f"{name}_err": r["err"], f"{name}_tau": r["tau"],
-                             f"{name}_reliable": r["reliable"]})
-        if self.sv is not None:
-            w = self.waves
-            data.update(sv_q=w.q, sv_counts=w.counts, sv_exact_shell=w.exact)
-        if self.align is not None:
-            rows["psi"] = (self.psi_sum / max(int(self.counts[1]), 1), self.n)
-            data.update(psi_hist=self.psi_hist.copy(), psi_hist_edges=PSI_HISTOGRAM_EDGES)
-        checks = max(int(self.counts[0]) * self.packing.n_contacts, 1)
-        attrs.update(contacts_opened_fraction=self.strain.opened_fraction(),
-                     contacts_open_fraction_mean=int(self.counts[2]) / checks,
-                     max_normal_displacement_over_overlap=self.strain.max_ratio_seen,
-                     n_samples=int(self.counts[0]), n_psi_samples=int(self.counts[1]),
-                     n_sv_samples=self.blocks["sv"].count if "sv" in self.blocks else 0)
+        """(datasets, attributes, rows) of the results (collective), merged in order."""
+        data, attrs, rows = {}, dict(n_psi_samples=0, n_sv_samples=0), {}
+        for item in self.items:
+            d, a, r = item.result()
+            data.update(d)
+            attrs.update(a)
+            rows.update(r)
         return data, attrs, rows
+
+    def destroy(self):
+        for item in reversed(self.items):
+            item.destroy()
+        self.items = []
 
     @staticmethod
     def warn_if_open(logger, attrs, threshold, B):
@@ -717,4 +1006,3 @@ class Observers(Destroyable):
                 "the linear model is invalid for B = %g", attrs["contacts_open_fraction_mean"],
                 attrs["contacts_opened_fraction"],
                 attrs["max_normal_displacement_over_overlap"], threshold, B)
-

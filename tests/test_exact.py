@@ -25,6 +25,7 @@ from granmpi.operators import assemble_hessian, damping_operator, destroying, to
 from granmpi.theory import dpdvv_kinetic_energy
 
 from conftest import copy_shared, stored_packing
+from loglines import LogLines
 
 COMM = MPI.COMM_WORLD
 LOG = get_logger(COMM)
@@ -74,7 +75,8 @@ def _dense_sv(op_inv, x, box, waves, scale):
 @pytest.mark.parametrize("model", ["normal", "mixed", "stokes"])
 def test_expected_values_against_dense_formulas(base, folder, model):
     path = _copy(base, folder, f"expected-{model}.h5")
-    cfg = ExactConfig(model=model, samples=40, eta_s=0.2, eta_n=0.5, q_max=5.0)
+    cfg = ExactConfig(model=model, samples=40, eta_s=0.2, eta_n=0.5, q_max=5.0,
+                      expected_sv="all")
     out = run_exact(COMM, path, cfg, LOG)
     d = out["data"]
     _, lam, h, x, box = base
@@ -98,7 +100,8 @@ def test_expected_values_against_dense_formulas(base, folder, model):
 @pytest.mark.parametrize("model", ["normal", "mixed"])
 def test_samples_agree_with_the_expected_values(base, folder, model):
     path = _copy(base, folder, f"sampled-{model}.h5")
-    cfg = ExactConfig(model=model, samples=1500, eta_s=0.2, eta_n=0.5, q_max=5.0)
+    cfg = ExactConfig(model=model, samples=1500, eta_s=0.2, eta_n=0.5, q_max=5.0,
+                      expected_sv="all")
     d = run_exact(COMM, path, cfg, LOG)["data"]
     for name in ("kinetic_energy", "sv"):
         chi2 = np.mean(((d[name] - d[f"{name}_expected"]) / d[f"{name}_err"]) ** 2)
@@ -115,7 +118,7 @@ def test_exact_sampler_and_dpdvv_agree(larger, folder):
                                         sample_every=10, sv_every=50, psi_every=500,
                                         q_max=5.0), LOG)["data"]
     ex = run_exact(COMM, md_path, ExactConfig(model="normal", eta_n=eta_n, samples=200,
-                                              q_max=5.0), LOG)["data"]
+                                              q_max=5.0, expected_sv="all"), LOG)["data"]
     lam = larger[1]
     biased = dpdvv_kinetic_energy(lam, eta_n * lam, 1.0, dt, 1e-4)
     well = 1.0 / (eta_n * lam) < 80_000 * dt / 50
@@ -147,6 +150,27 @@ def test_exact_sampler_and_dpdvv_agree(larger, folder):
     # the exact sampler's own estimate agrees with its expected values
     assert np.mean(((ex["sv"] - ex["sv_expected"]) / ex["sv_err"]) ** 2) < 2.5
     assert np.allclose(md["sv_q"], ex["sv_q"])
+
+
+def test_default_expected_sv_is_the_lowest_shell_with_an_estimate_first(base, folder):
+    """The default does only what the collapse check needs: the lowest shell, 6 solves per
+    vector, its cost estimated (from its own solve count) before the solves run."""
+    path = _copy(base, folder, "default-expected.h5")
+    cfg = ExactConfig(model="normal", samples=20, eta_n=0.5, q_max=5.0)
+    assert cfg.expected_sv == "lowest"
+    with LogLines(LOG) as lines:
+        d = run_exact(COMM, path, cfg, LOG)["data"]
+    _, lam, h, x, box = base
+    from granmpi.observables import WaveVectors
+    waves = WaveVectors(box, cfg.q_max, cfg.sv_shells, cfg.sv_per_bin)
+    assert np.isfinite(d["sv_expected"][0]) and np.all(np.isnan(d["sv_expected"][1:]))
+    inv = np.linalg.pinv(cfg.eta_n * h, rcond=1e-10, hermitian=True)
+    ref = _dense_sv(inv, x, box, waves, cfg.B / N)
+    assert np.isclose(d["sv_expected"][0], ref[0], rtol=1e-7)
+    if COMM.Get_rank() == 0:
+        solves = 6 * int(waves.counts[0])
+        said = [m for m in lines.lines if m.startswith(f"expected S_v: {solves} CG solves, one")]
+        assert len(said) == 1, lines.lines
 
 
 def test_tangential_dynamics_reproduces_the_lyapunov_covariance(base, folder):
