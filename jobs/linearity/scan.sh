@@ -27,7 +27,12 @@ n2000)   # every mode stored (dense), 3 packings normal, 2 Stokes; dt = 0.1 (ome
         $S -n 2000 --seed $s --model stokes --B $BS --nev 0 --dt 0.1 --steps 20000 \
            --sample-every 20 --sv-every 20 -o "$OUT/N2000_stokes_s$s.json"
     done ;;
-n16000)  # the 300 lowest modes; 2 packings normal (the second in n16000b) # a second packing at the two ends, shorter production (the time this machine had)
+n16000)  # the 300 lowest modes; 2 packings normal (the second in n16000b), 1 Stokes
+    $S -n 16000 --seed 1 --model normal --B $BS --nev 300 --dt 0.1 --steps 50000 \
+       --sample-every 10 --sv-every 50 -o "$OUT/N16000_normal_s1.json"
+    $S -n 16000 --seed 1 --model stokes --B $BS --nev 300 --dt 0.1 --steps 10000 \
+       --sample-every 10 --sv-every 50 -o "$OUT/N16000_stokes_s1.json" ;;
+n16000b) # a second packing at the two ends, shorter production (the time this machine had)
     $S -n 16000 --seed 2 --model normal --B 1e-8 1e-4 --nev 300 --dt 0.1 --steps 30000 \
        --sample-every 10 --sv-every 50 -o "$OUT/N16000_normal_s2.json" ;;
 dtcheck) # the nonlinear run at the paper's B at half the dt (same time spans)
