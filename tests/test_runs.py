@@ -229,6 +229,32 @@ def test_a_toy_observable_is_sampled_checkpointed_and_written_by_md(base, module
     assert again_attrs["toy_kinetic"] == attrs["toy_kinetic"]
 
 
+def test_a_checkpoint_of_the_layout_before_classes_resumes_bitwise(base, module_tmp):
+    """Checkpoints written before observables were classes held the contact counts as
+    ``observers/counts`` = (checks, Psi samples, open contacts); they still resume."""
+    cfg = MDConfig(model="normal", steps=600, equil=100, sample_every=5, sv_every=50,
+                   psi_every=25, q_max=4.0)
+    whole = copy_shared(base[0], module_tmp, "legacy-whole.h5")
+    ref = run_md(COMM, whole, cfg, LOG)
+    parts = copy_shared(base[0], module_tmp, "legacy-parts.h5")
+    assert run_md(COMM, parts, cfg, LOG, stop_at=437) is None
+    if COMM.Get_rank() == 0:
+        with h5py.File(os.path.splitext(parts)[0] + ".normal-md.ckpt.h5", "r+") as f:
+            g = f["checkpoint/observers"]
+            checks, opened = g["contact_counts"][()]
+            psi = g["psi_mean/count"][()]
+            del g["contact_counts"]
+            g["counts"] = np.array([checks, psi, opened], dtype=np.int64)
+            assert checks == (437 - 100) // 5 and psi == (437 - 100) // 25
+    COMM.Barrier()
+    out = run_md(COMM, parts, cfg, LOG, resume=True)
+    for key in ref["data"]:
+        assert np.array_equal(ref["data"][key], out["data"][key], equal_nan=True), key
+    for key in ("n_samples", "n_psi_samples", "contacts_open_fraction_mean",
+                "contacts_opened_fraction", "psi_mean", "kinetic_energy_per_particle"):
+        assert ref["attrs"][key] == out["attrs"][key], key
+
+
 def test_resume_without_a_checkpointed_observable_is_refused(base, module_tmp):
     cfg = MDConfig(model="normal", steps=300, equil=10, sample_every=5, observe=("energy",))
     path = copy_shared(base[0], module_tmp, "toy-missing.h5")
