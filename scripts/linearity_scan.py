@@ -208,7 +208,8 @@ def report(args):
         with open(path) as f:
             records += json.load(f)
     lines = []
-    groups = grouped(records)
+    alone = [r for r in records if "stressed" not in r]
+    groups = grouped([r for r in records if "stressed" in r])
     for (n, model, dt), by_b in groups.items():
         seeds = sorted({r["seed"] for recs in by_b.values() for r in recs})
         lines.append(f"\n### N = {n}, {model} model, dt = {dt:g} (packing seeds {seeds})\n")
@@ -232,6 +233,19 @@ def report(args):
             stars = [f"{o}: {'none' if b_star(by_b, o, ref) is None else f'{b_star(by_b, o, ref):.0e}'}"
                      for o in OBS]
             lines.append(f"\nB* against the {ref} linearisation: " + ", ".join(stars))
+    if alone:
+        lines.append("\n### Nonlinear runs against the same runs at another dt\n")
+        lines.append("| N | seed | B | dt | " + " | ".join(OBS) + " | open (mean) | rms \\|r - R\\| |")
+        lines.append("|" + "---|" * (4 + len(OBS) + 2))
+        for r in alone:
+            same = [x for x in records if "stressed" in x and x["N"] == r["N"]
+                    and x["seed"] == r["seed"] and x["model"] == r["model"] and x["B"] == r["B"]]
+            for x in same + [r]:
+                nl = x["nonlinear"]
+                lines.append(f"| {x['N']} | {x['seed']} | {x['B']:.0e} | {x.get('dt', 0.005):g} | "
+                             + " | ".join(f"{nl[o][0]:.4g} ± {nl[o][1]:.2g}" for o in OBS)
+                             + f" | {nl['contacts_open_fraction_mean']:.3f} | "
+                             f"{nl['rms_displacement']:.2f} |")
     text = "\n".join(lines)
     print(text)
     if args.figure:
