@@ -10,6 +10,7 @@ checkpoint against an uninterrupted run (bitwise).
 """
 
 import os
+import shutil
 import signal
 import time
 
@@ -282,6 +283,25 @@ def test_a_checkpoint_key_written_twice_is_refused(base, module_tmp):
     path = copy_shared(base[0], module_tmp, "toy-twice.h5")
     with pytest.raises(InputError, match="toy_ticks"):
         run_md(COMM, path, cfg, LOG, stop_at=100, extra_observables=[KineticSum, Twice])
+
+
+@pytest.mark.invariance
+def test_exact_sampling_with_an_extra_observable_on_any_rank_count(base, module_tmp):
+    """The samples are keyed by global indices: the same results on every rank count
+    (to the rounding of the Allreduce sums)."""
+    cfg = ExactConfig(model="normal", samples=12, q_max=4.0, eta_n=0.5)
+    path = copy_shared(base[0], module_tmp, "ranks-exact.h5")
+    run_exact(COMM, path, cfg, LOG, extra_observables=[KineticSum])
+    world = _results(path, "results/normal/exact")
+    alone = os.path.join(module_tmp, f"alone-exact-{COMM.Get_rank()}.h5")
+    shutil.copyfile(base[0], alone)
+    run_exact(MPI.COMM_SELF, alone, cfg, LOG, extra_observables=[KineticSum])
+    serial = _results(alone, "results/normal/exact")
+    assert set(world[0]) == set(serial[0])
+    for key, value in world[0].items():
+        assert np.allclose(value, serial[0][key], rtol=1e-8, atol=1e-14, equal_nan=True), key
+    for key in ("toy_kinetic", "kinetic_energy_per_particle", "psi_mean"):
+        assert np.isclose(world[1][key], serial[1][key], rtol=1e-8), key
 
 
 def test_observable_names_are_unique_and_builtin_order_is_kept(base, module_tmp):
