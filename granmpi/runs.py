@@ -7,13 +7,14 @@ sampling) driven by :class:`Run`:
   then ``results()``, records the warnings, and destroys what ``OWNED``
   names, whatever happens;
 - :meth:`Run.loop` calls ``advance()`` once per tick until ``position()``
-  reaches ``total``; every ``check_every`` ticks every rank votes
+  reaches ``total``; every ``CHECK_EVERY`` ticks every rank votes
   (:meth:`Run.vote`, one Allreduce) on whether a signal was caught on some
   rank or a checkpoint is due (``checkpoint_every`` seconds of wall time, as
   seen by rank 0); either writes a checkpoint (``write_checkpoint(wall)``),
   and a signal then ends the loop (the run returns None: the command exits
-  with ``granmpi.params.EXIT_INTERRUPTED``). ``stop_at`` behaves as a SIGTERM at that tick
-  (tests);
+  with status 3, ``EXIT_INTERRUPTED``). ``stop_at`` behaves as a SIGTERM at
+  that tick (tests); ``FAULT_POINT`` names an
+  :func:`~granmpi.parallel.inject_fault` point checked at every vote;
 - :class:`Signals` turns SIGTERM and SIGUSR1 into a flag for the next vote;
 - early in the loop it logs an estimate of the loop's wall time from its
   own work count: the ticks left times the measured cost of the second tick
