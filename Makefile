@@ -1,5 +1,7 @@
 # make demo   -- set up (if needed) and run the built-in default job
 # make test   -- set up (if needed) and run the whole suite on 1, 2 and 3 ranks
+# make test-fast -- the suite without the tests marked slow, serially (development; ~1 min)
+# make docs   -- regenerate the table of job keys in docs/jobs.md from granmpi/params.py
 # make mini-campaign -- the paper's protocol at N = 1000..64000 here (~30 min), figures
 PY      := .venv/bin/python
 export OMPI_ALLOW_RUN_AS_ROOT := 1
@@ -8,7 +10,7 @@ export OMP_NUM_THREADS := 1
 MPIRUN  := mpirun --oversubscribe
 DEMO_RANKS ?= 2
 
-.PHONY: setup demo test test-serial test-mpi2 test-mpi3 bench clean mini-campaign
+.PHONY: setup demo test test-fast test-serial test-mpi2 test-mpi3 bench clean mini-campaign docs
 
 setup:
 	@bash scripts/setup.sh
@@ -29,6 +31,9 @@ RANK0   := scripts/rank0-output.sh
 test-serial:
 	$(PYTEST) tests
 
+test-fast: setup
+	$(PYTEST) -m "not slow" tests
+
 test-mpi2:
 	$(MPIRUN) -n 2 $(RANK0) $(PYTEST) tests
 
@@ -37,6 +42,9 @@ test-mpi3:
 
 mini-campaign: setup
 	bash jobs/mini/campaign.sh out/mini
+
+docs:
+	$(PY) -m granmpi.params docs/jobs.md
 
 bench: setup
 	$(PY) benchmarks/bench_packing.py

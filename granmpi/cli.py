@@ -1,8 +1,11 @@
-"""The ``granmpi`` command line: a thin layer over the library.
+"""The ``granmpi`` command line: a leaf over the library, which nothing imports.
 
-Run under ``mpirun -n P granmpi ...`` for P ranks. Errors a user can fix exit
-with status 2 and one line naming the problem; an unexpected failure on any
-rank aborts every rank with status 1.
+Each subcommand parses its options (built from :data:`granmpi.params.SPEC`)
+and calls its stage (:mod:`granmpi.stages`) or the job runner
+(:mod:`granmpi.job`); the files record this command line. Run under ``mpirun
+-n P granmpi ...`` for P ranks. Errors a user can fix exit with status 2 and
+one line naming the problem; an unexpected failure on any rank aborts every
+rank with status 1; a stage stopped by SIGTERM/SIGUSR1 exits with status 3.
 """
 
 import argparse
@@ -10,276 +13,104 @@ import shlex
 import sys
 
 from . import __version__
+from .params import (EXIT_INPUT, EXIT_INTERRUPTED, EXIT_OK, add_options, config_from_args,
+                     petsc_options_json)
 
 __all__ = ["main", "build_parser"]
 
 
+def _subcommand(sub, stage, func, help, description):
+    p = sub.add_parser(stage, help=help, description=description)
+    add_options(p, stage)
+    p.set_defaults(func=func)
+    return p
+
+
 def _add_pack(sub):
-    p = sub.add_parser(
-        "pack", help="make or import a jammed packing",
-        description="Make a jammed packing of N frictionless harmonic spheres from random "
-                    "positions (FIRE minimisation to --ftol, iterative rattler removal), or "
-                    "import one with --from. Writes the granmpi HDF5 schema.")
-    p.add_argument("-n", type=int, help="number of spheres (before rattler removal)")
-    p.add_argument("--phi", type=float, default=0.74, help="volume fraction (default 0.74)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("-o", "--output", required=True, help="output HDF5 file")
-    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
-    p.add_argument("--ftol", type=float, default=1e-13,
-                   help="largest residual force on any particle, in k sigma (default 1e-13)")
-    p.add_argument("--min-contacts", type=int, default=4,
-                   help="particles with fewer contacts are rattlers (default 4)")
-    p.add_argument("--max-iter", type=int, default=1_000_000,
-                   help="most FIRE iterations per minimisation (default 1e6)")
-    p.add_argument("--diameter", type=float, default=1.0, help="sphere diameter sigma (default 1)")
-    p.add_argument("--mass", type=float, default=1.0, help="sphere mass m (default 1)")
-    p.add_argument("--spring-constant", type=float, default=1.0,
-                   help="contact stiffness k (default 1)")
-    p.add_argument("--from", dest="source", metavar="FILE",
-                   help="import positions from an extended XYZ (.xyz, .extxyz), a LAMMPS "
-                        "data file (.data, .lmp, data.*) or a .npy array (with --box)")
-    p.add_argument("--box", type=float, nargs="+", metavar="L",
-                   help="box side (one value: a cube) or three sides, for .npy input")
-    p.add_argument("--relax", action="store_true",
-                   help="minimise an imported configuration before removing rattlers")
-    p.set_defaults(func=_run_pack)
+    _subcommand(sub, "pack", _run_pack, "make or import a jammed packing",
+                "Make a jammed packing of N frictionless harmonic spheres from random "
+                "positions (FIRE minimisation to --ftol, iterative rattler removal), or "
+                "import one with --from. Writes the granmpi HDF5 schema.")
 
 
-# the choices of granmpi.modes.METHODS, spelled out so that building the parser
-# does not import PETSc before the command line's PETSc options reach it
-MODE_METHODS = ("auto", "sinvert", "sinvert-cg", "sinvert-block", "lobpcg-amg", "lobpcg", "davidson",
-                "dense")
+def _run_pack(args, comm, logger):
+    from .packing import PackConfig
+    from .stages import pack
+
+    pack(comm, config_from_args(PackConfig, args), args.output, logger, force=args.force,
+         command=args.command_line)
+    return EXIT_OK
 
 
 def _add_modes(sub):
-    p = sub.add_parser(
-        "modes", help="lowest eigenmodes of the Hessian and the elastic moduli",
-        description="Compute the K lowest non-zero eigenpairs of the unstressed Hessian H of "
-                    "a packing with SLEPc (the three translations deflated) and the bulk and "
-                    "shear moduli and sound speeds, and add /modes and /elastic to FILE. "
-                    "PETSc/SLEPc options pass through with the prefix granmpi_, for example "
-                    "-granmpi_eps_type lobpcg -granmpi_st_pc_type gamg -log_view.")
-    p.add_argument("file", help="a granmpi packing file (updated in place, atomically)")
-    p.add_argument("--nev", default="20",
-                   help="number of eigenpairs, or 'all' with --method dense (default 20)")
-    p.add_argument("--method", choices=MODE_METHODS, default="auto",
-                   help="auto: dense for 3N <= 3000, sinvert-block up to 3N = 200000, sinvert up "
-                        "to 600000, then sinvert-cg")
-    p.add_argument("--tol", type=float, default=None,
-                   help="relative tolerance: for sinvert-block and lobpcg-amg the largest "
-                        "||H e - lambda e|| / lambda (default 1e-9), for the SLEPc methods "
-                        "SLEPc's (default 1e-10)")
-    p.add_argument("--max-it", type=int, default=None, help="SLEPc iteration limit")
-    p.add_argument("--store-vectors", action="store_true",
-                   help="also store the eigenvectors as /modes/eigenvectors (K, 3N)")
-    p.add_argument("--no-elastic", action="store_true", help="skip the elastic moduli")
-    p.add_argument("--hessian-model", choices=("unstressed", "stressed"), default="unstressed",
-                   help="modes of the paper's unstressed H (default) or of the full Hessian "
-                        "with the prestress term; the elastic moduli are the unstressed "
-                        "network's either way")
-    p.add_argument("--force", action="store_true", help="replace existing /modes and /elastic")
-    p.set_defaults(func=_run_modes)
+    _subcommand(sub, "modes", _run_modes,
+                "lowest eigenmodes of the Hessian and the elastic moduli",
+                "Compute the K lowest non-zero eigenpairs of the unstressed Hessian H of "
+                "a packing with SLEPc (the three translations deflated) and the bulk and "
+                "shear moduli and sound speeds, and add /modes and /elastic to FILE. "
+                "PETSc/SLEPc options pass through with the prefix granmpi_, for example "
+                "-granmpi_eps_type lobpcg -granmpi_st_pc_type gamg -log_view.")
 
 
 def _run_modes(args, comm, logger):
-    import time
+    from .modes import ModesConfig
+    from .stages import modes
 
-    from .elastic import elastic_moduli
-    from .errors import ConvergenceError, InputError
-    from .io import check_group_free, read_packing, write_modes
-    from .modes import lowest_modes
-    from .operators import assemble_hessian, destroying
-
-    nev = args.nev if args.nev == "all" else _int_or_error(args.nev, "--nev")
-    if args.tol is not None and not (0 < args.tol < 1):
-        raise InputError(f"--tol must lie between 0 and 1, got {args.tol!r}")
-    packing = read_packing(comm, args.file)
-    check_group_free(comm, args.file, ["modes"] + ([] if args.no_elastic else ["elastic"]),
-                     args.force)
-    start = time.perf_counter()
-    stressed = args.hessian_model == "stressed"
-    with destroying(assemble_hessian(packing, stressed=stressed)) as H:
-        logger.info("Hessian (%s): 3N = %d, %d contacts; method %s", args.hessian_model,
-                    3 * packing.n, packing.n_contacts, args.method)
-        failure = None
-        try:
-            modes = lowest_modes(comm, H, nev, method=args.method, tol=args.tol,
-                                 max_it=args.max_it, keep_vectors=args.store_vectors,
-                                 positions=packing.positions, box=packing.box)
-        except ConvergenceError as exc:
-            if not hasattr(exc, "modes"):
-                raise
-            modes, failure = exc.modes, exc
-        modes.settings["seconds"] = time.perf_counter() - start
-        moduli = None
-        if not (args.no_elastic or failure):
-            if stressed:
-                with destroying(assemble_hessian(packing)) as H0:
-                    moduli = elastic_moduli(packing, H0)
-            else:
-                moduli = elastic_moduli(packing, H)
-    write_modes(comm, args.file, modes, moduli, store_vectors=args.store_vectors,
-                command=args.command_line, hessian=args.hessian_model)
-    if len(modes.eigenvalues):
-        logger.info("modes (%s): %d pairs, lambda %.6e .. %.6e, largest residual %.2e, %.1f s",
-                    modes.method, len(modes.eigenvalues), modes.eigenvalues[0],
-                    modes.eigenvalues[-1], modes.residuals.max(), modes.settings["seconds"])
-    if moduli:
-        logger.info("elastic: K = %.6f, G = %.6f, c_L = %.6f, c_T = %.6f", moduli["bulk_modulus"],
-                    moduli["shear_modulus"], moduli["c_L"], moduli["c_T"])
-    if failure:
-        raise failure  # the converged pairs are stored
-    logger.info("updated %s", args.file)
-    return 0
-
-
-def _int_or_error(text, name):
-    from .errors import InputError
-
-    try:
-        return int(text)
-    except ValueError:
-        raise InputError(f"{name} must be an integer or 'all', got {text!r}") from None
+    config = config_from_args(ModesConfig, args, petsc_options=args.petsc_options)
+    modes(comm, args.file, config, logger, force=args.force, command=args.command_line)
+    return EXIT_OK
 
 
 def _add_md(sub):
-    from math import pi
+    _subcommand(sub, "md", _run_md, "noisy linearised dynamics (DPD-VV) with on-the-fly "
+                "observables",
+                "Integrate m u'' + Gamma u' + H u = F^R with DPD-VV from the packing in "
+                "FILE and accumulate K_l of the stored modes, the energies, S_v(q) and "
+                "Psi_i; write /results/<model>/md/ to FILE. Defaults are the paper's "
+                "(units sigma, m, k). Checkpoints every --checkpoint-every seconds and on "
+                f"SIGTERM/SIGUSR1 (then exits with status {EXIT_INTERRUPTED}); --resume "
+                "continues.")
 
-    p = sub.add_parser(
-        "md", help="noisy linearised dynamics (DPD-VV) with on-the-fly observables",
-        description="Integrate m u'' + Gamma u' + H u = F^R with DPD-VV from the packing in "
-                    "FILE and accumulate K_l of the stored modes, the energies, S_v(q) and "
-                    "Psi_i; write /results/<model>/md/ to FILE. Defaults are the paper's "
-                    "(units sigma, m, k). Checkpoints every --checkpoint-every seconds and on "
-                    "SIGTERM/SIGUSR1 (then exits with status 3); --resume continues.")
-    p.add_argument("file", help="a granmpi packing file with /modes (granmpi modes "
-                                "--store-vectors); updated in place, atomically")
-    p.add_argument("--model", choices=("stokes", "normal", "mixed", "tangential"),
-                   default="normal", help="damping model (default normal)")
-    p.add_argument("--dt", type=float, default=0.005, help="time step (default 0.005)")
-    p.add_argument("--steps", type=int, default=100_000,
-                   help="production steps (default 100000)")
-    p.add_argument("--equil", type=int, default=-1,
-                   help="equilibration steps; -1 (default): five slowest relaxation times")
-    p.add_argument("--B", type=float, default=1e-4, help="noise strength B (default 1e-4)")
-    p.add_argument("--eta", type=float, default=None,
-                   help="sets both --eta-s and --eta-n (the paper uses one value, 0.158)")
-    p.add_argument("--eta-s", type=float, default=0.158, help="Stokes drag (default 0.158)")
-    p.add_argument("--eta-n", type=float, default=0.158,
-                   help="normal contact damping (default 0.158)")
-    p.add_argument("--eta-t", type=float, default=0.158,
-                   help="tangential contact damping, tangential model (default 0.158)")
-    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
-    p.add_argument("--sample-every", type=int, default=10,
-                   help="steps between samples of the observables (default 10)")
-    p.add_argument("--sv-every", type=int, default=500,
-                   help="steps between S_v(q) samples (default 500; one costs about 100 "
-                        "products with H at q_max 2 pi)")
-    p.add_argument("--psi-every", type=int, default=500,
-                   help="steps between Psi_i samples (default 500)")
-    p.add_argument("--observe", default=",".join(OBSERVABLES),
-                   help="comma-separated subset of modes,energy,sv,psi (default all)")
-    p.add_argument("--q-max", type=float, default=2 * pi,
-                   help="largest |q| of S_v(q), 1/sigma (default 2 pi)")
-    p.add_argument("--sv-shells", type=int, default=10,
-                   help="lowest |q| shells kept exact, every vector (default 10)")
-    p.add_argument("--sv-per-bin", type=int, default=64,
-                   help="most wave vectors per bin of width 2 pi / L above them (default 64)")
-    p.add_argument("--snapshot-every", type=int, default=0,
-                   help="production steps between velocity snapshots (default 0: none)")
-    p.add_argument("--snapshots", help="snapshot file (default FILE-stem.<model>-md.snapshots.h5)")
-    p.add_argument("--open-threshold", type=float, default=1e-3,
-                   help="warn above this fraction of opened contacts (default 1e-3)")
-    p.add_argument("--hessian", choices=("contacts", "assembled"), default="contacts",
-                   help="products with H straight from the contacts (matrix-free, the "
-                        "default: faster, less memory) or with the assembled PETSc matrix")
-    p.add_argument("--hessian-model", choices=("unstressed", "stressed"), default="unstressed",
-                   help="linear dynamics with the paper's unstressed H (default) or the full "
-                        "Hessian with the prestress term (the exact small-B limit of eq. 1)")
-    p.add_argument("--dynamics", choices=("linear", "nonlinear"), default="linear",
-                   help="the linearised equation (default) or the full equation of motion "
-                        "(eq. 1: contacts open and form; results in /results/<model>/nonlinear)")
-    p.add_argument("--raw-noise", action="store_true",
-                   help="keep the net random force in the normal/tangential models (the "
-                        "centre of mass then random-walks); default: remove it each step")
-    p.add_argument("--checkpoint", help="checkpoint file (default FILE-stem.<model>-md.ckpt.h5)")
-    p.add_argument("--checkpoint-every", type=float, default=600.0,
-                   help="seconds of wall time between checkpoints (default 600)")
-    p.add_argument("--resume", action="store_true", help="continue from the checkpoint")
-    p.add_argument("--force", action="store_true",
-                   help="replace existing results, checkpoint and snapshots")
-    p.set_defaults(func=_run_md)
+
+def _damping(args):
+    """--eta sets both eta_s and eta_n."""
+    if args.eta is None:
+        return dict(eta_s=args.eta_s, eta_n=args.eta_n)
+    return dict(eta_s=args.eta, eta_n=args.eta)
+
+
+def _run_md(args, comm, logger):
+    from .md import MDConfig
+    from .stages import md
+
+    config = config_from_args(MDConfig, args, petsc_options=args.petsc_options,
+                              **_damping(args))
+    result = md(comm, args.file, config, logger, resume=args.resume, force=args.force,
+                checkpoint=args.checkpoint, snapshots=args.snapshots,
+                checkpoint_every=args.checkpoint_every, command=args.command_line)
+    return EXIT_INTERRUPTED if result is None else EXIT_OK
 
 
 def _add_sample(sub):
-    from math import pi
-
-    p = sub.add_parser(
-        "sample", help="exact steady-state samples, no time steps, and expected values",
-        description="Draw independent steady-state configurations of m u'' + Gamma u' + H u "
-                    "= F^R with CG solves (stokes, normal, mixed: Gamma commutes with H) or "
-                    "from the dense Lyapunov covariance (tangential, small N), accumulate the "
-                    "same observables as granmpi md, and write them with their exact "
-                    "expected values to /results/<model>/exact/ of FILE.")
-    p.add_argument("file", help="a granmpi packing file (with /modes --store-vectors for K_l)")
-    p.add_argument("--model", choices=("stokes", "normal", "mixed", "tangential"),
-                   default="normal", help="damping model (default normal)")
-    p.add_argument("--samples", type=int, default=100, help="number of samples (default 100)")
-    p.add_argument("--B", type=float, default=1e-4, help="noise strength B (default 1e-4)")
-    p.add_argument("--eta", type=float, default=None, help="sets both --eta-s and --eta-n")
-    p.add_argument("--eta-s", type=float, default=0.158, help="Stokes drag (default 0.158)")
-    p.add_argument("--eta-n", type=float, default=0.158, help="normal damping (default 0.158)")
-    p.add_argument("--eta-t", type=float, default=0.158,
-                   help="tangential damping, tangential model (default 0.158)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--observe", default=",".join(OBSERVABLES),
-                   help="comma-separated subset of modes,energy,sv,psi (default all)")
-    p.add_argument("--q-max", type=float, default=2 * pi, help="largest |q| (default 2 pi)")
-    p.add_argument("--sv-shells", type=int, default=10, help="exact |n|^2 shells (default 10)")
-    p.add_argument("--sv-per-bin", type=int, default=64, help="vectors per bin (default 64)")
-    p.add_argument("--expected-sv", choices=("all", "shells", "lowest", "none"), default="lowest",
-                   help="exact S_v for the lowest shell only (default: what the collapse check "
-                        "needs), the exact |n|^2 shells, every group, or none: 6 CG solves per "
-                        "wave vector (docs/sampling.md)")
-    p.add_argument("--snapshot", action="store_true",
-                   help="store the last sample's velocities and instantaneous Psi_i")
-    p.add_argument("--hessian-model", choices=("unstressed", "stressed"), default="unstressed",
-                   help="the paper's unstressed H (default) or the full Hessian K with the "
-                        "prestress term, whose exact small-B limit only Stokes drag samples "
-                        "exactly (Gamma commutes with K)")
-    p.add_argument("--rtol", type=float, default=1e-10, help="CG tolerance (default 1e-10)")
-    p.add_argument("--checkpoint", help="checkpoint file (default FILE-stem.<model>-exact.ckpt.h5)")
-    p.add_argument("--checkpoint-every", type=float, default=600.0,
-                   help="seconds between checkpoints (default 600)")
-    p.add_argument("--resume", action="store_true", help="continue from the checkpoint")
-    p.add_argument("--force", action="store_true", help="replace existing results")
-    p.set_defaults(func=_run_sample)
+    _subcommand(sub, "sample", _run_sample, "exact steady-state samples, no time steps, and "
+                "expected values",
+                "Draw independent steady-state configurations of m u'' + Gamma u' + H u "
+                "= F^R with CG solves (stokes, normal, mixed: Gamma commutes with H) or "
+                "from the dense Lyapunov covariance (tangential, small N), accumulate the "
+                "same observables as granmpi md, and write them with their exact "
+                "expected values to /results/<model>/exact/ of FILE.")
 
 
 def _run_sample(args, comm, logger):
-    from .errors import InputError
-    from .exact import EXIT_INTERRUPTED, ExactConfig, run_exact
+    from .exact import ExactConfig
+    from .stages import sample
 
-    eta_s, eta_n = (args.eta, args.eta) if args.eta is not None else (args.eta_s, args.eta_n)
-    if args.checkpoint_every <= 0:
-        raise InputError("--checkpoint-every must be positive (seconds)")
-    config = ExactConfig(model=args.model, samples=args.samples, B=args.B, eta_s=eta_s,
-                         eta_n=eta_n, eta_t=args.eta_t, seed=args.seed,
-                         observe=tuple(x for x in args.observe.split(",") if x),
-                         q_max=args.q_max, sv_shells=args.sv_shells,
-                         sv_per_bin=args.sv_per_bin, rtol=args.rtol,
-                         expected_sv=args.expected_sv, snapshot=args.snapshot,
-                         hessian_model=args.hessian_model)
-    result = run_exact(comm, args.file, config, logger, resume=args.resume, force=args.force,
-                       checkpoint=args.checkpoint, checkpoint_every=args.checkpoint_every,
-                       command=args.command_line)
-    if result is None:
-        return EXIT_INTERRUPTED
-    a = result["attrs"]
-    logger.info("sample: %d samples in %.1f s (%.3g s each, CG iterations %.1f on average); "
-                "wrote /results/%s/exact to %s", args.samples, a["wall_seconds"],
-                a["seconds_per_sample"], a["cg_iterations_mean"], args.model, args.file)
-    return 0
+    config = config_from_args(ExactConfig, args, petsc_options=args.petsc_options,
+                              **_damping(args))
+    result = sample(comm, args.file, config, logger, resume=args.resume, force=args.force,
+                    checkpoint=args.checkpoint, checkpoint_every=args.checkpoint_every,
+                    command=args.command_line)
+    return EXIT_INTERRUPTED if result is None else EXIT_OK
 
 
 def _add_run(sub):
@@ -307,7 +138,7 @@ def _run_run(args, comm, logger):
     if args.print_defaults:
         if comm.Get_rank() == 0:
             print(defaults_toml())
-        return 0
+        return EXIT_OK
     if not args.job:
         raise InputError("give a job file (or --print-defaults)")
     job = load_job(args.job)
@@ -318,11 +149,9 @@ def _run_run(args, comm, logger):
     path = run_job(comm, job, logger, resume=args.resume, force=args.force,
                    folder=args.output_dir, command=args.command_line)
     if path is None:
-        from .job import INTERRUPTED
-
-        return INTERRUPTED
+        return EXIT_INTERRUPTED
     logger.info("job: done, %s", path)
-    return 0
+    return EXIT_OK
 
 
 def _add_jobs(sub):
@@ -362,7 +191,7 @@ def _run_jobs(args, comm, logger):
         os.replace(args.output + ".tmp", args.output)
     logger.info("wrote %s (%s, %d samples, %d ranks each)", args.output, args.scheduler,
                 args.samples, args.ranks)
-    return 0
+    return EXIT_OK
 
 
 def _add_export(sub):
@@ -396,40 +225,6 @@ def _run_export(args, comm, logger):
     return 0
 
 
-# granmpi.md.OBSERVABLES, spelled out so that the parser does not import PETSc
-OBSERVABLES = ("modes", "energy", "sv", "psi")
-
-
-def _run_md(args, comm, logger):
-    from .errors import InputError
-    from .md import EXIT_INTERRUPTED, MDConfig, run_md
-
-    eta_s, eta_n = (args.eta, args.eta) if args.eta is not None else (args.eta_s, args.eta_n)
-    observe = tuple(x for x in args.observe.split(",") if x)
-    if args.checkpoint_every <= 0:
-        raise InputError("--checkpoint-every must be positive (seconds)")
-    config = MDConfig(model=args.model, dt=args.dt, steps=args.steps, equil=args.equil,
-                      B=args.B, eta_s=eta_s, eta_n=eta_n, eta_t=args.eta_t, seed=args.seed,
-                      sample_every=args.sample_every, sv_every=args.sv_every,
-                      psi_every=args.psi_every, observe=observe, q_max=args.q_max,
-                      sv_shells=args.sv_shells, sv_per_bin=args.sv_per_bin,
-                      snapshot_every=args.snapshot_every, open_threshold=args.open_threshold,
-                      remove_mean_force=False if args.raw_noise else None,
-                      hessian=args.hessian, hessian_model=args.hessian_model,
-                      dynamics=args.dynamics)
-    result = run_md(comm, args.file, config, logger, resume=args.resume, force=args.force,
-                    checkpoint=args.checkpoint, snapshots=args.snapshots,
-                    checkpoint_every=args.checkpoint_every, command=args.command_line)
-    if result is None:
-        return EXIT_INTERRUPTED
-    a = result["attrs"]
-    logger.info("md: %d steps in %.1f s; contacts opened %.3g; wrote /results/%s/%s to %s",
-                a["equil_steps"] + a["production_steps"], a["wall_seconds"],
-                a["contacts_opened_fraction"], args.model,
-                "md" if args.dynamics == "linear" else "nonlinear", args.file)
-    return 0
-
-
 def build_parser():
     parser = argparse.ArgumentParser(
         prog="granmpi",
@@ -446,61 +241,6 @@ def build_parser():
     _add_jobs(sub)
     _add_export(sub)
     return parser
-
-
-def _run_pack(args, comm, logger):
-    from .errors import InputError
-    from .io import check_output_path, write_packing
-    from .packing import make_packing, prepare_packing
-
-    check_output_path(comm, args.output, args.force)
-    common = dict(ftol=args.ftol, min_contacts=args.min_contacts, diameter=args.diameter,
-                  spring_constant=args.spring_constant, mass=args.mass,
-                  max_iter=args.max_iter, logger=logger)
-    if args.source:
-        if args.n is not None:
-            raise InputError("-n and --from exclude each other: an import brings its own N")
-        positions, box = _read_on_root(comm, args.source, args.box)
-        logger.info("imported %d particles from %s, box %s", len(positions), args.source, box)
-        packing = prepare_packing(comm, positions, box, relax=args.relax, **common)
-    else:
-        if args.n is None:
-            raise InputError("give -n N (the number of spheres) or --from FILE")
-        if args.box is not None or args.relax:
-            raise InputError("--box and --relax apply only to --from imports")
-        packing = make_packing(comm, args.n, args.phi, args.seed, **common)
-    _report(logger, packing)
-    write_packing(comm, args.output, packing, force=args.force, command=args.command_line)
-    logger.info("wrote %s", args.output)
-    return 0
-
-
-def _read_on_root(comm, path, box):
-    """Read an import file on rank 0 and broadcast it, errors included."""
-    from .errors import InputError
-    from .importers import read_configuration
-
-    result = None
-    if comm.Get_rank() == 0:
-        try:
-            result = read_configuration(path, box=box)
-        except InputError as exc:
-            result = exc
-    result = comm.bcast(result, root=0)
-    if isinstance(result, InputError):
-        raise result
-    return result
-
-
-def _report(logger, packing):
-    a = packing.attrs
-    logger.info("packing: N = %d (of %d; %d rattlers removed), phi = %.4f", packing.n,
-                a["n_initial"], a["n_rattlers"], a["phi_final"])
-    logger.info("  z = %.4f   pressure = %.6e   energy/particle = %.6e", a["z"], a["pressure"],
-                a["energy_per_particle"])
-    logger.info("  largest force = %.3e   Q6 = %.4f   minimisation: %d iterations, %.1f s",
-                a["max_force"], a["q6"], a["minimization_iterations"],
-                a["minimization_seconds"])
 
 
 def _init_petsc(options):
@@ -523,8 +263,28 @@ def _init_petsc(options):
         PETSc.Options().insertString(" ".join(options))
 
 
+def _petsc_dict(options):
+    """name -> value (None for a flag) of single-dash command-line options, for the record."""
+    out, name = {}, None
+    for token in options:
+        if token.startswith("-") and not _is_number(token):
+            name = token.lstrip("-")
+            out[name] = None
+        elif name is not None:
+            out[name], name = token, None
+    return out
+
+
+def _is_number(token):
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
 def main(argv=None):
-    """Run the command line; returns the exit status (0 ok, 2 bad input)."""
+    """Run the command line; returns the exit status (0 ok, 2 bad input, 3 interrupted)."""
     parser = build_parser()
     try:
         args, extra = parser.parse_known_args(argv)
@@ -536,6 +296,7 @@ def main(argv=None):
     except SystemExit as exc:  # --help, --version, or an argparse error
         return exc.code
     _init_petsc(extra)
+    args.petsc_options = petsc_options_json(_petsc_dict(extra))
     args.command_line = shlex.join(["granmpi", *(sys.argv[1:] if argv is None else argv)])
     from mpi4py import MPI
 
@@ -551,4 +312,4 @@ def main(argv=None):
         except GranmpiError as exc:
             if comm.Get_rank() == 0:
                 print(f"granmpi {args.command}: error: {exc}", file=sys.stderr)
-            return 2
+            return EXIT_INPUT

@@ -37,11 +37,9 @@ every ``checkpoint_every`` seconds and on SIGTERM/SIGUSR1; ``resume=True``
 continues, bitwise on the same rank count.
 """
 
-import json
 import math
-import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 
 import numpy as np
 
@@ -49,9 +47,10 @@ from .errors import ConvergenceError, InputError
 from .io import (check_checkpoint, check_group_free, check_same_config, h5_open,
                  read_modes_for, read_packing, write_group)
 from .log import Progress
-from .md import HESSIAN_MODELS
 from .noise import normal_forces
 from .observables import OBSERVABLES, Observers
+from .params import (EXIT_INTERRUPTED, EXPECTED_SV, EXPECTED_SV_DEFAULT, HESSIAN_MODELS,
+                     checkpoint_path as _checkpoint_path, config)
 from .operators import (DAMPING_MODELS, assemble_hessian, cg_solver, damping_operator,
                         require_rigid, to_dense)
 from .runs import Estimate, Run, read_data
@@ -61,33 +60,20 @@ from .theory import kinetic_energy, sv_stokes
 __all__ = ["ExactConfig", "ExactRun", "run_exact", "expected_sv", "dense_lyapunov",
            "DENSE_LYAPUNOV_N", "EXIT_INTERRUPTED", "EXPECTED_SV", "EXPECTED_SV_DEFAULT"]
 
-EXIT_INTERRUPTED = 3
-EXPECTED_SV = ("all", "shells", "lowest", "none")
-EXPECTED_SV_DEFAULT = "lowest"  # 6 CG solves per wave vector: every group is opt-in
 # particles: a dense Lyapunov solve of order 2 (3N - 3), O(N^3) time, 2 x 288 N^2 bytes;
 # N = 2000 takes about half an hour and 2.3 GB on one core
 DENSE_LYAPUNOV_N = 2000
 
 
-@dataclass(frozen=True)
+@config
 class ExactConfig:
-    """Parameters of an exact-sampling run; defaults are the paper's."""
+    """Parameters of an exact-sampling run; defaults are the paper's.
 
-    model: str = "normal"
-    samples: int = 100
-    B: float = 1e-4
-    eta_s: float = 0.158
-    eta_n: float = 0.158
-    eta_t: float = 0.158
-    seed: int = 0
-    observe: tuple = OBSERVABLES
-    q_max: float = 2.0 * math.pi
-    sv_shells: int = 10
-    sv_per_bin: int = 64
-    rtol: float = 1e-10
-    expected_sv: str = EXPECTED_SV_DEFAULT  # 'lowest' shell, exact 'shells', 'all', 'none'
-    snapshot: bool = False        # store the last sample's v and instantaneous Psi_i
-    hessian_model: str = "unstressed"  # or "stressed": K with the prestress (Stokes only)
+    The fields, their order and defaults are those of the ``sample`` stage in
+    :data:`granmpi.params.SPEC` (``expected_sv``: all groups, the exact
+    'shells', the 'lowest' shell or 'none'; ``hessian_model`` 'stressed': K
+    with the prestress, Stokes only; ``petsc_options``: JSON text, recorded).
+    """
 
     def check(self):
         if self.model not in DAMPING_MODELS:
@@ -120,12 +106,10 @@ class ExactConfig:
             raise InputError("--seed must lie in [0, 2**64)")
         return self
 
-    def as_json(self):
-        return json.dumps(asdict(self), sort_keys=True)
 
 
 def checkpoint_path(path, model):
-    return f"{os.path.splitext(path)[0]}.{model}-exact.ckpt.h5"
+    return _checkpoint_path(path, model, "exact")
 
 
 # ---------------------------------------------------------------- expected S_v

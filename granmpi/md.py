@@ -40,10 +40,9 @@ matrix), and ``dynamics="nonlinear"`` runs eq. 1 itself through
 and observers; results in ``/results/<model>/nonlinear/``).
 """
 
-import json
 import math
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 
 import numpy as np
 
@@ -51,6 +50,8 @@ from .dynamics import Integrator, largest_eigenvalue, limit_from_spectrum
 from .errors import InputError
 from .io import (atomic_h5, check_checkpoint, check_group_free, check_same_config, h5_open,
                  read_modes_for, read_modes_hessian, read_packing, snapshot_attrs, write_group)
+from .params import (DYNAMICS, EXIT_INTERRUPTED, HESSIAN_MODELS, HESSIANS, checkpoint_path,
+                     config, snapshot_path)
 from .observables import OBSERVABLES, Observers
 from .operators import (DAMPING_MODELS, assemble_hessian, contact_hessian, damping_operator,
                         require_rigid)
@@ -60,47 +61,24 @@ from .theory import relaxation_time
 __all__ = ["MDConfig", "MDRun", "run_md", "OBSERVABLES", "HESSIANS", "HESSIAN_MODELS",
            "DYNAMICS", "EXIT_INTERRUPTED", "checkpoint_path", "snapshot_path"]
 
-EXIT_INTERRUPTED = 3
 CHECK_EVERY = 100          # steps between collective checks for signals and checkpoint time
 EQUIL_TAUS, WARN_TAUS = 5.0, 3.0
 INACCURATE_OMEGA_DT = 0.5  # warn above this omega_max dt
-# "contacts": operators.contact_hessian, products straight from the contacts
-# (2.0 to 2.7 times faster per product than the assembled matrix,
-# docs/benchmarks/md.md); "assembled": the aij matrix of operators.assemble_hessian
-HESSIANS = ("contacts", "assembled")
-# the H of the linear dynamics: the paper's unstressed approximation (d phi/dr = 0),
-# or the full Hessian with the prestress term (the exact small-B limit of eq. 1)
-HESSIAN_MODELS = ("unstressed", "stressed")
-# "linear": m u'' + Gamma u' + H u = F^R; "nonlinear": eq. 1 itself (granmpi.nonlinear)
-DYNAMICS = ("linear", "nonlinear")
+# HESSIANS: "contacts" is operators.contact_hessian, products straight from the
+# contacts (2.0 to 2.7 times faster per product than the assembled matrix,
+# docs/benchmarks/md.md); "assembled" the aij matrix of operators.assemble_hessian.
+# DYNAMICS: "nonlinear" is eq. 1 itself (granmpi.nonlinear).
 
 
-@dataclass(frozen=True)
+@config
 class MDConfig:
-    """Parameters of a run; defaults are the paper's (units sigma, m, k)."""
+    """Parameters of a run; defaults are the paper's (units sigma, m, k).
 
-    model: str = "normal"
-    dt: float = 0.005
-    steps: int = 100_000
-    equil: int = -1               # -1: five slowest relaxation times
-    B: float = 1e-4
-    eta_s: float = 0.158
-    eta_n: float = 0.158
-    eta_t: float = 0.158          # tangential model only
-    seed: int = 0
-    sample_every: int = 10        # modes, energy, contact check
-    sv_every: int = 500           # S_v(q) (costs ~100 products with H per sample at q_max 2 pi)
-    psi_every: int = 500          # Psi_i (about two products)
-    observe: tuple = OBSERVABLES
-    q_max: float = 2.0 * math.pi  # S_v(q) up to this |q| (units 1/sigma)
-    sv_shells: int = 10
-    sv_per_bin: int = 64
-    snapshot_every: int = 0       # 0: no snapshots
-    open_threshold: float = 1e-3  # warn above this fraction of opened contacts
-    remove_mean_force: object = None
-    hessian: str = "contacts"     # the H of the time steps: matrix-free, or "assembled"
-    hessian_model: str = "unstressed"  # or "stressed" (HESSIAN_MODELS)
-    dynamics: str = "linear"      # or "nonlinear" (DYNAMICS)
+    The fields, their order and defaults are those of the ``md`` stage in
+    :data:`granmpi.params.SPEC` (``remove_mean_force`` None: remove the net
+    random force where the translations are undamped; ``petsc_options``: the
+    run's PETSc options as JSON text, recorded in its results).
+    """
 
     def check(self):
         if self.model not in DAMPING_MODELS:
@@ -142,17 +120,6 @@ class MDConfig:
                 self.eta_n == 0 or self.model == "tangential" and self.eta_t == 0:
             raise InputError(f"the {self.model} model needs a positive damping coefficient")
         return self
-
-    def as_json(self):
-        return json.dumps(asdict(self), sort_keys=True)
-
-
-def checkpoint_path(path, model, kind="md"):
-    return f"{os.path.splitext(path)[0]}.{model}-{kind}.ckpt.h5"
-
-
-def snapshot_path(path, model, kind="md"):
-    return f"{os.path.splitext(path)[0]}.{model}-{kind}.snapshots.h5"
 
 
 def _slowest_time(comm, config, packing, eigenvalues, vectors, damping, H, logger):

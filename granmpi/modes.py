@@ -55,11 +55,11 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from .errors import ConvergenceError, GranmpiError, InputError
+from .params import MODE_METHODS as METHODS
+from .params import config
 
-__all__ = ["METHODS", "Modes", "FloppyError", "lowest_modes", "default_method"]
+__all__ = ["METHODS", "Modes", "ModesConfig", "FloppyError", "lowest_modes", "default_method"]
 
-METHODS = ("auto", "sinvert", "sinvert-cg", "sinvert-block", "lobpcg-amg", "lobpcg", "davidson",
-           "dense")
 BLOCK_METHODS = ("sinvert-block", "lobpcg-amg")  # granmpi's own block LOBPCG (granmpi/lobpcg.py)
 DENSE_AUTO = 3000       # dofs up to which 'auto' takes the dense path
 BLOCK_AUTO = 200_000    # dofs up to which 'auto' takes sinvert-block (measured: docs/benchmarks)
@@ -70,6 +70,18 @@ BLOCK_GUARD, BLOCK_GUARD_MIN = 0.2, 8  # block size: nev + max(8, 0.2 nev) colum
 BLOCK_MAX_IT = 500
 REDUNDANT_FACTOR = True  # sinvert-block on several ranks: every rank factors the whole matrix
 INNER_RTOL = 1e-12      # CG tolerance of the sinvert-cg solves (residuals ~ 1e-11 at tol 1e-10)
+
+
+@config
+class ModesConfig:
+    """What ``granmpi modes`` computes: ``nev`` pairs (or 'all') by ``method`` to ``tol``
+    (None: the method's default), the eigenvectors if ``store_vectors``, the elastic moduli
+    if ``elastic``; fields and defaults from :data:`granmpi.params.SPEC`."""
+
+    def check(self):
+        if self.tol is not None and not (0 < self.tol < 1):
+            raise InputError(f"--tol must lie between 0 and 1, got {self.tol!r}")
+        return self
 
 
 class FloppyError(GranmpiError):

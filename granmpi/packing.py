@@ -21,13 +21,32 @@ from .decomposition import Halo, max_ranks, ownership_range, reorder, sfc_order,
 from .errors import InputError
 from .minimize import FireParameters, fire
 from .parallel import allreduce_sum_int, exact_sum, exscan_int, global_max
+from .params import config
 from .structure import q6_global
 
-__all__ = ["Packing", "make_packing", "prepare_packing", "box_for", "validate_common"]
+__all__ = ["Packing", "PackConfig", "make_packing", "prepare_packing", "box_for",
+           "validate_common"]
 
 # Overlaps deeper than this fraction of the diameter make the harmonic
 # contact model meaningless; imported configurations with them are refused.
 MAX_IMPORT_OVERLAP = 0.5
+
+
+@config
+class PackConfig:
+    """How to make (``n``, ``phi``, ``seed``) or import (``source``, ``box``, ``relax``) a
+    packing, and the contact model; fields and defaults from :data:`granmpi.params.SPEC`."""
+
+    def check(self):
+        if self.source:
+            if self.n is not None:
+                raise InputError("-n and --from exclude each other: an import brings its own N")
+        else:
+            if self.n is None:
+                raise InputError("give -n N (the number of spheres) or --from FILE")
+            if self.box or self.relax:
+                raise InputError("--box and --relax apply only to --from imports")
+        return self
 
 
 @dataclass

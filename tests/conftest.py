@@ -22,12 +22,40 @@ def pytest_runtest_logreport(report):
         COMM.Abort(1)
 
 
+# The tests that took 4 s or more each in `pytest --durations=0` (serial, on the
+# 2-core machine under load): marked ``slow`` here, so that ``make test-fast``
+# (``-m "not slow"``) leaves them out while the full suite runs them all.
+SLOW = (
+    "tests/test_scripts.py::test_md_template_runs_modes_md_and_resumes",
+    "tests/test_scripts.py::test_mpirun_template_makes_distinct_samples",
+    "tests/test_exact.py::test_exact_sampler_and_dpdvv_agree",
+    "tests/test_exact.py::test_tangential_dynamics_reproduces_the_lyapunov_covariance",
+    "tests/test_exact.py::test_stressed_stokes_sampling_has_the_equipartition_of_K",
+    "tests/test_exact.py::test_samples_agree_with_the_expected_values",
+    "tests/test_analysis.py::test_mini_campaign_script_end_to_end",
+    "tests/test_analysis.py::test_snapshot_psi_is_eq16",
+    "tests/test_analysis.py::test_figures_and_report_from_a_summary",
+    "tests/test_modes.py::test_lowest_shell_is_transverse_plane_waves",
+    "tests/test_md.py::test_killed_process_resumes_to_the_uninterrupted_result",
+    "tests/test_md.py::test_stokes_equipartition_and_flat_sv",
+    "tests/test_md.py::test_normal_model_kinetic_energy_and_centre_of_mass",
+    "tests/test_stressed.py::test_md_stokes_equipartition_on_the_stressed_modes",
+    "tests/test_stressed.py::test_exact_sampler_with_the_stressed_hessian",
+    "tests/test_cli.py::test_more_ranks_than_domains",
+    "tests/test_sampling.py::test_empirical_covariance_converges_to_the_exact_one",
+)
+
+
 def pytest_configure(config):
     config.addinivalue_line("markers", "invariance: rank-invariance checks, also run on 3 ranks")
     config.addinivalue_line("markers", "serial_only: spawns processes; runs only without mpirun")
+    config.addinivalue_line("markers", "slow: 4 s or more each; left out by make test-fast")
 
 
 def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.nodeid.startswith(SLOW):
+            item.add_marker(pytest.mark.slow)
     if COMM.Get_size() == 1:
         return
     skip = pytest.mark.skip(reason="spawns its own processes; run without mpirun")

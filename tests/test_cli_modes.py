@@ -153,10 +153,3 @@ def test_tol_option_reaches_the_block_solver(comm, packing_file):
     assert settings["tol"] == 1e-6
     assert np.all(res <= 1e-6 * got * (1 + 1e-6))
     assert np.allclose(got, values[3:13], rtol=1e-8)  # eigenvalues: second order in the residual
-
-
-def test_parser_method_choices_match_the_solver():
-    from granmpi.cli import MODE_METHODS
-    from granmpi.modes import METHODS
-
-    assert MODE_METHODS == METHODS

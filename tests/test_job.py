@@ -114,11 +114,24 @@ def test_a_job_runs_only_what_it_asks_and_resumes(shared_tmp, comm):
         assert f["results/stokes/exact"].attrs["wall_seconds"] == stamp  # not repeated
 
 
-def test_docs_list_every_key():
-    text = open(os.path.join(ROOT, "docs", "jobs.md")).read()
-    for section, keys in DEFAULTS.items():
-        for key in keys:
-            assert f"| `[{section}]` | `{key}` |" in text, (section, key)
+def test_a_failing_stage_names_its_problem_not_a_command_line(shared_tmp, comm, capsys):
+    """A stage's error reaches the user as the stage's own message (no stage command line
+    is rebuilt), and the file keeps what the stages before it wrote."""
+    job_file = os.path.join(shared_tmp, "bad_md.toml")
+    if comm.rank == 0:
+        with open(job_file, "w") as f:  # dt far beyond the DPD-VV stability limit
+            f.write('[job]\noutput = "bad_s{seed}.h5"\n[packing]\nn = 100\n'
+                    '[observe]\nquantities = ["energy"]\n'
+                    '[md]\nmodels = ["stokes"]\ndt = 5.0\nsteps = 100\nequil = 0\n'
+                    'sample_every = 10\n[exact]\nmodels = []\n')
+    comm.Barrier()
+    assert main(["run", job_file, "--output-dir", shared_tmp]) == 2
+    err = capsys.readouterr().err
+    assert comm.rank > 0 or ("granmpi run: error:" in err and "dt" in err
+                             and "failed with status" not in err)
+    with h5py.File(os.path.join(shared_tmp, "bad_s0.h5"), "r") as f:
+        assert "packing" in f and "results" not in f
+        assert "granmpi run" in f.attrs["command"] and "[md]" in f.attrs["job"]
 
 
 @pytest.mark.parametrize("scheduler", ["slurm", "pbs", "mpirun"])

@@ -1,0 +1,214 @@
+"""granmpi's stages as library calls: pack, modes, md (linear or nonlinear), sample.
+
+Each takes the communicator first, then its typed config (``PackConfig``,
+``ModesConfig``, ``MDConfig``, ``ExactConfig``, all generated from
+:mod:`granmpi.params`), writes its result to the granmpi file and returns it.
+The command line (:mod:`granmpi.cli`) and ``granmpi run`` (:mod:`granmpi.job`)
+both call these; ``command`` is what the file records as the command that made
+it (the true command line, or the ``granmpi run`` command of a job).
+
+A config's ``petsc_options`` (JSON text: name -> value) are in PETSc's options
+database while the stage runs and only then (:func:`petsc_options`); an md or
+exact run records them in its results (attribute ``petsc_options``), modes in
+``/modes`` settings (``petsc_options``).
+"""
+
+import json
+import time
+from contextlib import contextmanager
+
+from .errors import ConvergenceError, InputError
+
+__all__ = ["pack", "modes", "md", "sample", "petsc_options"]
+
+
+def _petsc_value(value):
+    if value is True:
+        return None  # a flag, as on a command line
+    if value is False:
+        return "false"
+    return repr(value) if isinstance(value, float) else str(value)
+
+
+@contextmanager
+def petsc_options(text):
+    """Insert the options of ``text`` (JSON: name -> value) for the duration of the block.
+
+    Options already set to the same value (the command line's) are left alone;
+    the others are restored or removed afterwards, so a job's stage options do
+    not reach the next stage.
+    """
+    options = {k: _petsc_value(v) for k, v in json.loads(text or "{}").items()}
+    if not options:
+        yield
+        return
+    from petsc4py import PETSc
+
+    db = PETSc.Options()
+    before = db.getAll()
+    changed = [k for k, v in options.items() if k not in before or before[k] != v]
+    for key in changed:
+        db.setValue(key, options[key])
+    try:
+        yield
+    finally:
+        for key in changed:
+            if key in before:
+                db.setValue(key, before[key])
+            else:
+                db.delValue(key)
+
+
+# ---------------------------------------------------------------- pack
+
+def pack(comm, config, output, logger, force=False, command=None):
+    """Make (``config.n``) or import (``config.source``) a packing and write ``output``."""
+    from .io import check_output_path, write_packing
+    from .packing import make_packing, prepare_packing
+
+    config.check()
+    check_output_path(comm, output, force)
+    common = dict(ftol=config.ftol, min_contacts=config.min_contacts,
+                  diameter=config.diameter, spring_constant=config.spring_constant,
+                  mass=config.mass, max_iter=config.max_iter, logger=logger)
+    if config.source:
+        positions, box = _read_on_root(comm, config.source, list(config.box) or None)
+        logger.info("imported %d particles from %s, box %s", len(positions), config.source,
+                    box)
+        packing = prepare_packing(comm, positions, box, relax=config.relax, **common)
+    else:
+        packing = make_packing(comm, config.n, config.phi, config.seed, **common)
+    _report(logger, packing)
+    write_packing(comm, output, packing, force=force, command=command)
+    logger.info("wrote %s", output)
+    return packing
+
+
+def _read_on_root(comm, path, box):
+    """Read an import file on rank 0 and broadcast it, errors included."""
+    from .importers import read_configuration
+
+    result = None
+    if comm.Get_rank() == 0:
+        try:
+            result = read_configuration(path, box=box)
+        except InputError as exc:
+            result = exc
+    result = comm.bcast(result, root=0)
+    if isinstance(result, InputError):
+        raise result
+    return result
+
+
+def _report(logger, packing):
+    a = packing.attrs
+    logger.info("packing: N = %d (of %d; %d rattlers removed), phi = %.4f", packing.n,
+                a["n_initial"], a["n_rattlers"], a["phi_final"])
+    logger.info("  z = %.4f   pressure = %.6e   energy/particle = %.6e", a["z"], a["pressure"],
+                a["energy_per_particle"])
+    logger.info("  largest force = %.3e   Q6 = %.4f   minimisation: %d iterations, %.1f s",
+                a["max_force"], a["q6"], a["minimization_iterations"],
+                a["minimization_seconds"])
+
+
+# ---------------------------------------------------------------- modes
+
+def modes(comm, path, config, logger, force=False, command=None):
+    """Add /modes (and /elastic unless ``config.elastic`` is False) to ``path``.
+
+    Returns the :class:`~granmpi.modes.Modes`; when fewer pairs converge than
+    asked, the converged ones are stored and the ConvergenceError raised.
+    """
+    from .elastic import elastic_moduli
+    from .io import check_group_free, read_packing, write_modes
+    from .modes import lowest_modes
+    from .operators import assemble_hessian, destroying
+
+    config.check()
+    packing = read_packing(comm, path)
+    check_group_free(comm, path, ["modes"] + (["elastic"] if config.elastic else []), force)
+    start = time.perf_counter()
+    stressed = config.hessian_model == "stressed"
+    with petsc_options(config.petsc_options), \
+            destroying(assemble_hessian(packing, stressed=stressed)) as H:
+        logger.info("Hessian (%s): 3N = %d, %d contacts; method %s", config.hessian_model,
+                    3 * packing.n, packing.n_contacts, config.method)
+        failure = None
+        try:
+            found = lowest_modes(comm, H, config.nev, method=config.method, tol=config.tol,
+                                 max_it=config.max_it, keep_vectors=config.store_vectors,
+                                 positions=packing.positions, box=packing.box)
+        except ConvergenceError as exc:
+            if not hasattr(exc, "modes"):
+                raise
+            found, failure = exc.modes, exc
+        found.settings["seconds"] = time.perf_counter() - start
+        found.settings["petsc_options"] = json.loads(config.petsc_options)
+        moduli = None
+        if config.elastic and not failure:
+            if stressed:
+                with destroying(assemble_hessian(packing)) as H0:
+                    moduli = elastic_moduli(packing, H0)
+            else:
+                moduli = elastic_moduli(packing, H)
+    write_modes(comm, path, found, moduli, store_vectors=config.store_vectors,
+                command=command, hessian=config.hessian_model)
+    if len(found.eigenvalues):
+        logger.info("modes (%s): %d pairs, lambda %.6e .. %.6e, largest residual %.2e, %.1f s",
+                    found.method, len(found.eigenvalues), found.eigenvalues[0],
+                    found.eigenvalues[-1], found.residuals.max(), found.settings["seconds"])
+    if moduli:
+        logger.info("elastic: K = %.6f, G = %.6f, c_L = %.6f, c_T = %.6f", moduli["bulk_modulus"],
+                    moduli["shear_modulus"], moduli["c_L"], moduli["c_T"])
+    if failure:
+        raise failure  # the converged pairs are stored
+    logger.info("updated %s", path)
+    return found
+
+
+# ---------------------------------------------------------------- md, sample
+
+def _positive_interval(checkpoint_every):
+    if not checkpoint_every > 0:
+        raise InputError("--checkpoint-every must be positive (seconds)")
+
+
+def md(comm, path, config, logger, resume=False, force=False, checkpoint=None,
+       snapshots=None, checkpoint_every=600.0, command=None, stop_at=None):
+    """Run (or resume) md on ``path`` (``config.dynamics`` linear or nonlinear).
+
+    Returns the results, or None when a signal stopped it after its checkpoint.
+    """
+    from .md import run_md
+
+    _positive_interval(checkpoint_every)
+    with petsc_options(config.petsc_options):
+        result = run_md(comm, path, config, logger, resume=resume, force=force,
+                        checkpoint=checkpoint, snapshots=snapshots,
+                        checkpoint_every=checkpoint_every, command=command, stop_at=stop_at)
+    if result is not None:
+        a = result["attrs"]
+        logger.info("md: %d steps in %.1f s; contacts opened %.3g; wrote /results/%s/%s to %s",
+                    a["equil_steps"] + a["production_steps"], a["wall_seconds"],
+                    a["contacts_opened_fraction"], config.model,
+                    "md" if config.dynamics == "linear" else "nonlinear", path)
+    return result
+
+
+def sample(comm, path, config, logger, resume=False, force=False, checkpoint=None,
+           checkpoint_every=600.0, command=None, stop_at=None):
+    """Exact steady-state sampling on ``path``; the results, or None if stopped by a signal."""
+    from .exact import run_exact
+
+    _positive_interval(checkpoint_every)
+    with petsc_options(config.petsc_options):
+        result = run_exact(comm, path, config, logger, resume=resume, force=force,
+                           checkpoint=checkpoint, checkpoint_every=checkpoint_every,
+                           command=command, stop_at=stop_at)
+    if result is not None:
+        a = result["attrs"]
+        logger.info("sample: %d samples in %.1f s (%.3g s each, CG iterations %.1f on "
+                    "average); wrote /results/%s/exact to %s", config.samples,
+                    a["wall_seconds"], a["seconds_per_sample"], a["cg_iterations_mean"],
+                    config.model, path)
+    return result
