@@ -78,7 +78,7 @@ def test_extxyz_read_back_with_ase(result, shared_tmp):
     out = export_file(COMM, path, "extxyz", modes=MODES, results=["normal/exact"])
     if COMM.rank == 0:
         ref = _reference(path)
-        atoms = ase_io.read(out, format="extxyz")
+        atoms = ase_io.read(out, format="extxyz", parallel=False)  # rank 0 alone
         assert np.array_equal(atoms.positions, ref["positions"])
         assert np.array_equal(atoms.cell.lengths(), ref["box"]) and atoms.pbc.all()
         for name, values in _fields(ref).items():
@@ -92,7 +92,7 @@ def test_lammps_dump_read_back_with_ase(result, shared_tmp):
     out = export_file(COMM, path, "lammps-dump", modes=[7], out=os.path.join(shared_tmp, "d.txt"))
     if COMM.rank == 0:
         ref = _reference(path)
-        atoms = ase_io.read(out, format="lammps-dump-text")
+        atoms = ase_io.read(out, format="lammps-dump-text", parallel=False)
         assert np.allclose(atoms.positions, ref["positions"], rtol=0, atol=1e-12)
         assert np.allclose(atoms.cell.lengths(), ref["box"], rtol=0, atol=1e-12)
         with open(out) as f:
@@ -130,9 +130,11 @@ def test_missing_fields_and_modes_are_refused_with_no_output(result, shared_tmp)
         export_file(COMM, os.path.join(shared_tmp, "novec.h5"), "xdmf", modes=[0])
     assert not [n for n in os.listdir(shared_tmp) if n.endswith((".xdmf", ".extxyz", ".dump"))
                 or ".tmp-" in n]
+    COMM.Barrier()  # every rank has looked before rank 0 writes again
     # the command line: exit status 2, then 0, then a refusal to overwrite
     assert main(["export", path, "--mode", "5000"]) == 2
     assert not os.path.exists(out)
+    COMM.Barrier()
     assert main(["export", path, "--mode", "3"]) == 0 and os.path.exists(out)
     assert main(["export", path]) == 2
     assert main(["export", path, "--force", "--format", "extxyz"]) == 0

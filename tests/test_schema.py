@@ -127,6 +127,7 @@ def test_snapshot_files_carry_kind_and_version(comm, shared_tmp):
     # resuming a nonlinear run whose snapshot file is a linear run's
     with pytest.raises(InputError, match=r"s\.snapshots\.h5 is the snapshot of a 'md' run"):
         check_checkpoint(comm, ckpt, True, False, kind="nonlinear", snapshots=snap)
+    comm.Barrier()  # every rank has read it
     if comm.rank == 0:
         with h5py.File(snap, "r+") as f:
             f.attrs["schema_version"] = 5
