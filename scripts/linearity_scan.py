@@ -95,8 +95,10 @@ def run(args):
             records = json.load(f)
 
     def one(kind, B):
-        src = files["stressed" if kind == "stressed" else "unstressed"]
-        path = os.path.join(args.work, f"run_N{args.n}_s{args.seed}_{args.model}_{B:g}_{kind}.h5")
+        on_k = kind == "stressed" and args.stressed_modes == "stressed"
+        src = files["stressed" if on_k else "unstressed"]
+        path = os.path.join(args.work, f"run_N{args.n}_s{args.seed}_{args.model}_{B:g}_{kind}"
+                                       f"{'' if on_k else '_Hmodes'}.h5")
         if comm.Get_rank() == 0:
             shutil.copyfile(src, path)
         comm.Barrier()
@@ -108,11 +110,27 @@ def run(args):
         log.info("scan: N = %d, seed %d, %s model, B = %g, %s", args.n, args.seed, args.model,
                  B, kind)
         out = _summary(run_md(comm, path, cfg, log, force=True))
+        out["modes"] = "stressed" if on_k else "unstressed"
         comm.Barrier()
         if comm.Get_rank() == 0:
             os.remove(path)
         return out
 
+    if args.redo_stressed:
+        # the stressed linear run again, projected on the modes of H (those of the others)
+        lin = one("stressed", args.linear_B)
+        for rec in records:
+            if (rec["N"], rec["seed"], rec["model"], rec.get("dt")) == (args.n, args.seed,
+                                                                        args.model, args.dt):
+                if rec["stressed"].get("modes", "stressed") == "stressed":
+                    rec["stressed_on_K_modes"] = rec["stressed"]
+                rec["stressed"] = _rescaled(lin, rec["B"] / args.linear_B)
+                rec["stressed"]["rescaled_from_B"] = args.linear_B
+        if comm.Get_rank() == 0:
+            with open(args.output + ".tmp", "w") as f:
+                json.dump(records, f, indent=1)
+            os.replace(args.output + ".tmp", args.output)
+        return
     linear = {}
     kinds = ("nonlinear",) if args.nonlinear_only else KINDS
     if not (args.linear_each or args.nonlinear_only):
@@ -306,6 +324,12 @@ def main(argv=None):
     r.add_argument("--sample-every", type=int, default=10)
     r.add_argument("--linear-B", type=float, default=1e-4)
     r.add_argument("--linear-each", action="store_true")
+    r.add_argument("--stressed-modes", choices=("unstressed", "stressed"), default="unstressed",
+                   help="the modes the stressed linear run is projected on: those of H (the "
+                        "other runs' modes, so every ratio compares the same K_l) or of K")
+    r.add_argument("--redo-stressed", action="store_true",
+                   help="only the stressed linear run (on --stressed-modes), replacing the "
+                        "stressed records of -o for this N, seed, model and dt")
     r.add_argument("--nonlinear-only", action="store_true",
                    help="no linear runs (a dt or length check of the nonlinear one)")
     r.add_argument("--sv-every", type=int, default=200)
