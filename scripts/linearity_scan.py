@@ -132,9 +132,9 @@ def run(args):
             os.replace(args.output + ".tmp", args.output)
         return
     linear = {}
-    kinds = ("nonlinear",) if args.nonlinear_only else KINDS
+    kinds = ("nonlinear",) if args.nonlinear_only else tuple(args.kinds)
     if not (args.linear_each or args.nonlinear_only):
-        linear = {kind: one(kind, args.linear_B) for kind in KINDS[:2]}
+        linear = {kind: one(kind, args.linear_B) for kind in KINDS[:2] if kind in kinds}
     for B in args.B:
         rec = dict(N=args.n, seed=args.seed, model=args.model, B=B, steps=args.steps,
                    dt=args.dt, nev=args.nev)
@@ -212,6 +212,18 @@ def b_star(by_b, o, ref):
     return star
 
 
+def merged(records):
+    """Records of one (N, seed, model, B, dt) from separate invocations (``--kinds``) joined."""
+    out = {}
+    for r in records:
+        key = (r["N"], r["seed"], r["model"], r["B"], r.get("dt", 0.005))
+        if key in out:
+            out[key].update({k: v for k, v in r.items() if k in KINDS or k not in out[key]})
+        else:
+            out[key] = dict(r)
+    return list(out.values())
+
+
 def grouped(records):
     groups = {}
     for r in records:
@@ -225,6 +237,7 @@ def report(args):
     for path in args.files:
         with open(path) as f:
             records += json.load(f)
+    records = merged(records)
     lines = []
     alone = [r for r in records if "stressed" not in r]
     groups = grouped([r for r in records if "stressed" in r])
@@ -330,6 +343,9 @@ def main(argv=None):
     r.add_argument("--redo-stressed", action="store_true",
                    help="only the stressed linear run (on --stressed-modes), replacing the "
                         "stressed records of -o for this N, seed, model and dt")
+    r.add_argument("--kinds", nargs="+", choices=KINDS, default=list(KINDS),
+                   help="the runs to make (records of separate invocations are merged by "
+                        "report)")
     r.add_argument("--nonlinear-only", action="store_true",
                    help="no linear runs (a dt or length check of the nonlinear one)")
     r.add_argument("--sv-every", type=int, default=200)
