@@ -176,6 +176,10 @@ def combine(recs, o, ref):
     the packings' ratios (standard error), so that neither the sampling error
     nor packing-to-packing variation is hidden.
     """
+    if o.startswith("K_") and ref == "stressed" and any(
+            r["stressed"].get("modes", "stressed") == "stressed" and r.get("nev", 300) != 0
+            for r in recs):
+        return math.nan, math.nan  # K_l of the stressed run on other modes than the nonlinear's
     q = np.array([_ratio(r["nonlinear"][o], r[ref][o]) for r in recs])
     n = len(q)
     err = math.sqrt((q[:, 1] ** 2).sum()) / n
@@ -194,11 +198,15 @@ def combine_psi(recs, kind):
 
 
 def departs(recs, o, ref):
-    """Whether nonlinear / ref departs from 1 by more than 5 % beyond twice its error."""
+    """Whether nonlinear / ref departs from 1 by more than 5 % beyond twice its error.
+
+    None where the ratio is not defined (K_l on different mode sets)."""
     if o == "psi":
         (a, ea), (b, eb) = combine_psi(recs, "nonlinear"), combine_psi(recs, ref)
         return abs(a - b) - 2 * math.hypot(ea, eb) > 0.05 * abs(b) + 0.01
     q, e = combine(recs, o, ref)
+    if math.isnan(q):
+        return None
     return abs(q - 1) - 2 * e > 0.05
 
 
@@ -206,7 +214,10 @@ def b_star(by_b, o, ref):
     """The smallest B from which on (scanning down from the largest) the ratio departs."""
     star = None
     for B in sorted(by_b, reverse=True):
-        if not departs(by_b[B], o, ref):
+        off = departs(by_b[B], o, ref)
+        if off is None:
+            return "n/a"
+        if not off:
             break
         star = B
     return star
@@ -261,8 +272,11 @@ def report(args):
             cells += [_fmt(*combine(recs, o, "unstressed")) for o in ("K_low", "sv_low")]
             lines.append("| " + " | ".join(cells) + " |")
         for ref in ("stressed", "unstressed"):
-            stars = [f"{o}: {'none' if b_star(by_b, o, ref) is None else f'{b_star(by_b, o, ref):.0e}'}"
-                     for o in OBS]
+            stars = []
+            for o in OBS:
+                star = b_star(by_b, o, ref)
+                stars.append(f"{o}: " + ("none" if star is None else star if isinstance(star, str)
+                                         else f"{star:.0e}"))
             lines.append(f"\nB* against the {ref} linearisation: " + ", ".join(stars))
     if alone:
         lines.append("\n### Nonlinear runs against the same runs at another dt\n")
@@ -284,7 +298,7 @@ def report(args):
 
 
 def _fmt(x, e):
-    return f"{x:.3f} ± {e:.3f}"
+    return "n/a" if math.isnan(x) else f"{x:.3f} ± {e:.3f}"
 
 
 def _figure(groups, path):

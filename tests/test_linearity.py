@@ -91,8 +91,9 @@ def test_nonlinear_run_is_not_linear_in_sqrt_B(files):
 def test_combined_ratio_error_is_the_larger_of_propagated_and_scatter():
     scan = _scan_module()
 
-    def rec(nl, lin, e):
-        return {"nonlinear": {"K_low": (nl, e)}, "stressed": {"K_low": (lin, 0.0)}}
+    def rec(nl, lin, e, modes="unstressed"):
+        return {"nev": 300, "nonlinear": {"K_low": (nl, e)},
+                "stressed": {"K_low": (lin, 0.0), "modes": modes}}
 
     # two packings agreeing within tiny errors: the scatter (0.1 / 2 / sqrt 2 * sqrt 2) rules
     q, err = scan.combine([rec(1.0, 1.0, 1e-6), rec(1.1, 1.0, 1e-6)], "K_low", "stressed")
@@ -108,3 +109,8 @@ def test_combined_ratio_error_is_the_larger_of_propagated_and_scatter():
     assert scan.b_star(by_b, "K_low", "stressed") == 1e-6
     by_b[1e-4] = [rec(1.0, 1.0, 0.01)]  # in line at the largest B: no B*
     assert scan.b_star(by_b, "K_low", "stressed") is None
+    # K_l of a stressed run on the modes of K, not the nonlinear run's: no ratio
+    q, err = scan.combine([rec(1.0, 1.0, 0.1, modes="stressed")], "K_low", "stressed")
+    assert np.isnan(q) and np.isnan(err)
+    by_b[1e-4] = [rec(0.5, 1.0, 0.01, modes="stressed")]
+    assert scan.b_star(by_b, "K_low", "stressed") == "n/a"
