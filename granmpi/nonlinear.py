@@ -63,6 +63,7 @@ from .noise import normal_forces
 from .observables import BlockAverage, Observable, Observers
 from .operators import Destroyable
 from .parallel import allreduce_sum_int, exact_sum, global_max
+from .params import ETA, MODELS
 
 __all__ = ["NonlinearIntegrator", "NonlinearObservers", "NonlinearRun", "contact_forces",
            "kick_drift", "ActivePairs", "NonlinearContacts", "NonlinearEnergy", "CurrentPsi",
@@ -303,7 +304,7 @@ class NonlinearIntegrator(Destroyable):
 
     OWNED = ("u", "v")
 
-    def __init__(self, packing, model, dt, B, seed, eta_s=0.158, eta_n=0.158, eta_t=0.0,
+    def __init__(self, packing, model, dt, B, seed, eta_s=ETA, eta_n=ETA, eta_t=0.0,
                  remove_mean_force=None, limit=math.inf, skin=SKIN):
         p = packing
         self.comm = comm = p.comm
@@ -318,7 +319,7 @@ class NonlinearIntegrator(Destroyable):
             raise InputError(f"dt = {self.dt:.6g} is above the stability limit {self.limit:.6g} "
                              f"of DPD-VV for the linearisation of this packing with the {model} "
                              f"damping: use dt <= {self.limit!r}")
-        if model not in ("stokes", "normal", "mixed", "tangential"):
+        if model not in MODELS:
             raise InputError(f"unknown damping model {model!r}")
         self.model = model
         self.eta_s = float(eta_s) if model in ("stokes", "mixed") else 0.0

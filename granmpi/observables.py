@@ -55,6 +55,7 @@ import numbers
 import numpy as np
 from mpi4py import MPI
 
+from . import params
 from .errors import InputError
 from .operators import Destroyable, compatibility_matrix, contact_geometry, contact_laplacian
 from .parallel import allreduce_sum_int, exact_sum, global_max
@@ -864,7 +865,8 @@ class PsiField(Observable):
 
 # the --observe names and their classes, in the order they are sampled
 BUILTIN = {"modes": KineticModes, "energy": Energy, "sv": StructureFactor, "psi": PsiField}
-OBSERVABLES = tuple(BUILTIN)
+OBSERVABLES = params.OBSERVABLES  # the spec's names; every one has its class here
+assert tuple(BUILTIN) == OBSERVABLES, "granmpi.params.OBSERVABLES and observables.BUILTIN differ"
 # the distribution of the instantaneous Psi_i, which lies in [-1, 1]: counts in equal bins
 PSI_HISTOGRAM_EDGES = np.linspace(-1.0, 1.0, 41)
 

@@ -48,6 +48,7 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from . import kernels
+from .params import ETA, MODELS
 from .contacts import PairList
 from .decomposition import Halo
 from .errors import InputError
@@ -57,7 +58,7 @@ __all__ = ["Destroyable", "contact_geometry", "assemble_hessian", "contact_hessi
            "to_dense", "destroying", "DENSE_LIMIT", "floppiness", "require_rigid",
            "cg_solver"]
 
-DAMPING_MODELS = ("stokes", "normal", "mixed", "tangential")
+DAMPING_MODELS = MODELS
 # to_dense refuses operators with more rows or columns than this: a dense
 # copy of 30000 x 30000 is 7.2 GB on every rank.
 DENSE_LIMIT = 30000
@@ -412,7 +413,7 @@ class Damping(Destroyable):
             out.axpby(self.scale, 0.0, v)  # beta = 0: out is not read
 
 
-def damping_operator(model, hessian, packing, eta_s=0.158, eta_n=0.158, eta_t=0.0,
+def damping_operator(model, hessian, packing, eta_s=ETA, eta_n=ETA, eta_t=0.0,
                      prefix="granmpi_damping_"):
     """The damping operator of ``model`` (collective for 'tangential').
 
