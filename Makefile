@@ -1,6 +1,6 @@
 # make demo   -- set up (if needed) and run the built-in default job
 # make test   -- set up (if needed) and run the whole suite on 1, 2 and 3 ranks
-# make test-fast -- the suite without the tests marked slow, serially (development; ~1 min)
+# make test-fast -- the suite without the tests marked slow, serially (development; 76 s idle)
 # make docs   -- regenerate the table of job keys in docs/jobs.md from granmpi/params.py
 # make mini-campaign -- the paper's protocol at N = 1000..64000 here (~30 min), figures
 PY      := .venv/bin/python

@@ -43,6 +43,9 @@ SLOW = (
     "tests/test_stressed.py::test_exact_sampler_with_the_stressed_hessian",
     "tests/test_cli.py::test_more_ranks_than_domains",
     "tests/test_sampling.py::test_empirical_covariance_converges_to_the_exact_one",
+    # 20 s or more each on the idle machine (kill loops), so that test-fast stays under 2 min
+    "tests/test_reliability.py::test_sigkill_at_many_points_leaves_the_file_intact",
+    "tests/test_io.py::test_sigkill_at_random_moments_of_repeated_updates",
 )
 
 
