@@ -176,6 +176,9 @@ def combine(recs, o, ref):
     the packings' ratios (standard error), so that neither the sampling error
     nor packing-to-packing variation is hidden.
     """
+    recs = [r for r in recs if ref in r]
+    if not recs:
+        return math.nan, math.nan
     if o.startswith("K_") and ref == "stressed" and any(
             r["stressed"].get("modes", "stressed") == "stressed" and r.get("nev", 300) != 0
             for r in recs):
@@ -189,6 +192,9 @@ def combine(recs, o, ref):
 
 
 def combine_psi(recs, kind):
+    recs = [r for r in recs if kind in r]
+    if not recs:
+        return math.nan, math.nan
     x = np.array([r[kind]["psi"] for r in recs])
     n = len(x)
     err = math.sqrt((x[:, 1] ** 2).sum()) / n
@@ -203,6 +209,8 @@ def departs(recs, o, ref):
     None where the ratio is not defined (K_l on different mode sets)."""
     if o == "psi":
         (a, ea), (b, eb) = combine_psi(recs, "nonlinear"), combine_psi(recs, ref)
+        if math.isnan(b):
+            return None
         return abs(a - b) - 2 * math.hypot(ea, eb) > 0.05 * abs(b) + 0.01
     q, e = combine(recs, o, ref)
     if math.isnan(q):
@@ -250,8 +258,8 @@ def report(args):
             records += json.load(f)
     records = merged(records)
     lines = []
-    alone = [r for r in records if "stressed" not in r]
-    groups = grouped([r for r in records if "stressed" in r])
+    alone = [r for r in records if "unstressed" not in r]
+    groups = grouped([r for r in records if "unstressed" in r])
     for (n, model, dt), by_b in groups.items():
         seeds = sorted({r["seed"] for recs in by_b.values() for r in recs})
         lines.append(f"\n### N = {n}, {model} model, dt = {dt:g} (packing seeds {seeds})\n")
@@ -268,7 +276,8 @@ def report(args):
                      f"{sum(bool(x['rearranged']) for x in nl)}/{len(nl)}",
                      f"{mean('rms_displacement'):.2g}"]
             cells += [_fmt(*combine(recs, o, "stressed")) for o in QUAD]
-            cells.append(" / ".join(f"{combine_psi(recs, k)[0]:.3f}" for k in KINDS))
+            cells.append(" / ".join(f"{combine_psi(recs, k)[0]:.3f}" for k in KINDS)
+                         .replace("nan", "n/a"))
             cells += [_fmt(*combine(recs, o, "unstressed")) for o in ("K_low", "sv_low")]
             lines.append("| " + " | ".join(cells) + " |")
         for ref in ("stressed", "unstressed"):
@@ -283,7 +292,7 @@ def report(args):
         lines.append("| N | seed | B | dt | " + " | ".join(OBS) + " | open (mean) | rms \\|r - R\\| |")
         lines.append("|" + "---|" * (4 + len(OBS) + 2))
         for r in alone:
-            same = [x for x in records if "stressed" in x and x["N"] == r["N"]
+            same = [x for x in records if "unstressed" in x and x["N"] == r["N"]
                     and x["seed"] == r["seed"] and x["model"] == r["model"] and x["B"] == r["B"]]
             for x in same + [r]:
                 nl = x["nonlinear"]
