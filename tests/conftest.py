@@ -106,6 +106,16 @@ def stored_packing(folder, name, n, seed, phi=0.74):
     return path, np.asarray(modes.eigenvalues)
 
 
+def assert_same_run(a, b, attrs):
+    """Two run_md results: every dataset bitwise equal (nan too), and the named attributes."""
+    import numpy as np
+
+    for key in a["data"]:
+        assert np.array_equal(a["data"][key], b["data"][key], equal_nan=True), key
+    for key in attrs:
+        assert a["attrs"][key] == b["attrs"][key], key
+
+
 def copy_shared(src, folder, name):
     """Copy a file into the shared folder on rank 0 (collective)."""
     import os

@@ -28,7 +28,7 @@ from granmpi.nonlinear import ActivePairs, NonlinearIntegrator, contact_forces, 
 from granmpi.operators import contact_hessian, damping_operator, destroying
 from granmpi.packing import Packing, make_packing
 
-from conftest import copy_shared, gather_rows, stored_packing
+from conftest import assert_same_run, copy_shared, gather_rows, stored_packing
 
 COMM = MPI.COMM_WORLD
 N, SEED = 64, 3
@@ -373,11 +373,9 @@ def test_interrupted_and_resumed_equals_uninterrupted(base, module_tmp):
     assert run_md(COMM, parts, cfg, LOG, stop_at=900) is None
     assert os.path.exists(checkpoint_path(parts, "normal", "nonlinear"))
     b = run_md(COMM, parts, cfg, LOG, resume=True)
-    for key in a["data"]:
-        assert np.array_equal(a["data"][key], b["data"][key], equal_nan=True), key
-    for key in ("kinetic_energy_per_particle", "contacts_opened_fraction", "psi_current_mean",
-                "rms_displacement", "quench_max_displacement", "max_new_contacts"):
-        assert a["attrs"][key] == b["attrs"][key], key
+    assert_same_run(a, b, ("kinetic_energy_per_particle", "contacts_opened_fraction",
+                           "psi_current_mean", "rms_displacement", "quench_max_displacement",
+                           "max_new_contacts"))
     with h5py.File(whole, "r") as f, h5py.File(parts, "r") as g:
         for key in ("psi", "psi_current"):
             assert np.array_equal(f["results/normal/nonlinear"][key][()],

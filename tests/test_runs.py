@@ -26,7 +26,7 @@ from granmpi.md import MDConfig, run_md
 from granmpi.observables import OBSERVABLES, BlockAverage, Observable
 from granmpi.runs import Estimate, Run, Signals, datasets, read_data
 
-from conftest import copy_shared, stored_packing
+from conftest import assert_same_run, copy_shared, stored_packing
 from loglines import LogLines
 
 COMM = MPI.COMM_WORLD
@@ -249,11 +249,9 @@ def test_a_checkpoint_of_the_layout_before_classes_resumes_bitwise(base, module_
             assert checks == (437 - 100) // 5 and psi == (437 - 100) // 25
     COMM.Barrier()
     out = run_md(COMM, parts, cfg, LOG, resume=True)
-    for key in ref["data"]:
-        assert np.array_equal(ref["data"][key], out["data"][key], equal_nan=True), key
-    for key in ("n_samples", "n_psi_samples", "contacts_open_fraction_mean",
-                "contacts_opened_fraction", "psi_mean", "kinetic_energy_per_particle"):
-        assert ref["attrs"][key] == out["attrs"][key], key
+    assert_same_run(ref, out, ("n_samples", "n_psi_samples", "contacts_open_fraction_mean",
+                               "contacts_opened_fraction", "psi_mean",
+                               "kinetic_energy_per_particle"))
 
 
 def test_resume_without_a_checkpointed_observable_is_refused(base, module_tmp):
