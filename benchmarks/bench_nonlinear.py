@@ -7,7 +7,10 @@
 Reads a packing, builds for the 'normal' and 'stokes' models (the paper's
 eta = 0.158, B = 1e-4, dt = 0.005) a :class:`granmpi.nonlinear.NonlinearIntegrator`
 and a linear :class:`granmpi.dynamics.Integrator` with the matrix-free contact
-H (what ``granmpi md`` uses), warms each up, then times ``--batch`` steps of
+H (what ``granmpi md`` uses), and two noiseless nonlinear runs from thermal
+velocities at T = B / eta: ``nve`` (no damping: the system of a LAMMPS
+``fix nve`` step) and ``normal_noiseless`` (contact force and normal dashpot:
+LAMMPS's ``gran/hooke``); warms each up, then times ``--batch`` steps of
 each in ``--reps`` interleaved rounds (order rotating), the largest time over
 the ranks between barriers; prints medians per step and the ratios
 nonlinear / linear, and appends one JSON line to ``--json``.
@@ -43,6 +46,17 @@ def main():
         nl = NonlinearIntegrator(p, model, 0.005, 1e-4, 0)
         objs += [lin, d, nl]
         runners[f"linear_{model}"], runners[f"nonlinear_{model}"] = lin, nl
+    # without noise, from thermal velocities at T = B / eta (what LAMMPS runs): NVE (no
+    # damping at all) and the normal model's contact force and dashpot (LAMMPS gran/hooke)
+    rng = np.random.default_rng(4928)
+    v0 = rng.normal(0.0, np.sqrt(1e-4 / 0.158), (p.n, 3))
+    v0 -= v0.mean(axis=0)
+    v0 = v0[p.offset:p.offset + len(p.positions)].ravel()
+    for name, model in (("nve", "stokes"), ("normal_noiseless", "normal")):
+        nl = NonlinearIntegrator(p, model, 0.005, 0.0, 0, eta_s=0.0)
+        nl.restore(dict(u=np.zeros_like(v0), v=v0, step=0))
+        objs.append(nl)
+        runners[f"nonlinear_{name}"] = nl
     for r in runners.values():
         for _ in range(args.batch):
             r.step()
@@ -60,6 +74,7 @@ def main():
     rec = dict(N=p.n, ranks=comm.Get_size(), reps=args.reps, batch=args.batch,
                seconds=med, ratio_normal=med["nonlinear_normal"] / med["linear_normal"],
                ratio_stokes=med["nonlinear_stokes"] / med["linear_stokes"],
+               ratio_nve_vs_normal=med["nonlinear_nve"] / med["nonlinear_normal"],
                rebuilds={k: runners[k].rebuilds for k in runners if k.startswith("non")},
                date=time.strftime("%Y-%m-%d %H:%M"))
     if comm.Get_rank() == 0:

@@ -22,8 +22,10 @@ For each round and each rank count, runs back to back on the same packing
   0.005; the time per step is LAMMPS's "Loop time" of a measured ``run``
   after a warm-up run, divided by its steps.
 
-Prints the ratios granmpi nonlinear normal / LAMMPS per rank count (medians
-over the rounds) and appends one JSON line per (round, ranks) to ``--json``.
+Prints the ratios per rank count (medians over the rounds): the same systems,
+granmpi's noiseless NVE step / LAMMPS table NVE and granmpi's noiseless normal
+step / LAMMPS gran/hooke, and granmpi's full nonlinear normal step (with the
+noise draw) / both and appends one JSON line per (round, ranks) to ``--json``.
 """
 
 import argparse
@@ -170,13 +172,18 @@ def main():
                            lammps_steps=args.lammps_steps, lammps=version,
                            ratio_nonlinear_normal_vs_table=g["seconds"]["nonlinear_normal"] / lt,
                            ratio_nonlinear_normal_vs_hooke=g["seconds"]["nonlinear_normal"] / lh,
+                           ratio_nve_vs_table=g["seconds"]["nonlinear_nve"] / lt,
+                           ratio_noiseless_normal_vs_hooke=(
+                               g["seconds"]["nonlinear_normal_noiseless"] / lh),
                            ratio_nonlinear_vs_linear_normal=g["ratio_normal"],
                            loadavg=os.getloadavg()[0], date=time.strftime("%Y-%m-%d %H:%M"))
                 rows.append(rec)
                 print(f"round {rnd} P={p}: granmpi linear normal "
                       f"{1e3 * g['seconds']['linear_normal']:.2f} ms, nonlinear normal "
                       f"{1e3 * g['seconds']['nonlinear_normal']:.2f} ms, nonlinear stokes "
-                      f"{1e3 * g['seconds']['nonlinear_stokes']:.2f} ms; LAMMPS table "
+                      f"{1e3 * g['seconds']['nonlinear_stokes']:.2f} ms, NVE "
+                      f"{1e3 * g['seconds']['nonlinear_nve']:.2f} ms, noiseless normal "
+                      f"{1e3 * g['seconds']['nonlinear_normal_noiseless']:.2f} ms; LAMMPS table "
                       f"{1e3 * lt:.2f} ms, gran/hooke {1e3 * lh:.2f} ms; load "
                       f"{rec['loadavg']:.2f}", flush=True)
                 if args.json:
@@ -185,6 +192,9 @@ def main():
     for p in args.ranks:
         sel = [r for r in rows if r["ranks"] == p]
         med = lambda k: float(np.median([r[k] for r in sel]))  # noqa: E731
+        print(f"P={p}: median over {len(sel)} rounds: the same systems: granmpi NVE / LAMMPS "
+              f"table NVE {med('ratio_nve_vs_table'):.2f}, granmpi noiseless normal / LAMMPS "
+              f"gran/hooke {med('ratio_noiseless_normal_vs_hooke'):.2f}")
         print(f"P={p}: median over {len(sel)} rounds: nonlinear normal / LAMMPS table "
               f"{med('ratio_nonlinear_normal_vs_table'):.2f}, / LAMMPS gran/hooke "
               f"{med('ratio_nonlinear_normal_vs_hooke'):.2f}; nonlinear / linear normal "

@@ -66,7 +66,7 @@ from .parallel import allreduce_sum_int, exact_sum, global_max
 from .params import ETA, MODELS
 
 __all__ = ["NonlinearIntegrator", "NonlinearObservers", "NonlinearRun", "contact_forces",
-           "kick_drift", "ActivePairs", "NonlinearContacts", "NonlinearEnergy", "CurrentPsi",
+           "kick_drift", "kick", "ActivePairs", "NonlinearContacts", "NonlinearEnergy", "CurrentPsi",
            "Quench", "current_psi",
            "SKIN", "MAX_STEP_MOVE", "REARRANGED"]
 
@@ -78,11 +78,11 @@ QUENCH_FTOL = 1e-12   # k sigma: FIRE tolerance of the final quench
 
 # ---------------------------------------------------------------- the pair loop
 #
-# A pass over the listed pairs reads per pair the local indices (int32) and
-# the periodic image (int8), and forms the reference separation
-# ``c = (R_a - R_b) + (-box) img`` on the fly from the local reference
-# positions, the same operations as the build's ``c`` (so bitwise that c),
-# instead of streaming a stored c: 11 bytes a pair, not 40. The pairs in
+# A pass over the listed pairs streams per pair the local indices (int32)
+# and the reference separation ``c = (R_a - R_b) + shift`` (float64 rows,
+# fixed at the build): measured at N = 64000, streaming c is about 1.4 times
+# faster than forming it from the reference positions and an int8 image
+# (``docs/benchmarks/nonlinear.md``). When the pairs are damped, the pairs in
 # contact and their normals are recorded, so the damping-only pass of
 # DPD-VV (step 5, at the same u) visits only them, with the same normals.
 
@@ -95,11 +95,9 @@ class ActivePairs:
         self.count = -1  # no pass yet
 
 
-def _forces_py(u, v, a, b, R, img, box, n_own, sigma, k, eta_n, eta_t, conservative, damped,
+def _forces_py(u, v, a, b, c, n_own, sigma, k, eta_n, eta_t, conservative, damped,
                fc, fd, act, nrm):
-    d = np.empty((len(a), 3))
-    for x in range(3):
-        d[:, x] = ((R[a, x] - R[b, x]) + (-box[x]) * img[x]) + (u[a, x] - u[b, x])
+    d = c + (u[a] - u[b])
     r2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
     sigma2 = (sigma * (1.0 + 1e-14)) ** 2
     keep = np.flatnonzero(r2 < sigma2)
@@ -109,8 +107,9 @@ def _forces_py(u, v, a, b, R, img, box, n_own, sigma, k, eta_n, eta_t, conservat
     d = d[keep]
     inv = 1.0 / r
     normal = d * inv[:, None]
-    act[:len(keep)] = keep
-    nrm[:len(keep)] = normal
+    if damped:
+        act[:len(keep)] = keep
+        nrm[:len(keep)] = normal
     fc[:] = 0.0
     if conservative:
         s = k * (sigma - r)
@@ -143,17 +142,16 @@ def _damping_py(v, a, b, act, nrm, count, n_own, eta_n, eta_t, damped, fd):
     _scatter(pa, pb, n_own, -g, fd)
 
 
-def _forces_body(u, v, a, b, R, img, box, n_own, sigma, k, eta_n, eta_t, conservative, damped,
+def _forces_body(u, v, a, b, c, n_own, sigma, k, eta_n, eta_t, conservative, damped,
                  fc, fd, act, nrm):
     sigma2 = (sigma * (1.0 + 1e-14)) ** 2
-    mb0, mb1, mb2 = -box[0], -box[1], -box[2]
     fc[:, :] = 0.0
     count = 0
     for p in range(a.shape[0]):
         i, j = a[p], b[p]
-        d0 = ((R[i, 0] - R[j, 0]) + mb0 * img[0, p]) + (u[i, 0] - u[j, 0])
-        d1 = ((R[i, 1] - R[j, 1]) + mb1 * img[1, p]) + (u[i, 1] - u[j, 1])
-        d2 = ((R[i, 2] - R[j, 2]) + mb2 * img[2, p]) + (u[i, 2] - u[j, 2])
+        d0 = c[p, 0] + (u[i, 0] - u[j, 0])
+        d1 = c[p, 1] + (u[i, 1] - u[j, 1])
+        d2 = c[p, 2] + (u[i, 2] - u[j, 2])
         r2 = d0 * d0 + d1 * d1 + d2 * d2
         if r2 >= sigma2:
             continue
@@ -162,10 +160,11 @@ def _forces_body(u, v, a, b, R, img, box, n_own, sigma, k, eta_n, eta_t, conserv
             continue
         inv = 1.0 / r
         n0, n1, n2 = d0 * inv, d1 * inv, d2 * inv
-        act[count] = p
-        nrm[count, 0] = n0
-        nrm[count, 1] = n1
-        nrm[count, 2] = n2
+        if damped:
+            act[count] = p
+            nrm[count, 0] = n0
+            nrm[count, 1] = n1
+            nrm[count, 2] = n2
         count += 1
         if conservative:
             s = k * (sigma - r)
@@ -218,24 +217,23 @@ def contact_forces(u, v, pairs, n_own, sigma, k, eta_n, eta_t, conservative, dam
     """Contact forces on the owned particles into fc and the contact damping into fd.
 
     ``u``, ``v`` (n_local, 3): displacements and velocities, own rows then
-    ghosts; ``pairs`` = (a, b, R, img, box): the pairs' local indices, the
-    local reference positions and each pair's periodic image, so that ``d =
-    (R_a - R_b) + (-box) img + (u_a - u_b)``; only pairs with ``|d| < sigma``
+    ghosts; ``pairs`` = (a, b, c): the pairs' local indices and reference
+    separations (P, 3), so that ``d = c + (u_a - u_b)``; only pairs with ``|d| < sigma``
     act: ``fc_a += k (sigma - r) n``, ``fd_a -= eta_n n (n . (v_a - v_b)) +
     eta_t (I - n n^T)(v_a - v_b)``, the opposite on b, for the partners that
     are owned (index < n_own). ``conservative``: a full pass over the pairs,
-    forces and damping, recording the pairs in contact and their normals in
-    ``active`` (:class:`ActivePairs`); otherwise only fd, over the recorded
+    forces and damping, recording (when ``damped``) the pairs in contact and
+    their normals in ``active`` (:class:`ActivePairs`); otherwise only fd, over the recorded
     pairs (the same u as the last full pass: DPD-VV's step 5), or over all
     pairs if none is recorded. ``damped`` False leaves fd at zero; fc is
     zero after a damping-only call. ``jit``: None uses the compiled loop when
     numba is there; False the twin (the same operations in the same order).
     """
-    a, b, R, img, box = pairs
+    a, b, c = pairs
     compiled = (kernels.JIT if jit is None else jit) and kernels.JIT
     if conservative or active.count < 0:
         f = _forces_jit if compiled else _forces_py
-        active.count = int(f(u, v, a, b, R, img, box, int(n_own), float(sigma), float(k),
+        active.count = int(f(u, v, a, b, c, int(n_own), float(sigma), float(k),
                              float(eta_n), float(eta_t), bool(conservative), bool(damped), fc,
                              fd, active.index, active.normal))
     else:
@@ -245,8 +243,15 @@ def contact_forces(u, v, pairs, n_own, sigma, k, eta_n, eta_t, conservative, dam
           float(eta_t), bool(damped), fd)
 
 
-def _kick_drift_py(u, v, fc, fd, fr, h, dt, u_built):
-    v += h * ((fc + fd) + fr)
+def _total(fc, fd, fr, zero_fd, zero_fr):
+    """fc + fd + fr in that order, leaving out the terms known to be zero."""
+    if zero_fd:
+        return fc if zero_fr else fc + fr
+    return fc + fd if zero_fr else (fc + fd) + fr
+
+
+def _kick_drift_py(u, v, fc, fd, fr, h, dt, u_built, zero_fd, zero_fr):
+    v += h * _total(fc, fd, fr, zero_fd, zero_fr)
     u += dt * v
     moved = u - u_built
     m2 = float(np.max((moved * moved).sum(axis=1), initial=0.0))
@@ -254,11 +259,15 @@ def _kick_drift_py(u, v, fc, fd, fr, h, dt, u_built):
     return m2, v2, bool(np.all(np.isfinite(v)))
 
 
-def _kick_drift_body(u, v, fc, fd, fr, h, dt, u_built):
+def _kick_drift_body(u, v, fc, fd, fr, h, dt, u_built, zero_fd, zero_fr):
     m2, v2, finite = 0.0, 0.0, True
     for i in range(u.shape[0]):
         for x in range(3):
-            v[i, x] += h * ((fc[i, x] + fd[i, x]) + fr[i, x])
+            if zero_fd:
+                f = fc[i, x] if zero_fr else fc[i, x] + fr[i, x]
+            else:
+                f = fc[i, x] + fd[i, x] if zero_fr else (fc[i, x] + fd[i, x]) + fr[i, x]
+            v[i, x] += h * f
             u[i, x] += dt * v[i, x]
         w = v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1] + v[i, 2] * v[i, 2]
         if not np.isfinite(w):
@@ -275,16 +284,41 @@ def _kick_drift_body(u, v, fc, fd, fr, h, dt, u_built):
 _kick_drift_jit = kernels._compiled(_kick_drift_body)
 
 
-def kick_drift(u, v, fc, fd, fr, h, dt, u_built, jit=None):
+def _kick_body(v, fc, fd, fr, h, zero_fd, zero_fr):
+    for i in range(v.shape[0]):
+        for x in range(3):
+            if zero_fd:
+                f = fc[i, x] if zero_fr else fc[i, x] + fr[i, x]
+            else:
+                f = fc[i, x] + fd[i, x] if zero_fr else (fc[i, x] + fd[i, x]) + fr[i, x]
+            v[i, x] += h * f
+
+
+_kick_jit = kernels._compiled(_kick_body)
+
+
+def kick(v, fc, fd, fr, h, zero_fd=False, zero_fr=False, jit=None):
+    """DPD-VV step 4 on the owned rows: v += h (fc + fd + fr), the terms known to be zero
+    left out (bitwise the same either way)."""
+    if (kernels.JIT if jit is None else jit) and kernels.JIT:
+        _kick_jit(v, fc, fd, fr, float(h), bool(zero_fd), bool(zero_fr))
+    else:
+        v += h * _total(fc, fd, fr, zero_fd, zero_fr)
+
+
+def kick_drift(u, v, fc, fd, fr, h, dt, u_built, zero_fd=False, zero_fr=False, jit=None):
     """DPD-VV steps 1 and 2 on the owned rows: v += h (fc + fd + fr); u += dt v.
 
-    Returns (max |u - u_built|^2, max |v|^2, whether every v is finite), for
-    the rebuild and stability checks; u and v are bitwise the same either way.
+    ``zero_fd``, ``zero_fr``: fd or fr is known to be zero (no damping, no
+    noise) and is not read. Returns (max |u - u_built|^2, max |v|^2, whether
+    every v is finite), for the rebuild and stability checks; u and v are
+    bitwise the same either way.
     """
     if (kernels.JIT if jit is None else jit) and kernels.JIT:
-        m2, v2, finite = _kick_drift_jit(u, v, fc, fd, fr, float(h), float(dt), u_built)
+        m2, v2, finite = _kick_drift_jit(u, v, fc, fd, fr, float(h), float(dt), u_built,
+                                         bool(zero_fd), bool(zero_fr))
         return float(m2), float(v2), bool(finite)
-    return _kick_drift_py(u, v, fc, fd, fr, h, dt, u_built)
+    return _kick_drift_py(u, v, fc, fd, fr, h, dt, u_built, zero_fd, zero_fr)
 
 
 # ---------------------------------------------------------------- the integrator
@@ -340,6 +374,8 @@ class NonlinearIntegrator(Destroyable):
         self._h = self.dt / (2.0 * self.mass)
         self._amplitude = math.sqrt(2.0 * self.B / self.dt)
         self.products_per_step = 2 if self.damped else 1  # passes over the pairs
+        # the force terms that are zero in this model (not read by the kicks)
+        self._zero = (not (self.damped or self.eta_s), self.B == 0.0)
         self._uf, self._vf = np.zeros(3 * n_own), np.zeros(3 * n_own)
         self.u_a, self.v_a = self._uf.reshape(-1, 3), self._vf.reshape(-1, 3)
         size = (3 * n_own, 3 * self.n_total)
@@ -374,15 +410,17 @@ class NonlinearIntegrator(Destroyable):
         if len(a) and np.abs(image).max() > 127:
             raise InputError("a pair lies more than 127 periodic images apart: wrap the packing")
         shift = -box * image
-        self.c = np.ascontiguousarray(((Rl[a] - Rl[b]) + shift).T)  # for the observers
         self.a, self.b = a.astype(np.int32), b.astype(np.int32)
-        self.pairs = (self.a, self.b, np.ascontiguousarray(Rl),
-                      np.ascontiguousarray(image.T.astype(np.int8)), np.asarray(box, float))
+        self.c = np.ascontiguousarray((Rl[a] - Rl[b]) + shift)  # (P, 3): the pair geometry
+        self.pairs = (self.a, self.b, self.c)
         self.active = ActivePairs(len(a))
         self.gid_a, self.gid_b = gid_l[a], gid_l[b]
         self.u_built = self.u_a.copy()
         n_local = len(xl)
-        self.u_l, self.v_l = np.zeros((n_local, 3)), np.zeros((n_local, 3))
+        if self.comm.Get_size() == 1 and n_local == n_own:  # no ghosts: the state itself
+            self.u_l, self.v_l = self.u_a, self.v_a
+        else:
+            self.u_l, self.v_l = np.zeros((n_local, 3)), np.zeros((n_local, 3))
         # pairs counted on this rank (first partner owned), and the reference contacts among them
         self.counted = a < n_own
         keys = self.gid_a * self.n_total + self.gid_b
@@ -400,12 +438,12 @@ class NonlinearIntegrator(Destroyable):
     def _locals(self, with_u=True, with_v=True):
         """Own and ghost rows of u and/or v (one ghost exchange either way)."""
         n_own = self.n_own
+        if self.u_l is self.u_a:
+            return  # no ghosts (one rank: pairs take the minimum image)
         if with_u:
             self.u_l[:n_own] = self.u_a
         if with_v:
             self.v_l[:n_own] = self.v_a
-        if self.halo.comm.Get_size() == 1:
-            return  # one rank: no ghosts (pairs take the minimum image)
         if with_u and with_v:
             both = self.halo.exchange(np.concatenate([self.u_a, self.v_a], axis=1))
             self.u_l[n_own:], self.v_l[n_own:] = both[:, :3], both[:, 3:]
@@ -428,6 +466,8 @@ class NonlinearIntegrator(Destroyable):
             self.fd -= self.eta_s * self.v_a
 
     def _draw(self, step):
+        if self.B == 0.0:
+            return  # no noise: F^R stays zero (no draw)
         z = normal_forces(self.seed, step, self.gid)
         if self.remove_mean_force:
             mean = _mean_rows(self.comm, z, self.n_total)
@@ -438,14 +478,14 @@ class NonlinearIntegrator(Destroyable):
     # -- the step
 
     def _kick(self):
-        self.v_a += self._h * ((self.fc + self.fd) + self.fr)
+        kick(self.v_a, self.fc, self.fd, self.fr, self._h, *self._zero)
 
     def step(self):
         """One DPD-VV step of eq. 1 (collective)."""
         if self.step_count + 1 >= 2**63:
             raise InputError("the step counter would pass 2**63")
         top = kick_drift(self.u_a, self.v_a, self.fc, self.fd, self.fr, self._h,  # 1, 2
-                         self.dt, self.u_built)
+                         self.dt, self.u_built, *self._zero)
         self.step_count += 1
         self._check_and_rebuild(top)
         self._draw(self.step_count)                    # 3
@@ -480,7 +520,7 @@ class NonlinearIntegrator(Destroyable):
     def pair_geometry(self):
         """(distances r (P,), separations d (P, 3)) of the listed pairs at the current u."""
         self._locals(with_u=True, with_v=False)
-        d = self.c.T + (self.u_l[self.a] - self.u_l[self.b])
+        d = self.c + (self.u_l[self.a] - self.u_l[self.b])
         return np.sqrt((d * d).sum(axis=1)), d
 
     def potential_energy(self, r=None):

@@ -24,7 +24,8 @@ from granmpi.io import write_packing
 from granmpi.log import get_logger
 from granmpi.md import MDConfig, checkpoint_path, run_md
 from granmpi.noise import normal_forces
-from granmpi.nonlinear import ActivePairs, NonlinearIntegrator, contact_forces, kick_drift
+from granmpi.nonlinear import (ActivePairs, NonlinearIntegrator, contact_forces, kick,
+                                kick_drift)
 from granmpi.operators import contact_hessian, damping_operator, destroying
 from granmpi.packing import Packing, make_packing
 
@@ -147,13 +148,15 @@ def test_compiled_loop_and_numpy_twin_are_bitwise_equal(packing):
                                    False, True, np.zeros_like(fc), fd3, full, jit=jit)
                     assert np.array_equal(fd2, fd3) and np.abs(fd2 - fd).max() > 0
             assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
-            assert np.array_equal(out[0][2], out[1][2]) and len(out[0][2]) > 0
+            if damped:  # the pairs in contact are recorded for the damping-only pass
+                assert np.array_equal(out[0][2], out[1][2]) and len(out[0][2]) > 0
             assert (np.abs(out[0][0]).max() > 0) == conservative
             assert (np.abs(out[0][1]).max() > 0) == damped
-        # the separations formed in the loop are the observers' stored c
-        a, b, R, img, box = integ.pairs
-        c = (R[a] - R[b]).T + (-box)[:, None] * img
-        assert np.array_equal(c, integ.c)
+        # each pair's reference separation is R_a - R_b up to whole periods of the box
+        a, b, c = integ.pairs
+        R = gather_rows(COMM, packing.positions)
+        k = (c - (R[integ.gid_a] - R[integ.gid_b])) / packing.box
+        assert np.abs(k - np.rint(k)).max() < 1e-12 and np.abs(c).max() < 1.3
 
 
 def test_kick_drift_compiled_and_twin_bitwise_equal():
@@ -171,6 +174,27 @@ def test_kick_drift_compiled_and_twin_bitwise_equal():
     assert out[0][2][2] and out[1][2][2]
     assert out[0][2][0] == pytest.approx(out[1][2][0], rel=1e-15)
     assert out[0][2][1] == pytest.approx(out[1][2][1], rel=1e-15)
+    vs = []
+    for jit in (True, False):  # DPD-VV's second half-kick
+        v = np.full((50, 3), 0.3)
+        kick(v, fc, fd, fr, 0.0025, jit=jit)
+        vs.append(v)
+    assert np.array_equal(vs[0], vs[1])
+    assert np.array_equal(vs[0], 0.3 + 0.0025 * ((fc + fd) + fr))
+    # terms known to be zero are left out: the same numbers as adding the zeros
+    zero = np.zeros_like(fc)
+    for zero_fd, zero_fr in ((True, False), (False, True), (True, True)):
+        d, r = (zero if zero_fd else fd), (zero if zero_fr else fr)
+        ref = []
+        for flags in ((False, False), (zero_fd, zero_fr)):
+            for jit in (True, False):
+                u, v, w = np.full((50, 3), 0.5), np.full((50, 3), -0.25), np.full((50, 3), 0.3)
+                top = kick_drift(u, v, fc, d, r, 0.0025, 0.005, ub, *flags, jit=jit)
+                kick(w, fc, d, r, 0.0025, *flags, jit=jit)
+                ref.append((u, v, w, top))
+        for u, v, w, top in ref[1:]:
+            assert np.array_equal(u, ref[0][0]) and np.array_equal(v, ref[0][1])
+            assert np.array_equal(w, ref[0][2]) and top == pytest.approx(ref[0][3], rel=1e-15)
     v = np.full((4, 3), np.nan)
     assert not kick_drift(np.zeros((4, 3)), v, *(np.zeros((4, 3)),) * 3, 0.1, 0.1,
                           np.zeros((4, 3)))[2]
