@@ -133,7 +133,20 @@ def run(args):
         return
     linear = {}
     kinds = ("nonlinear",) if args.nonlinear_only else tuple(args.kinds)
-    if not (args.linear_each or args.nonlinear_only):
+    if args.linear_from:
+        # the linear runs already made (one B, rescaled) for this packing, model and dt
+        with open(args.linear_from) as f:
+            for rec in json.load(f):
+                if (rec["N"], rec["seed"], rec["model"], rec.get("dt")) == (
+                        args.n, args.seed, args.model, args.dt):
+                    for kind in KINDS[:2]:
+                        if kind in kinds and kind in rec:
+                            linear[kind] = _rescaled(rec[kind], args.linear_B / rec["B"])
+                            linear[kind].setdefault("rescaled_from_B", rec["B"])
+        if not linear:
+            raise SystemExit(f"{args.linear_from}: no linear run of N = {args.n}, seed "
+                             f"{args.seed}, {args.model} model, dt = {args.dt}")
+    elif not (args.linear_each or args.nonlinear_only):
         linear = {kind: one(kind, args.linear_B) for kind in KINDS[:2] if kind in kinds}
     for B in args.B:
         rec = dict(N=args.n, seed=args.seed, model=args.model, B=B, steps=args.steps,
@@ -141,7 +154,7 @@ def run(args):
         for kind in kinds:
             if kind in linear:
                 rec[kind] = _rescaled(linear[kind], B / args.linear_B)
-                rec[kind]["rescaled_from_B"] = args.linear_B
+                rec[kind].setdefault("rescaled_from_B", args.linear_B)
             else:
                 rec[kind] = one(kind, B)
         records.append(rec)
@@ -369,6 +382,10 @@ def main(argv=None):
     r.add_argument("--kinds", nargs="+", choices=KINDS, default=list(KINDS),
                    help="the runs to make (records of separate invocations are merged by "
                         "report)")
+    r.add_argument("--linear-from", metavar="JSON",
+                   help="take the linear runs of --kinds from this scan output (same N, seed, "
+                        "model and dt; they are linear in B, so rescaled exactly) instead of "
+                        "running them again")
     r.add_argument("--nonlinear-only", action="store_true",
                    help="no linear runs (a dt or length check of the nonlinear one)")
     r.add_argument("--sv-every", type=int, default=200)
