@@ -134,15 +134,9 @@ def run(args):
     linear = {}
     kinds = ("nonlinear",) if args.nonlinear_only else tuple(args.kinds)
     if args.linear_from:
-        # the linear runs already made (one B, rescaled) for this packing, model and dt
         with open(args.linear_from) as f:
-            for rec in json.load(f):
-                if (rec["N"], rec["seed"], rec["model"], rec.get("dt")) == (
-                        args.n, args.seed, args.model, args.dt):
-                    for kind in KINDS[:2]:
-                        if kind in kinds and kind in rec:
-                            linear[kind] = _rescaled(rec[kind], args.linear_B / rec["B"])
-                            linear[kind].setdefault("rescaled_from_B", rec["B"])
+            linear = linear_from(json.load(f), args.n, args.seed, args.model, args.dt, kinds,
+                                 args.linear_B)
         if not linear:
             raise SystemExit(f"{args.linear_from}: no linear run of N = {args.n}, seed "
                              f"{args.seed}, {args.model} model, dt = {args.dt}")
@@ -162,6 +156,19 @@ def run(args):
             with open(args.output + ".tmp", "w") as f:
                 json.dump(records, f, indent=1)
             os.replace(args.output + ".tmp", args.output)
+
+
+def linear_from(records, n, seed, model, dt, kinds, linear_B):
+    """The linear runs of ``kinds`` in a scan's records of this packing, model and dt, as
+    records at ``linear_B`` (exactly rescaled; the last record of each kind wins)."""
+    linear = {}
+    for rec in records:
+        if (rec["N"], rec["seed"], rec["model"], rec.get("dt")) == (n, seed, model, dt):
+            for kind in KINDS[:2]:
+                if kind in kinds and kind in rec:
+                    linear[kind] = _rescaled(rec[kind], linear_B / rec["B"])
+                    linear[kind].setdefault("rescaled_from_B", rec["B"])
+    return linear
 
 
 def _rescaled(rec, factor):

@@ -80,6 +80,22 @@ def test_linear_run_scales_exactly_with_B(files, kind):
                           equal_nan=True), key
 
 
+def test_linear_from_reuses_a_scans_linear_run_at_another_B():
+    scan = _scan_module()
+    run = {"K_low": (2.0, 0.2), "K_mid": (1.0, 0.1), "K_high": (0.5, 0.05),
+           "sv_low": (3.0, 0.3), "kinetic": (1.5, 0.01), "psi": (0.25, 0.01)}
+    recs = [dict(N=64, seed=1, model="normal", B=1e-6, dt=0.1,
+                 unstressed=scan._rescaled(run, 1e-2), stressed=scan._rescaled(run, 1e-2)),
+            dict(N=64, seed=2, model="normal", B=1e-6, dt=0.1, unstressed=run)]
+    got = scan.linear_from(recs, 64, 1, "normal", 0.1, ("unstressed",), 1e-4)
+    assert set(got) == {"unstressed"}  # only the kinds asked for, of this packing
+    for key in ("K_low", "sv_low", "kinetic"):  # quadratic in the noise: back to the run
+        assert got["unstressed"][key][0] == pytest.approx(run[key][0], rel=1e-12)
+        assert got["unstressed"][key][1] == pytest.approx(run[key][1], rel=1e-12)
+    assert got["unstressed"]["psi"] == run["psi"]  # Psi does not scale
+    assert scan.linear_from(recs, 64, 1, "normal", 0.05, ("unstressed",), 1e-4) == {}
+
+
 def test_nonlinear_run_is_not_linear_in_sqrt_B(files):
     folder, src = files
     a = _run(folder, src["unstressed"], "nl_a.h5", 1e-5, "unstressed", "nonlinear")
