@@ -219,7 +219,7 @@ def install_timers(dynamics, integ):
     clock = time.perf_counter
     timers = {"noise": _Timed(dynamics.normal_forces, clock)}
     dynamics.normal_forces = timers["noise"]
-    for name in ("_mean_rows", "_exact_mean"):  # whichever the integrator uses
+    for name in ("row_means", "_mean_rows", "_exact_mean"):  # whichever the integrator uses
         if hasattr(dynamics, name):
             timers["mean"] = _Timed(getattr(dynamics, name), clock)
             setattr(dynamics, name, timers["mean"])
@@ -229,7 +229,7 @@ def install_timers(dynamics, integ):
 
 def remove_timers(dynamics, timers):
     dynamics.normal_forces = timers["noise"].function
-    for name in ("_mean_rows", "_exact_mean"):
+    for name in ("row_means", "_mean_rows", "_exact_mean"):
         if "mean" in timers and hasattr(dynamics, name):
             setattr(dynamics, name, timers["mean"].function)
 
@@ -280,7 +280,7 @@ def prototype_integrators(dynamics, noise):
         def _draw(self, step):
             z = noise.normal_forces(self.seed, step, self._gid)
             if self.remove_mean_force:
-                z -= dynamics._mean_rows(self.comm, z, self.n_total)
+                z -= dynamics.row_means(self.comm, z, self.n_total)
             with self._nfr as out:  # +F^R here
                 np.multiply(z.reshape(-1), self._amplitude, out=out)
 
@@ -395,7 +395,7 @@ def cmd_run(args):
     amplitude, h = math.sqrt(2.0 * B / DT), DT / (2.0 * MASS)
     step_index = itertools.count(1)
 
-    mean_function = getattr(dynamics, "_mean_rows", None) or getattr(dynamics, "_exact_mean")
+    mean_function = getattr(dynamics, "row_means", None) or getattr(dynamics, "_mean_rows")
 
     def write():  # what the integrator does with the numbers (at the time of writing)
         with fr as out:

@@ -98,48 +98,23 @@ The :class:`Integrator` refuses a dt above the limit.
 """
 
 import math
-import numbers
 
 import numpy as np
 from mpi4py import MPI
 from numpy.polynomial import Polynomial
 
-from .errors import ConvergenceError, InputError
+from .errors import ConvergenceError, InputError, check_integer, check_number
 from .log import Progress
 from .noise import normal_forces
+from .parallel import row_means
 from .operators import Destroyable
 
 __all__ = ["Integrator", "stability_limit", "limit_from_spectrum", "mode_stable",
            "mode_stability_limit", "largest_eigenvalue"]
 
-def _number(name, value, positive=True, allow_inf=False):
-    ok = (isinstance(value, numbers.Real) and not isinstance(value, bool)
-          and (math.isfinite(value) or (allow_inf and value == math.inf))
-          and (value > 0 if positive else value >= 0))
-    if not ok:
-        kind = "positive" if positive else "non-negative"
-        raise InputError(f"{name} must be a {kind} finite number, got {value!r}")
-    return float(value)
-
-
-def _integer(name, value, lo, hi):
-    if (not isinstance(value, numbers.Integral) or isinstance(value, bool)
-            or not lo <= int(value) < hi):
-        raise InputError(f"{name} must be an integer in [{lo}, {hi}), got {value!r}")
-    return int(value)
-
-
 def _all(comm, ok):
     """True on every rank if ``ok`` is true on every rank (collective)."""
     return bool(comm.allreduce(int(bool(ok)), op=MPI.MIN))
-
-
-def _mean_rows(comm, z, n_total):
-    """Column means of the rows of z over all ranks (the same on every rank)."""
-    local = np.array([z[:, a].sum() for a in range(z.shape[1])])  # strided pairwise sums
-    total = np.empty_like(local)
-    comm.Allreduce(local, total, op=MPI.SUM)
-    return total / n_total
 
 
 # ---------------------------------------------------------------- stability
@@ -197,12 +172,12 @@ def limit_from_spectrum(mass, lam_max, scale=0.0, hessian_factor=0.0, gamma_max=
     every pair lambda in [0, lam_max], gamma in [scale, scale + gamma_max].
     Returns ``inf`` when nothing limits dt.
     """
-    mass = _number("mass", mass)
-    lam_max = _number("lam_max", lam_max, positive=False)
-    scale = _number("scale", scale, positive=False)
-    hessian_factor = _number("hessian_factor", hessian_factor, positive=False)
+    mass = check_number("mass", mass)
+    lam_max = check_number("lam_max", lam_max, positive=False)
+    scale = check_number("scale", scale, positive=False)
+    hessian_factor = check_number("hessian_factor", hessian_factor, positive=False)
     if gamma_max is not None:
-        gamma_max = _number("gamma_max", gamma_max, positive=False)
+        gamma_max = check_number("gamma_max", gamma_max, positive=False)
         if hessian_factor:
             raise ValueError("give hessian_factor or gamma_max, not both")
     top = scale + (hessian_factor * lam_max if gamma_max is None else gamma_max)
@@ -302,12 +277,12 @@ class Integrator(Destroyable):
     def __init__(self, H, damping, mass, dt, B, seed, gid_offset, n_own,
                  remove_mean_force=None, *, limit=None):
         self.comm = H.getComm().tompi4py()
-        self.mass = _number("mass", mass)
-        self.dt = _number("dt", dt)
-        self.B = _number("B", B, positive=False)
-        self.seed = _integer("seed", seed, 0, 2**64)
-        self.gid_offset = _integer("gid_offset", gid_offset, 0, 2**63)
-        self.n_own = _integer("n_own", n_own, 0, 2**63)
+        self.mass = check_number("mass", mass)
+        self.dt = check_number("dt", dt)
+        self.B = check_number("B", B, positive=False)
+        self.seed = check_integer("seed", seed, 0, 2**64)
+        self.gid_offset = check_integer("gid_offset", gid_offset, 0, 2**63)
+        self.n_own = check_integer("n_own", n_own, 0, 2**63)
         lo, hi = H.getOwnershipRange()
         if not _all(self.comm, lo == 3 * self.gid_offset and hi - lo == 3 * self.n_own):
             raise InputError(
@@ -320,7 +295,7 @@ class Integrator(Destroyable):
             remove_mean_force = damping.scale == 0.0
         self.remove_mean_force = bool(remove_mean_force)
         self.limit = (stability_limit(H, damping, self.mass) if limit is None
-                      else _number("limit", limit, allow_inf=True))
+                      else check_number("limit", limit, allow_inf=True))
         if self.dt > self.limit:
             raise InputError(
                 f"dt = {self.dt:.6g} is above the stability limit {self.limit:.6g} of DPD-VV "
@@ -353,7 +328,7 @@ class Integrator(Destroyable):
         """-F^R of random step index ``step`` into self._nfr."""
         z = normal_forces(self.seed, step, self._gid)
         if self.remove_mean_force:
-            mean = _mean_rows(self.comm, z, self.n_total)
+            mean = row_means(self.comm, z, self.n_total)
             for a in range(3):  # per column: broadcasting a (3,) row over (n, 3) is slower
                 z[:, a] -= mean[a]
         with self._nfr as out:  # written in place; the context marks the Vec changed
@@ -397,7 +372,7 @@ class Integrator(Destroyable):
 
         With a ``logger``, progress lines with rate and time left.
         """
-        n_steps = _integer("n_steps", n_steps, 0, 2**63)
+        n_steps = check_integer("n_steps", n_steps, 0, 2**63)
         progress = Progress(logger, "DPD-VV steps", total=n_steps) if logger else None
         for i in range(n_steps):
             self.step()
@@ -453,7 +428,7 @@ class Integrator(Destroyable):
             raise InputError(f"a state needs finite u and v (and optional f_r, f_d) of 3 n_own "
                              f"= {size} entries on this rank, with the same step and keys on "
                              "every rank; not so")
-        step = _integer("step", state.get("step"), 0, 2**63)
+        step = check_integer("step", state.get("step"), 0, 2**63)
         if self.remove_mean_force:
             for key, what in (("v", "total momentum"), ("f_r", "net random force")):
                 if key in arrays and not self._sums_vanish(arrays[key]):

@@ -27,14 +27,15 @@ try:
 except ImportError:
     numba = None
 
-__all__ = ["JIT", "pair_list", "image_shifts", "separations", "halo_sends", "incidence_csr", "pair_forces", "fire_terms",
+__all__ = ["JIT", "compiled", "pair_list", "image_shifts", "separations", "halo_sends", "incidence_csr", "pair_forces", "fire_terms",
            "column_absmax", "scaled_int_sum", "fire_move", "contact_product"]
 
 #: True when the compiled versions are in use.
 JIT = numba is not None
 
 
-def _compiled(fn):
+def compiled(fn):
+    """fn compiled with numba (cached, no GIL), or None without numba (use the twin)."""
     return numba.njit(cache=True, nogil=True)(fn) if JIT else None
 
 
@@ -56,7 +57,7 @@ def _pair_list_py(xw, gid, n_own, box, cutoff):
     return a[order], b[order]
 
 
-@_compiled
+@compiled
 def _cells(xw, box, cutoff):
     """Cell of each point (cells of side >= cutoff) and the points by cell."""
     n = xw.shape[0]
@@ -83,7 +84,7 @@ def _cells(xw, box, cutoff):
     return nc, cell, start, members
 
 
-@_compiled
+@compiled
 def _neighbour_cells(cell, nc):
     """The distinct cells adjacent to ``cell`` (itself included)."""
     cz = cell % nc[2]
@@ -112,7 +113,7 @@ def _neighbour_cells(cell, nc):
     return out[:m]
 
 
-@_compiled
+@compiled
 def _image(d, side):
     """Minimum image of a difference of two wrapped coordinates."""
     if d > 0.5 * side:
@@ -122,7 +123,7 @@ def _image(d, side):
     return d
 
 
-@_compiled
+@compiled
 def _image_r2(xw, j, x0, x1, x2, box):
     """Squared minimum-image distance from (x0, x1, x2) to wrapped point j."""
     d0 = _image(xw[j, 0] - x0, box[0])
@@ -131,7 +132,7 @@ def _image_r2(xw, j, x0, x1, x2, box):
     return d0 * d0 + d1 * d1 + d2 * d2
 
 
-@_compiled
+@compiled
 def _sort_by_gid(idx, lo, hi, gid):
     """Insertion sort of idx[lo:hi] by gid[idx]: a dozen partners at most."""
     for p in range(lo + 1, hi):
@@ -143,7 +144,7 @@ def _sort_by_gid(idx, lo, hi, gid):
         idx[r + 1] = v
 
 
-@_compiled
+@compiled
 def _pair_list_full(xw, gid, n_own, box, cutoff):
     """Any number of cells: each i visits its distinct neighbour cells."""
     n = xw.shape[0]
@@ -195,7 +196,7 @@ _HALF_SHELL = np.array([(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) f
                         if (dx, dy, dz) > (0, 0, 0)], dtype=np.int64)
 
 
-@_compiled
+@compiled
 def _pair_list_half(xw, gid, n_own, box, cutoff, half_shell):
     """At least 3 cells per side: each unordered pair is visited once."""
     n = xw.shape[0]
@@ -292,7 +293,7 @@ def _image_shifts_py(x, a, b, box):
     return np.ascontiguousarray((-box * np.rint(d / box)).T)
 
 
-@_compiled
+@compiled
 def _image_shifts_jit(x, a, b, box):
     out = np.empty((3, a.shape[0]))
     for p in range(a.shape[0]):
@@ -324,7 +325,7 @@ def _incidence_py(a, b, n_own):
     return indptr, cols[order].astype(np.int64), vals[order]
 
 
-@_compiled
+@compiled
 def _incidence_jit(a, b, n_own):
     n_pairs = a.shape[0]
     indptr = np.zeros(n_own + 1, np.int64)
@@ -391,7 +392,7 @@ def _halo_sends_py(cid, mine, all_cells, owner, ncell, rank, size):
     return send_index, scounts
 
 
-@_compiled
+@compiled
 def _halo_sends_jit(cid, mine, all_cells, owner, ncell, rank, size):
     n_cells = ncell[0] * ncell[1] * ncell[2]
     ptr = np.zeros(n_cells + 1, np.int64)  # owners of each cell, CSR over cells
@@ -472,7 +473,7 @@ def _pair_forces_py(x, a, b, shift_t, Dt, sigma, k):
     return f
 
 
-@_compiled
+@compiled
 def _pair_forces_jit(x, a, b, shift_t, n_own, sigma, k):
     # scattering in pair order adds each particle's pair forces in the order
     # of its partners' global indices, the order of the rows of D^T
@@ -521,7 +522,7 @@ def pair_forces(x, a, b, shift_t, Dt, sigma, k):
 
 # ------------------------------------------------------------ FIRE per step
 
-@_compiled
+@compiled
 def _fire_terms_jit(f, v):
     n = f.shape[0]
     out = np.empty((n, 3))
@@ -539,7 +540,7 @@ def fire_terms(f, v):
     return np.stack([(f * v).sum(axis=1), (v * v).sum(axis=1), (f * f).sum(axis=1)], axis=1)
 
 
-@_compiled
+@compiled
 def _column_absmax_jit(terms):
     out = np.zeros(terms.shape[1])
     for i in range(terms.shape[0]):
@@ -557,7 +558,7 @@ def column_absmax(terms):
     return np.abs(terms).max(axis=0) if terms.shape[0] else np.zeros(terms.shape[1])
 
 
-@_compiled
+@compiled
 def _scaled_int_sum_jit(terms, scale):
     out = np.zeros(terms.shape[1], np.int64)
     for i in range(terms.shape[0]):
@@ -575,7 +576,7 @@ def scaled_int_sum(terms, scale):
     return np.rint(terms * scale).astype(np.int64).sum(axis=0)
 
 
-@_compiled
+@compiled
 def _fire_move_jit(x, v, f, c, mix, keep, beta, dt, x_built):
     worst = 0.0
     for i in range(x.shape[0]):
@@ -640,7 +641,7 @@ def _contact_product_py(indptr, partner, nrm, k, b, x_own, x_ghost, add, rows, o
     out[rows] = s if add is None else add[rows] + s
 
 
-@_compiled
+@compiled
 def _contact_rows_jit(indptr, partner, nrm, k, b, x_own, x_ghost, add, has_add, rows, out):
     n_own = x_own.shape[0]
     transverse = b.shape[0] > 0  # loop-invariant: no measurable cost against two loops

@@ -56,13 +56,12 @@ from petsc4py import PETSc
 
 from . import kernels
 from .decomposition import Halo, wrap
-from .dynamics import _integer, _mean_rows, _number
-from .errors import InputError
+from .errors import InputError, check_integer, check_number
 from .md import MDRun
 from .noise import normal_forces
 from .observables import BlockAverage, Observable, Observers
 from .operators import Destroyable
-from .parallel import allreduce_sum_int, exact_sum, global_max
+from .parallel import allreduce_sum_int, exact_sum, global_max, row_means
 from .params import ETA, MODELS
 
 __all__ = ["NonlinearIntegrator", "NonlinearObservers", "NonlinearRun", "contact_forces",
@@ -208,8 +207,8 @@ def _damping_body(v, a, b, act, nrm, count, n_own, eta_n, eta_t, damped, fd):
 
 
 if kernels.JIT:
-    _damping_body = kernels._compiled(_damping_body)
-_forces_jit = kernels._compiled(_forces_body)
+    _damping_body = kernels.compiled(_damping_body)
+_forces_jit = kernels.compiled(_forces_body)
 
 
 def contact_forces(u, v, pairs, n_own, sigma, k, eta_n, eta_t, conservative, damped, fc, fd,
@@ -281,7 +280,7 @@ def _kick_drift_body(u, v, fc, fd, fr, h, dt, u_built, zero_fd, zero_fr):
     return m2, v2, finite
 
 
-_kick_drift_jit = kernels._compiled(_kick_drift_body)
+_kick_drift_jit = kernels.compiled(_kick_drift_body)
 
 
 def _kick_body(v, fc, fd, fr, h, zero_fd, zero_fr):
@@ -294,7 +293,7 @@ def _kick_body(v, fc, fd, fr, h, zero_fd, zero_fr):
             v[i, x] += h * f
 
 
-_kick_jit = kernels._compiled(_kick_body)
+_kick_jit = kernels.compiled(_kick_body)
 
 
 def kick(v, fc, fd, fr, h, zero_fd=False, zero_fr=False, jit=None):
@@ -343,12 +342,12 @@ class NonlinearIntegrator(Destroyable):
         p = packing
         self.comm = comm = p.comm
         self.packing = p
-        self.mass = _number("mass", p.attrs["mass"])
+        self.mass = check_number("mass", p.attrs["mass"])
         self.k, self.sigma = float(p.attrs["spring_constant"]), float(p.attrs["diameter"])
-        self.dt = _number("dt", dt)
-        self.B = _number("B", B, positive=False)
-        self.seed = _integer("seed", seed, 0, 2**64)
-        self.limit = _number("limit", limit, allow_inf=True)
+        self.dt = check_number("dt", dt)
+        self.B = check_number("B", B, positive=False)
+        self.seed = check_integer("seed", seed, 0, 2**64)
+        self.limit = check_number("limit", limit, allow_inf=True)
         if self.dt > self.limit:
             raise InputError(f"dt = {self.dt:.6g} is above the stability limit {self.limit:.6g} "
                              f"of DPD-VV for the linearisation of this packing with the {model} "
@@ -470,7 +469,7 @@ class NonlinearIntegrator(Destroyable):
             return  # no noise: F^R stays zero (no draw)
         z = normal_forces(self.seed, step, self.gid)
         if self.remove_mean_force:
-            mean = _mean_rows(self.comm, z, self.n_total)
+            mean = row_means(self.comm, z, self.n_total)
             for a in range(3):
                 z[:, a] -= mean[a]
         np.multiply(z, self._amplitude, out=self.fr)
@@ -510,7 +509,7 @@ class NonlinearIntegrator(Destroyable):
             self._build()
 
     def run(self, n_steps, callback=None):
-        for _ in range(_integer("n_steps", n_steps, 0, 2**63)):
+        for _ in range(check_integer("n_steps", n_steps, 0, 2**63)):
             self.step()
             if callback is not None:
                 callback(self.step_count, self.u, self.v)
@@ -558,7 +557,7 @@ class NonlinearIntegrator(Destroyable):
         if not self.comm.allreduce(int(ok), op=MPI.MIN):
             raise InputError(f"a state needs finite u and v of 3 n_own = {size} entries on "
                              "every rank")
-        step = _integer("step", state.get("step"), 0, 2**63)
+        step = check_integer("step", state.get("step"), 0, 2**63)
         if self.remove_mean_force:
             rows = arrays["v"].reshape(-1, 3)
             total = np.array(self.comm.allreduce(rows.sum(axis=0)))

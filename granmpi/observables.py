@@ -50,13 +50,12 @@ every rank one result (Open MPI and MPICH do; the standard does not require it).
 """
 
 import math
-import numbers
 
 import numpy as np
 from mpi4py import MPI
 
 from . import params
-from .errors import InputError
+from .errors import InputError, check_integer, check_number
 from .operators import Destroyable, compatibility_matrix, contact_geometry, contact_laplacian
 from .parallel import allreduce_sum_int, exact_sum, global_max
 
@@ -74,19 +73,6 @@ _CHUNK = 512              # wave vectors per product, at most
 LEVELS = 48               # BlockAverage levels: series of up to 2**48 samples
 MIN_BLOCKS = 16           # ... each usable with at least this many blocks
 SELF_CONSISTENT = 8.0     # ... and chosen only with blocks this many times their tau
-
-
-def _positive(name, value):
-    if not (isinstance(value, numbers.Real) and not isinstance(value, bool)
-            and math.isfinite(value) and value > 0):
-        raise InputError(f"{name} must be a positive finite number, got {value!r}")
-    return float(value)
-
-
-def _integer(name, value, lo):
-    if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < lo:
-        raise InputError(f"{name} must be an integer >= {lo}, got {value!r}")
-    return int(value)
 
 
 def _rows(v):
@@ -133,7 +119,7 @@ class BlockAverage:
 
     def __init__(self, shape, levels=LEVELS):
         self.shape = tuple(int(s) for s in np.atleast_1d(np.asarray(shape, dtype=np.int64)))
-        self.levels = _integer("levels", levels, 2)
+        self.levels = check_integer("levels", levels, 2)
         full = (self.levels,) + self.shape
         self._n = 0
         self._shift = np.zeros(self.shape)
@@ -280,7 +266,7 @@ class ModeProjection:
     def __init__(self, comm, vectors, mass):
         self.comm = comm
         self.vectors = np.ascontiguousarray(vectors, dtype=np.float64)
-        self.mass = _positive("mass", mass)
+        self.mass = check_number("mass", mass)
         shapes = comm.allgather(self.vectors.shape)
         if any(len(s) != 2 for s in shapes) or len({s[0] for s in shapes}) != 1:
             raise InputError(f"vectors must be (K, 3 n_own) with the same K on every rank, got {shapes}")
@@ -400,9 +386,9 @@ class WaveVectors:
         if self.box.shape != (3,) or not np.all(np.isfinite(self.box) & (self.box > 0)):
             raise InputError(f"box must be three positive finite sides, got {box!r}")
         step = 2.0 * np.pi / self.box
-        q_max = _positive("q_max", q_max)
-        shells = _integer("shells", shells, 0)
-        per_bin = _integer("per_bin", per_bin, 1)
+        q_max = check_number("q_max", q_max)
+        shells = check_integer("shells", shells, 0)
+        per_bin = check_integer("per_bin", per_bin, 1)
         if q_max * (1 + _Q_TOL) < step.min():
             raise InputError(f"q_max = {q_max!r} is below the smallest |q| = 2 pi / {self.box.max():.6g}"
                              f" = {step.min():.6g} of this box")
@@ -440,7 +426,7 @@ class VelocityStructure:
     """
 
     def __init__(self, comm, positions, box, waves, n_total):
-        self.comm, self.n_total = comm, _integer("n_total", n_total, 1)
+        self.comm, self.n_total = comm, check_integer("n_total", n_total, 1)
         x = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
         if not np.array_equal(np.asarray(box, dtype=np.float64), waves.box):
             raise InputError(f"the box {box!r} is not the box of the wave vectors {waves.box!r}")

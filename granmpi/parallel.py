@@ -18,7 +18,7 @@ from mpi4py import MPI
 
 from . import kernels
 
-__all__ = ["exact_sum", "global_max", "allreduce_sum_int", "exscan_int", "abort_on_error",
+__all__ = ["exact_sum", "global_max", "row_means", "allreduce_sum_int", "exscan_int", "abort_on_error",
            "inject_fault"]
 
 # Bits of headroom kept free so that adding up to 2**_HEADROOM terms never
@@ -61,6 +61,15 @@ def exact_sum(comm, terms, return_max=False):
     result = np.ldexp(total.astype(np.float64), -exps)
     result[~np.isfinite(gmax)] = np.nan
     return (result, gmax) if return_max else result
+
+
+def row_means(comm, z, n_total):
+    """Column means of the rows of z (n_local, k) over all ranks (the same on every rank;
+    plain sums, so rounding depends on the split: the mean removal of the random force)."""
+    local = np.array([z[:, a].sum() for a in range(z.shape[1])])  # strided pairwise sums
+    total = np.empty_like(local)
+    comm.Allreduce(local, total, op=MPI.SUM)
+    return total / n_total
 
 
 def allreduce_sum_int(comm, value):
