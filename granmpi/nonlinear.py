@@ -258,15 +258,21 @@ def _kick_drift_py(u, v, fc, fd, fr, h, dt, u_built, zero_fd, zero_fr):
     return m2, v2, bool(np.all(np.isfinite(v)))
 
 
+def _force_body(fc, fd, fr, i, x, zero_fd, zero_fr):
+    """fc + fd + fr at (i, x), the order of :func:`_total`."""
+    if zero_fd:
+        return fc[i, x] if zero_fr else fc[i, x] + fr[i, x]
+    return fc[i, x] + fd[i, x] if zero_fr else (fc[i, x] + fd[i, x]) + fr[i, x]
+
+
+_force_jit = kernels.compiled(_force_body)
+
+
 def _kick_drift_body(u, v, fc, fd, fr, h, dt, u_built, zero_fd, zero_fr):
     m2, v2, finite = 0.0, 0.0, True
     for i in range(u.shape[0]):
         for x in range(3):
-            if zero_fd:
-                f = fc[i, x] if zero_fr else fc[i, x] + fr[i, x]
-            else:
-                f = fc[i, x] + fd[i, x] if zero_fr else (fc[i, x] + fd[i, x]) + fr[i, x]
-            v[i, x] += h * f
+            v[i, x] += h * _force_jit(fc, fd, fr, i, x, zero_fd, zero_fr)
             u[i, x] += dt * v[i, x]
         w = v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1] + v[i, 2] * v[i, 2]
         if not np.isfinite(w):
@@ -286,11 +292,7 @@ _kick_drift_jit = kernels.compiled(_kick_drift_body)
 def _kick_body(v, fc, fd, fr, h, zero_fd, zero_fr):
     for i in range(v.shape[0]):
         for x in range(3):
-            if zero_fd:
-                f = fc[i, x] if zero_fr else fc[i, x] + fr[i, x]
-            else:
-                f = fc[i, x] + fd[i, x] if zero_fr else (fc[i, x] + fd[i, x]) + fr[i, x]
-            v[i, x] += h * f
+            v[i, x] += h * _force_jit(fc, fd, fr, i, x, zero_fd, zero_fr)
 
 
 _kick_jit = kernels.compiled(_kick_body)
