@@ -1,10 +1,13 @@
-"""One rank-aware logger: INFO on rank 0, WARNING and above on the others."""
+"""One rank-aware logger (INFO on rank 0, WARNING and above on the others), progress lines
+and up-front estimates of a stage's wall time from its work count."""
 
 import logging
 import sys
 import time
 
-__all__ = ["get_logger", "Progress", "WarningRecorder"]
+__all__ = ["get_logger", "Progress", "Estimate", "WarningRecorder", "LONG_SECONDS"]
+
+LONG_SECONDS = 30.0  # an estimate above this is logged as a long stage
 
 
 class _StderrHandler(logging.StreamHandler):
@@ -58,6 +61,48 @@ class Progress:
     @property
     def elapsed(self):
         return time.perf_counter() - self.start
+
+
+def seconds_text(seconds):
+    """A duration for a log line: whole seconds from 10 s, two digits below."""
+    return f"{seconds:.0f}" if seconds >= 10 else f"{seconds:.2g}"
+
+
+class Estimate:
+    """The wall time of a stage from its work count: units left times one unit's cost.
+
+    ``start()`` before a unit, ``first_done(left)`` after it: logs (on rank 0,
+    through ``logger``) ``LABEL: N units, one took T s: about E s more`` as an
+    INFO line, marked as a long stage above ``LONG_SECONDS``; ``seconds``
+    holds E. The unit's cost is the maximum over ranks (one allreduce, so
+    every rank calls ``first_done``); with ``timed`` units between ``start``
+    and ``first_done``, their mean. A ``note`` (where the count N comes from,
+    when it is itself an estimate) follows the units in parentheses; with
+    ``bound`` N is an upper limit, and the line says ``at most E s more``.
+    """
+
+    def __init__(self, comm, logger, label, unit, note=None, bound=False):
+        self.comm, self.logger, self.label, self.unit = comm, logger, label, unit
+        self.note, self.bound = note, bound
+        self.seconds = None
+        self._t0 = None
+
+    def start(self):
+        self._t0 = time.perf_counter()
+
+    def first_done(self, left, total=None, timed=1):
+        from mpi4py import MPI
+
+        first = self.comm.allreduce(time.perf_counter() - self._t0, op=MPI.MAX) / timed
+        self.seconds = first * max(int(left), 0)
+        if self.logger is not None:
+            long = " (a long stage)" if self.seconds > LONG_SECONDS and not self.bound else ""
+            note = f" ({self.note})" if self.note else ""
+            self.logger.info("%s: %d %s%s, one took %.3g s: %s %s s more%s",
+                             self.label, total if total is not None else left + 1, self.unit,
+                             note, first, "at most" if self.bound else "about",
+                             seconds_text(self.seconds), long)
+        return self.seconds
 
 
 class WarningRecorder(logging.Handler):

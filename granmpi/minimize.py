@@ -17,11 +17,22 @@ from . import kernels
 from .contacts import PairList
 from .decomposition import Halo, wrap
 from .errors import ConvergenceError
-from .log import Progress
+from .log import Estimate, Progress
 from .parallel import exact_sum, global_max
 import time
 
-__all__ = ["FireParameters", "FireResult", "fire", "LocalForces"]
+__all__ = ["FireParameters", "FireResult", "fire", "LocalForces", "expected_iterations"]
+
+# FIRE iterations from random positions to ftol 1e-13 grow about as N^(1/3): measured
+# 4000 to 6461 at N = 8000, 8273 at 64000 (docs/benchmarks/packing.md), 19934 at 512000
+# (packing-512000.md); 250 N^(1/3) gives 5000, 10000 and 20000
+ITERATIONS_PER_CUBE_ROOT = 250.0
+TIMED = (100, 300)  # the iterations whose mean cost the estimate uses (past the early rebuilds)
+
+
+def expected_iterations(n):
+    """The FIRE iteration count a packing of ``n`` spheres from random positions expects."""
+    return int(round(ITERATIONS_PER_CUBE_ROOT * float(n) ** (1.0 / 3.0)))
 
 
 @dataclass(frozen=True)
@@ -108,12 +119,16 @@ class LocalForces:
 
 
 def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=1_000_000,
-         params=FireParameters(), logger=None):
+         params=FireParameters(), logger=None, expected=None):
     """Minimise the energy until the largest force on any particle is below ``ftol``.
 
     ``gid`` and ``x`` are this rank's global indices and positions. Returns a
     :class:`FireResult` with the wrapped positions at the minimum. Raises
     :class:`ConvergenceError` if ``max_iter`` steps do not reach ``ftol``.
+    With a ``logger`` and an ``expected`` iteration count (the same on every
+    rank), the mean cost of iterations ``TIMED`` times the iterations left is
+    logged as an estimate of the minimisation's wall time (timing only: the
+    trajectory is the same with or without it).
     """
     forces = LocalForces(comm, gid, x, box, sigma, k, params.skin)
     x = forces.x_built.copy()
@@ -123,12 +138,23 @@ def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=1_000_000
     dt_max, dt_min = params.dt_max * np.sqrt(mass / k), params.dt_min * np.sqrt(mass / k)
     start = time.perf_counter()
     progress = Progress(logger, "FIRE iteration") if logger else None
+    estimate = None
+    if logger and expected:
+        other = f"; this ftol is {ftol:g}" if ftol != 1e-13 else ""
+        estimate = Estimate(comm, logger, "FIRE", "iterations",
+                            f"an estimate: {ITERATIONS_PER_CUBE_ROOT:g} N^(1/3), measured at "
+                            f"ftol 1e-13{other}")
     fmax = np.inf
     for it in range(max_iter + 1):
         (p, vnorm2, fnorm2), gmax = exact_sum(comm, kernels.fire_terms(f, v), return_max=True)
         fmax = np.sqrt(gmax[2])
         if fmax < ftol:
             break
+        if estimate and it == TIMED[0]:
+            estimate.start()
+        elif estimate and it == TIMED[1]:
+            estimate.first_done(max(expected, it) - it, max(expected, it),
+                                timed=TIMED[1] - TIMED[0])
         if it == max_iter:
             raise ConvergenceError(
                 f"FIRE did not reach --ftol {ftol:g} in {max_iter} iterations "

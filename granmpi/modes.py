@@ -46,7 +46,19 @@ prefix ``granmpi_`` so ``-granmpi_eps_type``,
 recomputed for every returned pair. A Hessian with more zero modes than the
 translations (rattlers left in, a floppy cluster) is an error, not a list of
 soft modes.
+
+With a ``logger``, each method logs an estimate of its wall time early, from
+its own work count (timing only; the results are the same without it): the
+factorisation or preconditioner set-up is timed, then the first iteration
+(a block LOBPCG iteration, a Krylov-Schur restart, a SLEPc LOBPCG or Davidson
+iteration) times the iterations the method is expected to take
+(``EXPECTED_ITERATIONS``, measured in ``docs/benchmarks/modes-methods-*.md``;
+for SLEPc's ``lobpcg`` and ``davidson``, with no measured count, their
+iteration limit: an upper bound, logged as ``at most``); ``dense`` from n^3
+at a measured rate.
 """
+
+import time
 
 from dataclasses import dataclass, field
 
@@ -55,6 +67,7 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from .errors import ConvergenceError, GranmpiError, InputError
+from .log import Estimate, seconds_text
 from .params import MODE_METHODS as METHODS
 from .params import config
 
@@ -70,6 +83,10 @@ BLOCK_GUARD, BLOCK_GUARD_MIN = 0.2, 8  # block size: nev + max(8, 0.2 nev) colum
 BLOCK_MAX_IT = 500
 REDUNDANT_FACTOR = True  # sinvert-block on several ranks: every rank factors the whole matrix
 INNER_RTOL = 1e-12      # CG tolerance of the sinvert-cg solves (residuals ~ 1e-11 at tol 1e-10)
+# iterations each method takes, for the up-front estimate (nev 50, N = 16000 and 64000:
+# sinvert-block 24 and 21, lobpcg-amg 61, sinvert 3 Krylov-Schur restarts)
+EXPECTED_ITERATIONS = {"sinvert-block": 25, "lobpcg-amg": 60, "sinvert": 3, "sinvert-cg": 3}
+DENSE_SECONDS_PER_N3 = 0.3e-9  # numpy eigh, one core here: 0.20 to 0.31 ns x n^3, n = 1500..4500
 
 
 @config
@@ -130,12 +147,13 @@ def _zero_threshold(H, zero_tol):
 
 
 def lowest_modes(comm, H, nev, method="auto", tol=None, max_it=None, zero_tol=1e-9,
-                 keep_vectors=True, positions=None, box=None):
+                 keep_vectors=True, positions=None, box=None, logger=None):
     """The ``nev`` lowest non-translation eigenpairs of the symmetric H (collective).
 
     ``nev`` may be ``"all"`` with the dense method. Raises :class:`FloppyError`
     for extra zero modes, and :class:`ConvergenceError` (carrying the converged
     :class:`Modes` as ``exc.modes``) when fewer than ``nev`` pairs converge.
+    With a ``logger`` (on every rank or on none) the wall time is estimated early.
     """
     n_dofs = H.getSize()[0]
     if method not in METHODS:
@@ -152,11 +170,13 @@ def lowest_modes(comm, H, nev, method="auto", tol=None, max_it=None, zero_tol=1e
     if tol is None:
         tol = default_tol(method)
     if method == "dense":
+        if logger:
+            _dense_estimate(comm, logger, n_dofs)
         modes = _dense(comm, H, nev, threshold)
     elif method in BLOCK_METHODS:
-        modes = _block(comm, H, nev, method, tol, max_it, threshold, positions, box)
+        modes = _block(comm, H, nev, method, tol, max_it, threshold, positions, box, logger)
     else:
-        modes = _slepc(comm, H, nev, method, tol, max_it, threshold)
+        modes = _slepc(comm, H, nev, method, tol, max_it, threshold, logger)
     modes.residuals = _residuals(H, modes.eigenvalues, modes.vectors)
     modes.settings.update(zero_threshold=threshold, n_requested=int(nev))
     if not keep_vectors:
@@ -170,6 +190,50 @@ def lowest_modes(comm, H, nev, method="auto", tol=None, max_it=None, zero_tol=1e
         exc.modes = modes
         raise exc
     return modes
+
+
+class _IterationEstimate:
+    """The up-front estimate of an iterative method: set-up time, then its first iteration.
+
+    ``setup()`` before and ``ready()`` after the factorisation or preconditioner
+    set-up; ``iteration(it)`` at the end of iteration ``it`` (0: the start), on
+    every rank: iteration 1's cost times the iterations expected after it is logged.
+    """
+
+    def __init__(self, comm, logger, method, limit):
+        self.comm, self.logger, self.method = comm, logger, method
+        self.expected = EXPECTED_ITERATIONS.get(method)
+        self.bound = self.expected is None
+        self.note = "as measured" if self.expected else \
+            "the limit: no measured count for this method"
+        if self.bound:
+            self.expected = int(limit)
+        self.unit = "Krylov-Schur restarts" if method in ("sinvert", "sinvert-cg") else \
+            "iterations"
+        self.estimate = None
+
+    def setup(self):
+        self._t0 = time.perf_counter()
+
+    def ready(self):
+        what = "factorisation" if self.method in ("sinvert-block", "sinvert") else "set-up"
+        took = self.comm.allreduce(time.perf_counter() - self._t0, op=MPI.MAX)
+        self.estimate = Estimate(self.comm, self.logger, f"modes ({self.method}, {what} "
+                                 f"{took:.3g} s)", self.unit, self.note, self.bound)
+
+    def iteration(self, it):
+        if it == 0:
+            self.estimate.start()
+        elif it == 1:
+            self.estimate.first_done(max(self.expected - 1, 0), self.expected)
+
+
+def _dense_estimate(comm, logger, n):
+    """The dense path's estimate: n^3 at the measured eigh rate (nothing is timed)."""
+    seconds = DENSE_SECONDS_PER_N3 * float(n) ** 3
+    logger.info("modes (dense): 1 LAPACK eigh of order %d (an estimate from n^3 at %.2g ns, "
+                "measured on one core), one takes about %s s", n, DENSE_SECONDS_PER_N3 * 1e9,
+                seconds_text(seconds))
 
 
 def default_tol(method):
@@ -195,7 +259,7 @@ def _from_dense(mat):
     return np.array(mat.getDenseArray(), order="C", copy=True)
 
 
-def _block(comm, H, nev, method, tol, max_it, threshold, positions, box):
+def _block(comm, H, nev, method, tol, max_it, threshold, positions, box, logger=None):
     from .lobpcg import lobpcg
     from .operators import translation_vectors
     from .planewaves import plane_wave_block
@@ -225,7 +289,11 @@ def _block(comm, H, nev, method, tol, max_it, threshold, positions, box):
     redundant = method == "sinvert-block" and comm.Get_size() > 1 and REDUNDANT_FACTOR
     ksp = PETSc.KSP().create(PETSc.COMM_SELF if redundant else comm)
     gathered = None
+    max_it = max_it if max_it else BLOCK_MAX_IT
+    timer = _IterationEstimate(comm, logger, method, max_it) if logger else None
     try:
+        if timer:
+            timer.setup()
         ksp.setOptionsPrefix(PREFIX + "st_")
         if redundant:
             gathered = _gather_matrix(comm, shifted)
@@ -241,6 +309,8 @@ def _block(comm, H, nev, method, tol, max_it, threshold, positions, box):
             pc.setType(PETSc.PC.Type.GAMG)
         ksp.setFromOptions()
         ksp.setUp()
+        if timer:
+            timer.ready()
         factored = pc.getType() in ("cholesky", "lu")
         solve = pc.getFactorMatrix().matSolve if factored else pc.matApply
         if redundant:
@@ -268,9 +338,9 @@ def _block(comm, H, nev, method, tol, max_it, threshold, positions, box):
             y.destroy()
             return out
 
-        max_it = max_it if max_it else BLOCK_MAX_IT
+        monitor = (lambda it, *_: timer.iteration(it)) if timer else None
         result = lobpcg(comm, apply_h, apply_t, start, nev, tol, max_it, constraints=constraints,
-                        block=block)
+                        block=block, monitor=monitor)
         settings = dict(eps_type="granmpi-lobpcg", st_type="sinvert" if factored else "precond",
                         factor="redundant (every rank factors the whole matrix and solves a "
                                "share of the block's columns)" if redundant else "distributed",
@@ -429,7 +499,7 @@ def _configure(eps, method, nev, tol, max_it, threshold):
     eps.setTolerances(tol, max_it if max_it else default_it)
 
 
-def _slepc(comm, H, nev, method, tol, max_it, threshold):
+def _slepc(comm, H, nev, method, tol, max_it, threshold, logger=None):
     from slepc4py import SLEPc
 
     from .operators import translation_vectors
@@ -443,6 +513,13 @@ def _slepc(comm, H, nev, method, tol, max_it, threshold):
         _configure(eps, method, nev, tol, max_it, threshold)
         eps.setDeflationSpace(translations)
         eps.setFromOptions()
+        if logger:  # the set-up (factorisation) timed apart; solve() would do it first
+            timer = _IterationEstimate(comm, logger, method, eps.getTolerances()[1])
+            timer.setup()
+            eps.setUp()
+            timer.ready()
+            timer.iteration(0)
+            eps.setMonitor(lambda eps, its, *_: timer.iteration(its))
         eps.solve()
         st = eps.getST()
         settings = dict(eps_type=eps.getType(), st_type=st.getType(),

@@ -19,7 +19,7 @@ import numpy as np
 from .contacts import PairList
 from .decomposition import Halo, max_ranks, ownership_range, reorder, sfc_order, wrap
 from .errors import InputError
-from .minimize import FireParameters, fire
+from .minimize import FireParameters, expected_iterations, fire
 from .parallel import allreduce_sum_int, exact_sum, exscan_int, global_max
 from .params import config
 from .structure import q6_global
@@ -168,8 +168,11 @@ def _minimise_and_prune(comm, gid, x, box, n_initial, ftol, min_contacts, diamet
     iterations, seconds, n = 0, 0.0, n_initial
     while True:
         if relax:
+            # the first minimisation starts far from a minimum: its cost is estimated up
+            # front; the re-minimisations after rattler removal start next to one
+            expected = expected_iterations(n) if iterations == 0 else None
             result = fire(comm, gid, x, box, ftol, diameter, spring_constant, mass,
-                          max_iter, fire_params, logger)
+                          max_iter, fire_params, logger, expected)
             x, iterations, seconds = result.x, iterations + result.iterations, seconds + result.seconds
             if logger:
                 logger.info("FIRE: %d particles, %d iterations, largest force %.3e, %.1f s",

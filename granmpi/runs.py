@@ -19,8 +19,8 @@ sampling) driven by :class:`Run`:
 - early in the loop it logs an estimate of the loop's wall time from its
   own work count: the ticks left times the measured cost of the second tick
   (the first may hold one-off costs: compilation, preconditioner set-up),
-  through :class:`Estimate`, which other long stages use too (the expected
-  S_v solves of ``granmpi sample``);
+  through :class:`~granmpi.log.Estimate`, which other long stages use too
+  (the expected S_v solves of ``granmpi sample``, FIRE, the eigensolvers);
 - :func:`datasets`, :func:`read_data` and :func:`put_rows` are the
   checkpoint helpers (every dataset name under a group; the replicated
   datasets under a prefix; a collective write of this rank's slab).
@@ -41,15 +41,12 @@ import time
 import numpy as np
 from mpi4py import MPI
 
-from .log import Progress, WarningRecorder
+from .log import LONG_SECONDS, Estimate, Progress, WarningRecorder  # noqa: F401 (re-exported)
 from .operators import Destroyable
 from .parallel import inject_fault
 
 __all__ = ["Signals", "Run", "Estimate", "datasets", "read_data",
            "put_rows", "remove_checkpoint", "LONG_SECONDS"]
-
-LONG_SECONDS = 30.0  # an estimate above this is logged as a long stage
-
 
 class Signals:
     """Remember SIGTERM/SIGUSR1 instead of dying; restore the old handlers on exit."""
@@ -72,35 +69,6 @@ class Signals:
     def __exit__(self, *exc):
         for sig, old in self._old.items():
             signal.signal(sig, old)
-
-
-class Estimate:
-    """The wall time of a stage from its work count: units left times one unit's cost.
-
-    ``start()`` before a unit, ``first_done(left)`` after it: logs (on rank 0,
-    through ``logger``) ``LABEL: N units, one took T s: about E s more`` as an
-    INFO line, marked as a long stage above ``LONG_SECONDS``; ``seconds``
-    holds E. The unit's cost is the maximum over ranks (one allreduce, so
-    every rank calls ``first_done``).
-    """
-
-    def __init__(self, comm, logger, label, unit):
-        self.comm, self.logger, self.label, self.unit = comm, logger, label, unit
-        self.seconds = None
-        self._t0 = None
-
-    def start(self):
-        self._t0 = time.perf_counter()
-
-    def first_done(self, left, total=None):
-        first = self.comm.allreduce(time.perf_counter() - self._t0, op=MPI.MAX)
-        self.seconds = first * max(int(left), 0)
-        if self.logger is not None:
-            long = " (a long stage)" if self.seconds > LONG_SECONDS else ""
-            self.logger.info("%s: %d %s, one took %.3g s: about %.0f s more%s",
-                             self.label, total if total is not None else left + 1, self.unit,
-                             first, self.seconds, long)
-        return self.seconds
 
 
 def remove_checkpoint(comm, path):

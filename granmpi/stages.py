@@ -137,7 +137,8 @@ def modes(comm, path, config, logger, force=False, command=None):
         try:
             found = lowest_modes(comm, H, config.nev, method=config.method, tol=config.tol,
                                  max_it=config.max_it, keep_vectors=config.store_vectors,
-                                 positions=packing.positions, box=packing.box)
+                                 positions=packing.positions, box=packing.box,
+                                 logger=logger)
         except ConvergenceError as exc:
             if not hasattr(exc, "modes"):
                 raise

@@ -222,3 +222,45 @@ def test_near_jamming_block_methods_against_lapack(comm, phi):
             assert np.all(modes.residuals <= 1e-9 * modes.eigenvalues * (1 + 1e-6))
     finally:
         H.destroy()
+
+
+@pytest.mark.parametrize("method", ["sinvert-block", "lobpcg-amg", "sinvert", "lobpcg",
+                                    "dense"])
+def test_an_estimate_is_logged_early_and_changes_nothing(comm, system, method):
+    """With a logger each method logs its wall-time estimate (set-up timed, then the first
+    iteration times the expected count) before it finishes; the eigenpairs are bitwise
+    those computed without one (for sinvert on several ranks, where MUMPS itself is not
+    bitwise reproducible from one run to the next, as close as two runs without one)."""
+    import re
+
+    from granmpi.log import get_logger
+
+    from loglines import LogLines
+
+    p, H, _ = system
+    logger = get_logger(comm)
+    where = dict(positions=p.positions, box=p.box)
+    plain = lowest_modes(comm, H, NEV, method=method, **where)
+    with LogLines(logger) as lines:
+        logged = lowest_modes(comm, H, NEV, method=method, logger=logger, **where)
+    if method == "sinvert" and comm.size > 1:
+        again = lowest_modes(comm, H, NEV, method=method, **where).eigenvalues
+        spread = np.abs(again - plain.eigenvalues).max()
+        assert np.abs(logged.eigenvalues - plain.eigenvalues).max() <= max(4 * spread, 1e-14)
+    else:
+        assert np.array_equal(logged.eigenvalues, plain.eigenvalues)
+        assert np.array_equal(logged.vectors, plain.vectors)
+    if comm.rank == 0:
+        said = [m for m in lines.lines if m.startswith(f"modes ({method}")]
+        assert len(said) == 1, lines.lines
+        if method == "dense":
+            seconds = re.search(r"one takes about (\S+) s", said[0]).group(1)
+            assert f"order {3 * p.n}" in said[0] and float(seconds) >= 0
+            return
+        took, word, more = re.search(r"one took (\S+) s: (about|at most) (\S+) s more",
+                                     said[0]).groups()
+        assert float(took) > 0 and float(more) > 0
+        assert word == ("at most" if method == "lobpcg" else "about")
+        count = int(re.search(r": (\d+) ", said[0]).group(1))
+        assert count == {"sinvert-block": 25, "lobpcg-amg": 60, "sinvert": 3,
+                         "lobpcg": 20000}[method]

@@ -122,3 +122,36 @@ def test_rattlers_removed_near_jamming(comm):
     x = gather_rows(comm, p.positions)
     f, _ = brute_force(x, p.box)
     assert np.sqrt((f * f).sum(axis=1)).max() < FTOL * 1.05
+
+
+def test_fire_estimates_its_wall_time_up_front_and_the_packing_is_unchanged(comm, small):
+    """The estimate (FIRE's expected iterations times the measured cost of iterations
+    TIMED) is logged once, before the minimisation ends, and changes nothing: the packing
+    is bitwise the one made without a logger (the ``small`` fixture)."""
+    from granmpi.log import get_logger
+    from granmpi.minimize import TIMED, expected_iterations
+
+    from loglines import LogLines
+
+    logger = get_logger(comm)
+    with LogLines(logger) as lines:
+        again = make_packing(comm, 400, 0.74, seed=5, ftol=FTOL, logger=logger)
+    assert np.array_equal(gather_rows(comm, again.positions), gather_rows(comm, small.positions))
+    assert np.array_equal(_all_contacts(again), _all_contacts(small))
+    assert {k: v for k, v in again.attrs.items() if k != "minimization_seconds"} == \
+        {k: v for k, v in small.attrs.items() if k != "minimization_seconds"}
+    iterations = small.attrs["minimization_iterations"]
+    assert iterations > TIMED[1]  # so the estimate is due
+    # the law against this packing's own count (measured at N = 8000 to 512000)
+    assert 0.5 < iterations / expected_iterations(400) < 2.0, iterations
+    if comm.rank == 0:
+        import re
+
+        said = [i for i, m in enumerate(lines.lines) if m.startswith(
+            f"FIRE: {expected_iterations(400)} iterations (an estimate")]
+        assert len(said) == 1, lines.lines
+        done = [i for i, m in enumerate(lines.lines) if m.startswith("FIRE: 400 particles")]
+        assert said[0] < done[0]  # up front
+        took, more = re.search(r"one took (\S+) s: about (\S+) s more",
+                               lines.lines[said[0]]).groups()
+        assert float(took) > 0 and float(more) >= 0

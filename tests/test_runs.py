@@ -131,6 +131,15 @@ def test_the_loop_logs_an_estimate_from_its_work_count():
     est.start()
     time.sleep(0.01)
     assert est.first_done(99) >= 0.99 and est.seconds < 99 * 5.0
+    # several units timed at once: their mean; an upper bound says so
+    est = Estimate(COMM, LOG, "y", "units", note="the limit", bound=True)
+    with LogLines(LOG) as lines:
+        est.start()
+        time.sleep(0.05)
+        assert 0.0999 <= est.first_done(10, 12, timed=5) < 0.45  # 10 x 0.05 s / 5 (not / 1)
+    if COMM.Get_rank() == 0:
+        assert lines.lines[0].startswith("y: 12 units (the limit), one took ")
+        assert " s: at most " in lines.lines[0] and "long stage" not in lines.lines[0]
 
 
 def test_datasets_and_read_data(tmp_path):
