@@ -225,6 +225,23 @@ def _run_export(args, comm, logger):
     return 0
 
 
+def _add_consolidate(sub):
+    _subcommand(sub, "consolidate", _run_consolidate,
+                "fold a file's generation files into it (one self-contained file)",
+                "Rewrite FILE as one self-contained HDF5 file with every dataset it links "
+                "to in its generation files FILE.grp-* (a temporary and a rename: a kill "
+                "leaves FILE as it was), then remove those generation files and the stale "
+                "ones of killed writers; a generation file that another file in the folder "
+                "links to is kept. Runs on rank 0 (docs/schema.md).")
+
+
+def _run_consolidate(args, comm, logger):
+    from .stages import consolidate
+
+    consolidate(comm, args.file, logger, prune=args.prune, dry_run=args.dry_run)
+    return EXIT_OK
+
+
 def build_parser():
     parser = argparse.ArgumentParser(
         prog="granmpi",
@@ -240,6 +257,7 @@ def build_parser():
     _add_run(sub)
     _add_jobs(sub)
     _add_export(sub)
+    _add_consolidate(sub)
     return parser
 
 

@@ -39,7 +39,7 @@ import h5py  # noqa: E402  (after granmpi set H5PY_ALWAYS_USE_MPI)
 
 from .schema import (GENERATION_MARK, SCHEMA, SCHEMA_VERSION, check_checkpoint_file,  # noqa: F401
                      check_schema, check_snapshot_file, checkpoint_attrs, open_result,
-                     snapshot_attrs)
+                     remove_stale_temporaries, snapshot_attrs)
 
 __all__ = ["SCHEMA", "SCHEMA_VERSION", "provenance", "check_output_path", "atomic_h5",
            "write_packing", "read_packing", "open_result", "check_group_free", "write_modes",
@@ -126,7 +126,7 @@ def atomic_h5(comm, path, update=False):
     """
     tmp = generation = None
     if comm.Get_rank() == 0:
-        _remove_stale_temporaries(path)
+        remove_stale_temporaries(path)
         tmp = f"{path}.tmp-{socket.gethostname()}-{os.getpid()}"
         if update:
             generation = _keep_generation(path)
@@ -188,30 +188,6 @@ def _mirror(old, new, target):
             _mirror(old[name], new.create_group(name), target)
         else:
             new[name] = h5py.ExternalLink(target, old[name].name)
-
-
-def _remove_stale_temporaries(path):
-    """Delete ``path.tmp-HOST-PID`` files left by killed writers on this host.
-
-    Only this host's files whose process is gone: a temporary of a writer on
-    another node (shared file system) or of a live process is left alone.
-    """
-    host = socket.gethostname()
-    prefix = f"{os.path.basename(path)}.tmp-{host}-"
-    folder = os.path.dirname(os.path.abspath(path))
-    for name in os.listdir(folder):
-        pid = name[len(prefix):]
-        if not name.startswith(prefix) or not pid.isdigit():
-            continue
-        try:
-            os.kill(int(pid), 0)
-        except ProcessLookupError:
-            try:
-                os.remove(os.path.join(folder, name))
-            except FileNotFoundError:
-                pass
-        except PermissionError:  # alive, someone else's
-            pass
 
 
 def _land():

@@ -225,6 +225,9 @@ def _stages(comm, job, logger, resume, force, folder, command):
         config = ExactConfig(model=model, **exact_config)
         finished(stages.sample(comm, path, config, logger, resume=again, force=not again,
                                command=command))
+    if j["consolidate"]:
+        logger.info("job: consolidate")
+        stages.consolidate(comm, path, logger)
     return path
 
 

@@ -1,7 +1,8 @@
 """Every parameter of granmpi, once: the source of configs, options, job files and docs.
 
 :data:`SPEC` lists each parameter with its type, default, help, the stages
-(``pack``, ``modes``, ``md``, ``sample``) whose command-line option it is, its
+(``pack``, ``modes``, ``md``, ``sample``, ``consolidate``) whose command-line
+option it is, its
 flag and its key in job files. From it come the stage configs
 (:func:`config`: ``MDConfig``, ``ExactConfig``, ``PackConfig``,
 ``ModesConfig``), the argparse options of each subcommand (:func:`add_options`),
@@ -120,6 +121,9 @@ SPEC = (
           "output file; {n} and {seed} are replaced (one file per sample)", toml="job.output"),
     Param("job_seed", int, 0, "sample seed: the packing's and (offset) the noise's",
           toml="job.seed", check=_NONNEG),
+    Param("consolidate", bool, False, "when every stage has finished, fold the file's "
+          "generation files into it (`granmpi consolidate`): one self-contained file",
+          toml="job.consolidate"),
     # -- granmpi pack / [packing]
     Param("n", int, None, "number of spheres before rattler removal", ("pack",), flag="-n",
           toml="packing.n", job_default=2000, check=(lambda v: v >= 2, "at least 2")),
@@ -259,6 +263,13 @@ SPEC = (
     Param("force", bool, False, "replace existing results, checkpoint and snapshots", ("md",),
           field=False),
     Param("force", bool, False, "replace existing results", ("sample",), field=False),
+    # -- granmpi consolidate
+    Param("file", str, None, "a granmpi result file (rewritten in place, atomically)",
+          ("consolidate",), flag="file", field=False),
+    Param("prune", bool, False, "only remove the stale generation files (a killed writer's, "
+          "linked by nothing); fold nothing", ("consolidate",), field=False),
+    Param("dry_run", bool, False, "list what would be folded, removed and kept; change "
+          "nothing", ("consolidate",), field=False),
 )
 
 # the config dataclass of each stage

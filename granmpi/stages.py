@@ -1,4 +1,5 @@
-"""granmpi's stages as library calls: pack, modes, md (linear or nonlinear), sample.
+"""granmpi's stages as library calls: pack, modes, md (linear or nonlinear), sample,
+consolidate (on rank 0: the file and two flags, no config).
 
 Each takes the communicator first, then its typed config (``PackConfig``,
 ``ModesConfig``, ``MDConfig``, ``ExactConfig``, all generated from
@@ -19,7 +20,7 @@ from contextlib import contextmanager
 
 from .errors import ConvergenceError, InputError
 
-__all__ = ["pack", "modes", "md", "sample", "petsc_options"]
+__all__ = ["pack", "modes", "md", "sample", "consolidate", "petsc_options"]
 
 
 def _petsc_value(value):
@@ -213,3 +214,36 @@ def sample(comm, path, config, logger, resume=False, force=False, checkpoint=Non
                     a["wall_seconds"], a["seconds_per_sample"], a["cg_iterations_mean"],
                     config.model, path)
     return result
+
+
+# ---------------------------------------------------------------- consolidate
+
+def consolidate(comm, path, logger, prune=False, dry_run=False):
+    """Fold the generation files of ``path`` into it and remove the unneeded ones.
+
+    :func:`granmpi.schema.consolidate_file` on rank 0 (the others wait; an
+    error is raised on every rank); returns its report on every rank.
+    """
+    from .schema import consolidate_file
+
+    report = None
+    if comm.Get_rank() == 0:
+        try:
+            report = consolidate_file(path, prune=prune, dry_run=dry_run)
+        except InputError as exc:
+            report = exc
+    report = comm.bcast(report, root=0)
+    if isinstance(report, InputError):
+        raise report
+    would = "would be " if dry_run else ""
+    if not prune:
+        count = len(report["folded"])
+        logger.info("%s: %d generation file%s %sfolded in", path, count,
+                    "" if count == 1 else "s", would)
+    for name in report["removed"]:
+        logger.info("  %sremoved %s", would, name)
+    for name, why in sorted(report["kept"].items()):
+        logger.info("  kept %s: %s", name, why)
+    if not dry_run and not prune:
+        logger.info("%s is self-contained", path)
+    return report

@@ -4,6 +4,7 @@ import os
 import subprocess
 
 import h5py
+import numpy as np
 import pytest
 
 from granmpi.cli import main
@@ -112,6 +113,44 @@ def test_a_job_runs_only_what_it_asks_and_resumes(shared_tmp, comm):
     assert main(["run", job_file, "--seed", "4", "--output-dir", shared_tmp, "--resume"]) == 0
     with h5py.File(path, "r") as f:
         assert f["results/stokes/exact"].attrs["wall_seconds"] == stamp  # not repeated
+    assert any(".grp-" in name for name in os.listdir(shared_tmp))  # [job] consolidate off
+
+
+def test_a_consolidated_job_leaves_one_self_contained_file(shared_tmp, comm):
+    """[job] consolidate: the same datasets as the job without it, in one file."""
+    from granmpi.schema import generation_files
+
+    def datasets(path):
+        out = {}
+        with h5py.File(path, "r") as f:
+            def walk(g, prefix):
+                for key in g:
+                    if isinstance(g[key], h5py.Group):
+                        walk(g[key], f"{prefix}/{key}")
+                    else:
+                        out[f"{prefix}/{key}"] = g[key][()]
+            walk(f, "")
+        return out
+
+    for name, flag in (("plain", "false"), ("one", "true")):
+        os.makedirs(os.path.join(shared_tmp, name), exist_ok=True)
+        if comm.rank == 0:
+            with open(os.path.join(shared_tmp, f"{name}.toml"), "w") as f:
+                f.write(f'[job]\noutput = "{name}_s{{seed}}.h5"\nconsolidate = {flag}\n'
+                        '[packing]\nn = 100\n[observe]\nquantities = ["energy", "sv"]\n'
+                        'q_max = 4.0\n[exact]\nmodels = ["stokes"]\nsamples = 4\n')
+        comm.Barrier()
+        assert main(["run", os.path.join(shared_tmp, f"{name}.toml"), "--seed", "2",
+                     "--output-dir", os.path.join(shared_tmp, name)]) == 0
+    plain = os.path.join(shared_tmp, "plain", "plain_s2.h5")
+    one = os.path.join(shared_tmp, "one", "one_s2.h5")
+    assert generation_files(plain) and generation_files(one) == []
+    assert os.listdir(os.path.join(shared_tmp, "one")) == ["one_s2.h5"]
+    a, b = datasets(plain), datasets(one)
+    assert a.keys() == b.keys() and "/results/stokes/exact/sv" in a
+    for key in a:
+        assert np.array_equal(a[key], b[key], equal_nan=a[key].dtype.kind == "f"), key
+    comm.Barrier()
 
 
 def test_a_failing_stage_names_its_problem_not_a_command_line(shared_tmp, comm, capsys):
