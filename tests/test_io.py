@@ -181,9 +181,11 @@ elif where == "after-rename":
 if where == "loop":  # add groups until killed, each 2 MB of its own number
     with h5py.File(path, "r") as f:
         start = len(f.get("results", {}))
+    print("ready", flush=True)  # the imports are done: the parent's clock starts here
     for i in range(start, 10_000):
         io.write_group(comm, path, f"results/g{i:04d}/md", attrs=dict(i=i),
                        data=dict(a=np.full(250_000, float(i)), b=np.full(3, float(i))))
+        print("wrote", i, flush=True)
 else:
     def rows():  # the body: killed half way through writing the new group
         if where == "mid-body":
@@ -267,11 +269,20 @@ def test_sigkill_at_random_moments_of_repeated_updates(tmp_path, packing):
     write_packing(MPI.COMM_SELF, path, packing)
     rng = random.Random(17)
     seen = 0
-    for _ in range(6):
+    for k in range(6):
         proc = _child(path, "loop")
-        time.sleep(rng.uniform(1.5, 4.0))  # the import takes about a second
+        # no assumption on how long the imports or an update take under load: the clock
+        # starts when the child says it is ready, and every other round only once an update
+        # has been renamed into place, so some kills fall after one (progress is certain)
+        # and the others anywhere from the first update on
+        wait_for, line = ("ready" if k % 2 == 0 else "wrote"), ""
+        for line in proc.stdout:
+            if line.startswith(wait_for):
+                break
+        time.sleep(rng.uniform(0.0, 0.4))  # an update takes milliseconds to 0.1 s
         proc.send_signal(signal.SIGKILL)
-        proc.communicate(timeout=60)
+        out, _ = proc.communicate(timeout=60)
+        assert proc.returncode == -signal.SIGKILL  # killed, not finished or failed
         groups, data = _state(path)
         # every group written so far, each whole, and nothing else
         assert groups == [f"g{i:04d}" for i in range(len(groups))]
@@ -282,4 +293,7 @@ def test_sigkill_at_random_moments_of_repeated_updates(tmp_path, packing):
         assert np.array_equal(data["/packing/positions"], packing.positions)
         assert len(groups) >= seen
         seen = len(groups)
+        # every update the child saw returned is in the file (the rename is durable)
+        wrote = [int(w.split()[1]) for w in (line + out).splitlines() if w.startswith("wrote")]
+        assert all(i < len(groups) for i in wrote), (wrote, len(groups))
     assert seen >= 3  # the kills did land between and during updates
