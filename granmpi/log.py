@@ -94,12 +94,12 @@ class Estimate:
         from mpi4py import MPI
 
         first = self.comm.allreduce(time.perf_counter() - self._t0, op=MPI.MAX) / timed
-        self.seconds = first * max(int(left), 0)
+        self.seconds = first * max(float(left), 0.0)
         if self.logger is not None:
             long = " (a long stage)" if self.seconds > LONG_SECONDS and not self.bound else ""
             note = f" ({self.note})" if self.note else ""
             self.logger.info("%s: %d %s%s, one took %.3g s: %s %s s more%s",
-                             self.label, total if total is not None else left + 1, self.unit,
+                             self.label, total if total is not None else int(left) + 1, self.unit,
                              note, first, "at most" if self.bound else "about",
                              seconds_text(self.seconds), long)
         return self.seconds

@@ -51,8 +51,9 @@ With a ``logger``, each method logs an estimate of its wall time early, from
 its own work count (timing only; the results are the same without it): the
 factorisation or preconditioner set-up is timed, then the first iteration
 (a block LOBPCG iteration, a Krylov-Schur restart, a SLEPc LOBPCG or Davidson
-iteration) times the iterations the method is expected to take
-(``EXPECTED_ITERATIONS``, measured in ``docs/benchmarks/modes-methods-*.md``;
+iteration) times the iterations the method is expected to take after it,
+each at ``LATER_FRACTION`` of the first's cost (``EXPECTED_ITERATIONS``,
+measured in ``docs/benchmarks/modes-methods-*.md``;
 for SLEPc's ``lobpcg`` and ``davidson``, with no measured count, their
 iteration limit: an upper bound, logged as ``at most``); ``dense`` from n^3
 at a measured rate.
@@ -86,6 +87,10 @@ INNER_RTOL = 1e-12      # CG tolerance of the sinvert-cg solves (residuals ~ 1e-
 # iterations each method takes, for the up-front estimate (nev 50, N = 16000 and 64000:
 # sinvert-block 24 and 21, lobpcg-amg 61, sinvert 3 Krylov-Schur restarts)
 EXPECTED_ITERATIONS = {"sinvert-block": 25, "lobpcg-amg": 60, "sinvert": 3, "sinvert-cg": 3}
+# a later iteration costs about this fraction of the first: the block methods precondition
+# only the columns not yet converged (N = 8000, nev 50: 0.96 s first, 0.09 s last, 8.3 s
+# over 22), Krylov-Schur's later restarts extend a kept basis (4.5 s first, 3.8 s for two)
+LATER_FRACTION = 0.5
 DENSE_SECONDS_PER_N3 = 0.3e-9  # numpy eigh, one core here: 0.20 to 0.31 ns x n^3, n = 1500..4500
 
 
@@ -204,8 +209,8 @@ class _IterationEstimate:
         self.comm, self.logger, self.method = comm, logger, method
         self.expected = EXPECTED_ITERATIONS.get(method)
         self.bound = self.expected is None
-        self.note = "as measured" if self.expected else \
-            "the limit: no measured count for this method"
+        self.note = (f"as measured; a later one costs about {LATER_FRACTION:g} of the first"
+                     if self.expected else "the limit: no measured count for this method")
         if self.bound:
             self.expected = int(limit)
         self.unit = "Krylov-Schur restarts" if method in ("sinvert", "sinvert-cg") else \
@@ -225,7 +230,8 @@ class _IterationEstimate:
         if it == 0:
             self.estimate.start()
         elif it == 1:
-            self.estimate.first_done(max(self.expected - 1, 0), self.expected)
+            later = 1.0 if self.bound else LATER_FRACTION
+            self.estimate.first_done(max(self.expected - 1, 0) * later, self.expected)
 
 
 def _dense_estimate(comm, logger, n):
