@@ -28,6 +28,9 @@ __all__ = ["FireParameters", "FireResult", "fire", "LocalForces", "expected_iter
 # (packing-512000.md); 250 N^(1/3) gives 5000, 10000 and 20000
 ITERATIONS_PER_CUBE_ROOT = 250.0
 TIMED = (100, 300)  # the iterations whose mean cost the estimate uses (past the early rebuilds)
+# the later iterations rebuild the pair list less often: the whole minimisation's mean cost
+# per iteration was 0.57, 0.57 and 0.54 of that of iterations TIMED at N = 2000, 8000, 16000
+LATER_FRACTION = 0.55
 
 
 def expected_iterations(n):
@@ -126,8 +129,8 @@ def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=1_000_000
     :class:`FireResult` with the wrapped positions at the minimum. Raises
     :class:`ConvergenceError` if ``max_iter`` steps do not reach ``ftol``.
     With a ``logger`` and an ``expected`` iteration count (the same on every
-    rank), the mean cost of iterations ``TIMED`` times the iterations left is
-    logged as an estimate of the minimisation's wall time (timing only: the
+    rank), the mean cost of iterations ``TIMED`` times the iterations left
+    (each at ``LATER_FRACTION`` of it) is logged as an estimate of the minimisation's wall time (timing only: the
     trajectory is the same with or without it).
     """
     forces = LocalForces(comm, gid, x, box, sigma, k, params.skin)
@@ -143,7 +146,8 @@ def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=1_000_000
         other = f"; this ftol is {ftol:g}" if ftol != 1e-13 else ""
         estimate = Estimate(comm, logger, "FIRE", "iterations",
                             f"an estimate: {ITERATIONS_PER_CUBE_ROOT:g} N^(1/3), measured at "
-                            f"ftol 1e-13{other}")
+                            f"ftol 1e-13{other}; a later one costs about {LATER_FRACTION:g} "
+                            "of these")
     fmax = np.inf
     for it in range(max_iter + 1):
         (p, vnorm2, fnorm2), gmax = exact_sum(comm, kernels.fire_terms(f, v), return_max=True)
@@ -153,7 +157,7 @@ def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=1_000_000
         if estimate and it == TIMED[0]:
             estimate.start()
         elif estimate and it == TIMED[1]:
-            estimate.first_done(max(expected, it) - it, max(expected, it),
+            estimate.first_done((max(expected, it) - it) * LATER_FRACTION, max(expected, it),
                                 timed=TIMED[1] - TIMED[0])
         if it == max_iter:
             raise ConvergenceError(
