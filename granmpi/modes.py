@@ -23,8 +23,10 @@ Methods:
   as preconditioner: memory linear in N.
 - ``sinvert``: Krylov-Schur on (H - sigma I)^-1 with a small negative target
   sigma (so H - sigma I is positive definite despite the zero modes) and a
-  sparse Cholesky factorisation, MUMPS when PETSc has it (one solve at a
-  time). The default from ``BLOCK_AUTO`` up to 3N = 600000.
+  sparse Cholesky factorisation (one solve at a time): CHOLMOD on one rank
+  (1.7 times faster than MUMPS with PORD at N = 16000, 50 modes: 16.8
+  against 29.3 s), MUMPS on several. The default from ``BLOCK_AUTO`` up to
+  3N = 600000.
 - ``sinvert-cg``: the same Krylov-Schur on (H - sigma I)^-1, each solve by
   CG preconditioned by algebraic multigrid (GAMG; its default near-null space
   for block size 3 is the three translations) to a relative residual of
@@ -484,8 +486,8 @@ def _configure(eps, method, nev, tol, max_it, threshold):
         if method == "sinvert":
             ksp.setType(PETSc.KSP.Type.PREONLY)
             pc.setType(PETSc.PC.Type.CHOLESKY)
-            if PETSc.Sys.hasExternalPackage("mumps"):
-                pc.setFactorSolverType("mumps")
+            # CHOLMOD on one rank: 1.7 times faster than MUMPS (PORD) at N = 16000
+            pc.setFactorSolverType(_factor_package(eps.getComm().tompi4py()))
         else:
             ksp.setType(PETSc.KSP.Type.CG)
             pc.setType(PETSc.PC.Type.GAMG)

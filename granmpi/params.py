@@ -161,7 +161,7 @@ SPEC = (
           toml="modes.method", choices=MODE_METHODS),
     Param("tol", float, None, "relative tolerance: for sinvert-block and lobpcg-amg the "
           "largest ||H e - lambda e|| / lambda, for the SLEPc methods SLEPc's", ("modes",),
-          toml="modes.tol", job_default=1e-10, check=_UNIT,
+          toml="modes.tol", check=_UNIT,
           shown="1e-9 for the block methods, 1e-10 for SLEPc's"),
     Param("max_it", int, None, "SLEPc iteration limit", ("modes",), shown="SLEPc's"),
     Param("store_vectors", bool, False, "also store the eigenvectors as /modes/eigenvectors "
@@ -461,7 +461,11 @@ def parse_job_tables(data):
         job[section] = {}
         for key, p in keys.items():
             where = f"[{section}.{key}]" if p.type is dict else f"[{section}] {key}"
-            value = _typed(where, data.get(section, {}).get(key, p.toml_default), p)
+            value = data.get(section, {}).get(key, p.toml_default)
+            if value is None:  # a key whose default is the method's own (not in TOML)
+                job[section][key] = None
+                continue
+            value = _typed(where, value, p)
             if p.choices:
                 _chosen(where, value, p)
             if p.type is dict:
@@ -497,6 +501,8 @@ def job_toml(job, header=()):
             value = job[section][key]
             if p.type is dict:
                 tables.append((key, p, value))
+            elif value is None:  # TOML has no null: the key left out means this default
+                lines.append(f"# {key} = ...  # {p.help} (default: {p.shown})")
             else:
                 lines.append(f"{key} = {toml_value(value)}  # {p.help}")
         for key, p, value in tables:
@@ -528,7 +534,8 @@ def docs_table():
     for section, keys in job_defaults().items():
         for key, p in keys.items():
             text = p.help.replace("|", "\\|")
-            rows.append(f"| `[{section}]` | `{key}` | `{toml_value(p.toml_default)}` | {text} |")
+            default = p.shown if p.toml_default is None else f"`{toml_value(p.toml_default)}`"
+            rows.append(f"| `[{section}]` | `{key}` | {default} | {text} |")
     rows.append(DOCS_END)
     return "\n".join(rows)
 

@@ -12,6 +12,7 @@ import h5py
 import pytest
 
 from granmpi import params
+from granmpi.params import parse_job_tables
 from granmpi.errors import InputError
 from granmpi.exact import ExactConfig
 from granmpi.job import parse_job, run_job
@@ -132,7 +133,7 @@ def test_job_defaults_are_the_config_defaults_unless_said_otherwise():
             if p.toml_default != (list(p.default) if isinstance(p.default, tuple)
                                   else p.default):
                 differ.append(p.toml)
-    assert sorted(differ) == ["modes.nev", "modes.tol", "packing.n"]
+    assert sorted(differ) == ["modes.nev", "packing.n"]
     job = parse_job({})
     assert job["physics"]["eta_n"] == MDConfig().eta_n == ExactConfig().eta_s == 0.158
 
@@ -148,9 +149,20 @@ def test_committed_jobs_md_table_is_the_generated_one():
 
 
 def test_printed_defaults_hold_every_job_key_and_petsc_tables():
-    data = tomllib.loads(params.defaults_toml())
-    assert {k: set(v) for k, v in data.items()} == {
+    text = params.defaults_toml()
+    data = tomllib.loads(text)
+    # a key whose default is the method's own (None: TOML has no null) is there, commented
+    unset = {s: {k for k, p in keys.items() if p.toml_default is None}
+             for s, keys in params.job_defaults().items()}
+    assert unset["modes"] == {"tol"}
+    for section, keys in unset.items():
+        for key in keys:
+            assert f"# {key} = ..." in text
+    assert {k: set(v) | unset[k] for k, v in data.items()} == {
         s: set(keys) for s, keys in params.job_defaults().items()}
+    assert parse_job_tables(data) == parse_job_tables({})  # the printed file is the default
+    assert parse_job_tables({})["modes"]["tol"] is None
+    assert parse_job_tables({"modes": {"tol": 1e-7}})["modes"]["tol"] == 1e-7
     assert data["modes"]["petsc_options"] == {} and data["md"]["dynamics"] == ["linear"]
 
 
