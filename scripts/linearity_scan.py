@@ -278,6 +278,12 @@ def report(args):
             records += json.load(f)
     records = merged(records)
     lines = []
+    partial = [r for r in records if "nonlinear" not in r]
+    if partial:  # linear runs whose nonlinear partner is not made (yet)
+        lines.append(f"({len(partial)} records without a nonlinear run left out: "
+                     + ", ".join(f"N = {r['N']} seed {r['seed']} {r['model']} B = {r['B']:g}"
+                                 for r in partial) + ")\n")
+        records = [r for r in records if "nonlinear" in r]
     alone = [r for r in records if "unstressed" not in r]
     groups = grouped([r for r in records if "unstressed" in r])
     for (n, model, dt), by_b in groups.items():

@@ -11,6 +11,7 @@ linear: at B = 1e-3 it departs by far more than rounding).
 """
 
 import importlib.util
+import json
 import os
 
 import numpy as np
@@ -130,3 +131,27 @@ def test_combined_ratio_error_is_the_larger_of_propagated_and_scatter():
     assert np.isnan(q) and np.isnan(err)
     by_b[1e-4] = [rec(0.5, 1.0, 0.01, modes="stressed")]
     assert scan.b_star(by_b, "K_low", "stressed") == "n/a"
+
+
+def test_report_leaves_out_linear_records_without_their_nonlinear_run(tmp_path, capsys):
+    """A scan in progress: a packing's linear runs rescaled to every B, its nonlinear ones
+    made at some B only; the report uses the complete records and names the others."""
+    scan = _scan_module()
+    run = {"K_low": (2.0, 0.02), "K_mid": (1.0, 0.01), "K_high": (0.5, 0.005),
+           "sv_low": (3.0, 0.03), "kinetic": (1.5, 0.01), "psi": (0.2, 0.01),
+           "modes": "unstressed"}
+    nonlinear = dict(run, contacts_open_fraction_mean=0.1, contacts_opened_fraction=0.2,
+                     rearranged=False, rms_displacement=0.01)
+    base = dict(N=64, seed=1, model="normal", steps=10, dt=0.1, nev=0)
+    linear = [dict(base, B=B, unstressed=run, stressed=run) for B in (1e-6, 1e-5)]
+    made = [dict(base, B=1e-6, nonlinear=nonlinear)]
+    paths = []
+    for name, recs in (("lin.json", linear), ("nl.json", made)):
+        paths.append(str(tmp_path / name))
+        with open(paths[-1], "w") as f:
+            json.dump(recs, f)
+    scan.main(["report"] + paths)
+    out = capsys.readouterr().out
+    assert "1 records without a nonlinear run left out: N = 64 seed 1 normal B = 1e-05" in out
+    assert "| 1e-06 | 1 |" in out and "| 1e-05 |" not in out
+    assert "1.000 ± 0.0" in out  # the complete record's ratio nonlinear / stressed
