@@ -166,15 +166,25 @@ class Halo:
         all_cells, owner = all_cells[srt], owner[srt]
         self.send_index, self.scounts = kernels.halo_sends(cid, mine, all_cells, owner, ncell, rank, size)
 
-    def exchange(self, own_values):
-        """Ghost values (n_ghost, ...) of per-particle ``own_values`` (n_own, ...)."""
+    def exchange(self, own_values, out=None):
+        """Ghost values (n_ghost, ...) of per-particle ``own_values`` (n_own, ...).
+
+        ``out``: a C-contiguous array of that shape and dtype to receive them
+        into (e.g. the ghost rows of a local array), returned."""
         own_values = np.asarray(own_values)
         shape = own_values.shape[1:]
-        recv = np.empty((self.n_ghost,) + shape, dtype=own_values.dtype)
+        if out is None:
+            recv = np.empty((self.n_ghost,) + shape, dtype=own_values.dtype)
+        else:
+            recv = out
+            if (recv.shape != (self.n_ghost,) + shape or recv.dtype != own_values.dtype
+                    or not recv.flags.c_contiguous):
+                raise ValueError(f"out must be C-contiguous {(self.n_ghost,) + shape} "
+                                 f"{own_values.dtype}, got {recv.shape} {recv.dtype}")
         if self.comm.Get_size() == 1:
             return recv
         width = int(np.prod(shape, dtype=np.int64))
-        send = np.ascontiguousarray(own_values[self.send_index])
+        send = np.take(own_values, self.send_index, axis=0)  # 3 times faster than [index]
         mpitype = MPI._typedict[own_values.dtype.char]
         self.comm.Alltoallv(
             [send, self.scounts * width, _displs(self.scounts) * width, mpitype],

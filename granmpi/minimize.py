@@ -106,7 +106,7 @@ class LocalForces:
     def local_positions(self, x):
         """Own plus ghost positions for the current pair list."""
         self.x_local[: len(x)] = x
-        self.x_local[len(x):] = self.halo.exchange(x)
+        self.halo.exchange(x, out=self.x_local[len(x):])
         return self.x_local
 
     def needs_rebuild(self, local_max2):

@@ -437,21 +437,16 @@ class NonlinearIntegrator(Destroyable):
         self.rebuilds += 1
 
     def _locals(self, with_u=True, with_v=True):
-        """Own and ghost rows of u and/or v (one ghost exchange either way)."""
+        """Own and ghost rows of u and/or v (the ghosts received in place)."""
         n_own = self.n_own
         if self.u_l is self.u_a:
             return  # no ghosts (one rank: pairs take the minimum image)
         if with_u:
             self.u_l[:n_own] = self.u_a
+            self.halo.exchange(self.u_a, out=self.u_l[n_own:])
         if with_v:
             self.v_l[:n_own] = self.v_a
-        if with_u and with_v:
-            both = self.halo.exchange(np.concatenate([self.u_a, self.v_a], axis=1))
-            self.u_l[n_own:], self.v_l[n_own:] = both[:, :3], both[:, 3:]
-        elif with_u:
-            self.u_l[n_own:] = self.halo.exchange(self.u_a)
-        elif with_v:
-            self.v_l[n_own:] = self.halo.exchange(self.v_a)
+            self.halo.exchange(self.v_a, out=self.v_l[n_own:])
 
     def _forces(self, conservative):
         """F^C (if ``conservative``) and F^D at the current u, v (collective)."""

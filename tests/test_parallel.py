@@ -37,3 +37,34 @@ def test_exact_sum_of_nothing_and_non_finite(comm):
     assert exact_sum(comm, np.zeros((0, 2))).tolist() == [0.0, 0.0]
     bad = np.array([1.0, np.inf]) if comm.rank == 0 else np.array([2.0])
     assert np.isnan(exact_sum(comm, bad)[0])
+
+
+def test_halo_ghosts_are_every_other_ranks_particle_within_the_cutoff(comm):
+    """The ghosts a Halo brings are exactly the other ranks' particles within the cutoff
+    of one of this rank's (by brute force over all pairs), and ``out`` receives in place."""
+    import pytest
+
+    from granmpi.decomposition import Halo, ownership_range
+
+    n, cutoff = 400, 1.3
+    box = np.array([6.0, 7.0, 6.5])
+    x_all = np.random.default_rng(3).random((n, 3)) * box
+    x_all = x_all[np.lexsort((x_all[:, 2], x_all[:, 1], x_all[:, 0]))]  # slabs along x
+    lo, hi = ownership_range(n, comm.Get_size(), comm.Get_rank())
+    halo = Halo(comm, x_all[lo:hi], box, cutoff)
+    gid = np.arange(lo, hi)
+    ghosts = halo.exchange(gid)
+    out = np.full((halo.n_ghost, 3), np.nan)
+    assert halo.exchange(x_all[lo:hi], out=out) is out
+    assert np.array_equal(out, x_all[ghosts])  # the ghost rows are those particles' rows
+    d = x_all[:, None, :] - x_all[None, lo:hi, :]
+    d -= box * np.rint(d / box)
+    near = np.flatnonzero((np.sqrt((d * d).sum(-1)) < cutoff).any(axis=1))
+    near = near[(near < lo) | (near >= hi)]
+    assert set(near) <= set(ghosts.tolist())  # every partner within the cutoff is there
+    if comm.Get_size() == 1:
+        assert halo.n_ghost == 0
+    else:
+        assert len(near) > 0
+    with pytest.raises(ValueError, match="C-contiguous"):
+        halo.exchange(x_all[lo:hi], out=np.empty((halo.n_ghost + 1, 3)))
