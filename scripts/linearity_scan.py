@@ -342,12 +342,22 @@ def _figure(groups, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    keys = list(groups)
+    # one panel per (N, model): the B of every dt with linear runs (the main dt first)
+    panels, dts = {}, {}
+    for (n, model, dt), by_b in sorted(groups.items(), key=lambda kv: -kv[0][2]):
+        if not any("stressed" in r for recs in by_b.values() for r in recs):
+            continue  # a nonlinear-only check (dt): in the tables, not in the figure
+        panel = panels.setdefault((n, model), {})
+        for b, recs in by_b.items():
+            if b not in panel:
+                panel[b] = recs
+                dts.setdefault((n, model), {}).setdefault(dt, []).append(b)
+    keys = list(panels)
     fig, axes = plt.subplots(1, len(keys), figsize=(4.6 * len(keys), 3.8), squeeze=False,
                              sharey=True)
     for ax, key in zip(axes[0], keys):
-        n, model, dt = key
-        by_b = groups[key]
+        n, model = key
+        by_b = panels[key]
         B = np.array(sorted(by_b))
         for o, mark in zip(QUAD, "osd^v"):
             q = np.array([combine(by_b[b], o, "stressed") for b in B])
@@ -362,7 +372,10 @@ def _figure(groups, path):
         ax.set_yscale("log")
         ax.set_xlabel("B")
         seeds = len({r["seed"] for recs in by_b.values() for r in recs})
-        ax.set_title(f"N = {n}, {model}, {seeds} packing{'s' if seeds > 1 else ''}",
+        steps = dts[key]
+        other = "".join(f"; B = {', '.join(f'{b:g}' for b in sorted(bs))} at dt = {dt:g}"
+                        for dt, bs in sorted(steps.items())[:-1]) if len(steps) > 1 else ""
+        ax.set_title(f"N = {n}, {model}, {seeds} packing{'s' if seeds > 1 else ''}{other}",
                      fontsize=9)
     axes[0][0].set_ylabel("nonlinear / linear")
     axes[0][0].legend(fontsize=6)

@@ -150,8 +150,10 @@ def test_report_leaves_out_linear_records_without_their_nonlinear_run(tmp_path, 
         paths.append(str(tmp_path / name))
         with open(paths[-1], "w") as f:
             json.dump(recs, f)
-    scan.main(["report"] + paths)
+    figure = str(tmp_path / "ratios.png")
+    scan.main(["report"] + paths + ["--figure", figure])
     out = capsys.readouterr().out
+    assert os.path.getsize(figure) > 1000  # one panel: N = 64, normal
     assert "1 records without a nonlinear run left out: N = 64 seed 1 normal B = 1e-05" in out
     assert "| 1e-06 | 1 |" in out and "| 1e-05 |" not in out
     assert "1.000 ± 0.0" in out  # the complete record's ratio nonlinear / stressed
