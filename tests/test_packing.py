@@ -138,8 +138,12 @@ def test_fire_estimates_its_wall_time_up_front_and_the_packing_is_unchanged(comm
         again = make_packing(comm, 400, 0.74, seed=5, ftol=FTOL, logger=logger)
     assert np.array_equal(gather_rows(comm, again.positions), gather_rows(comm, small.positions))
     assert np.array_equal(_all_contacts(again), _all_contacts(small))
-    assert {k: v for k, v in again.attrs.items() if k != "minimization_seconds"} == \
-        {k: v for k, v in small.attrs.items() if k != "minimization_seconds"}
+    # q6 is a float reduction whose last bits follow numpy's memory alignment (SIMD
+    # peeling), not the positions: equal to rounding; every other attribute exactly
+    assert again.attrs["q6"] == pytest.approx(small.attrs["q6"], rel=1e-12)
+    skip = ("minimization_seconds", "q6")
+    assert {k: v for k, v in again.attrs.items() if k not in skip} == \
+        {k: v for k, v in small.attrs.items() if k not in skip}
     iterations = small.attrs["minimization_iterations"]
     assert iterations > TIMED[1]  # so the estimate is due
     # the law against this packing's own count (measured at N = 8000 to 512000)
