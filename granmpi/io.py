@@ -39,7 +39,7 @@ import h5py  # noqa: E402  (after granmpi set H5PY_ALWAYS_USE_MPI)
 
 from .schema import (GENERATION_MARK, SCHEMA, SCHEMA_VERSION, check_checkpoint_file,  # noqa: F401
                      check_schema, check_snapshot_file, checkpoint_attrs, open_result,
-                     remove_stale_temporaries, snapshot_attrs)
+                     remove_stale_temporaries, snapshot_attrs, temporary_name)
 
 __all__ = ["SCHEMA", "SCHEMA_VERSION", "provenance", "check_output_path", "atomic_h5",
            "write_packing", "read_packing", "open_result", "check_group_free", "write_modes",
@@ -127,7 +127,7 @@ def atomic_h5(comm, path, update=False):
     tmp = generation = None
     if comm.Get_rank() == 0:
         remove_stale_temporaries(path)
-        tmp = f"{path}.tmp-{socket.gethostname()}-{os.getpid()}"
+        tmp = temporary_name(path)
         if update:
             generation = _keep_generation(path)
             _write_index(generation, tmp)

@@ -39,7 +39,7 @@ __all__ = ["SCHEMA", "SCHEMA_VERSION", "CHECKPOINT_SCHEMA", "CHECKPOINT_VERSION"
            "schema_version", "is_result_file", "check_schema", "open_result",
            "checkpoint_attrs", "snapshot_attrs", "check_checkpoint_file", "check_snapshot_file",
            "result_groups", "contact_counts", "generation_files", "consolidate",
-           "consolidate_file", "stale_generation_files", "remove_stale_temporaries",
+           "consolidate_file", "stale_generation_files", "remove_stale_temporaries", "temporary_name",
            "writer_state", "text"]
 
 SCHEMA = "granmpi"
@@ -215,8 +215,9 @@ def _copy_attrs(src, dst):
         dst.attrs.create(key, src.attrs[key], dtype=src.attrs.get_id(key).dtype)
 
 
-def _temporary(path):
-    """The temporary a writer on this host uses beside ``path`` (granmpi.io's name)."""
+def temporary_name(path):
+    """The temporary this process writes beside ``path``: ``path.tmp-HOST-PID`` (the name
+    :func:`remove_stale_temporaries` and the fold's writer check read)."""
     return f"{path}.tmp-{socket.gethostname()}-{os.getpid()}"
 
 
@@ -226,7 +227,7 @@ def consolidate(path, out):
     Written to a temporary beside ``out`` and renamed over it (synced first), so
     ``out`` is whole or untouched; ``out`` may be ``path`` itself.
     """
-    tmp = _temporary(out)
+    tmp = temporary_name(out)
     try:
         with h5py.File(path, "r") as src, h5py.File(tmp, "w") as dst:
             _copy_attrs(src, dst)
