@@ -140,8 +140,10 @@ def run(args):
         if not linear:
             raise SystemExit(f"{args.linear_from}: no linear run of N = {args.n}, seed "
                              f"{args.seed}, {args.model} model, dt = {args.dt}")
-    elif not (args.linear_each or args.nonlinear_only):
-        linear = {kind: one(kind, args.linear_B) for kind in KINDS[:2] if kind in kinds}
+    if not (args.linear_each or args.nonlinear_only):  # the rest once, rescaled to every B
+        for kind in KINDS[:2]:
+            if kind in kinds and kind not in linear:
+                linear[kind] = one(kind, args.linear_B)
     for B in args.B:
         rec = dict(N=args.n, seed=args.seed, model=args.model, B=B, steps=args.steps,
                    dt=args.dt, nev=args.nev)
@@ -411,7 +413,7 @@ def main(argv=None):
     r.add_argument("--linear-from", metavar="JSON",
                    help="take the linear runs of --kinds from this scan output (same N, seed, "
                         "model and dt; they are linear in B, so rescaled exactly) instead of "
-                        "running them again")
+                        "running them again; a kind it lacks is run once, as without it")
     r.add_argument("--nonlinear-only", action="store_true",
                    help="no linear runs (a dt or length check of the nonlinear one)")
     r.add_argument("--sv-every", type=int, default=200)
