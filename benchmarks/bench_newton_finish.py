@@ -268,11 +268,10 @@ def newton(comm, forces, x, ftol, n, sigma=1.0, k=1.0, params=NewtonParameters()
                          rho, "accepted" if accepted else "rejected", fmax)
         if accepted:
             x, f, energy = trial, f_trial, e_trial
-        elif rebuilt:  # the pair list of x again
+            continue
+        if rebuilt:  # the pair list of x again
             x = forces.rebuild(x)
-        if accepted:
-            pass
-        elif fine or radius < params.min_radius * np.sqrt(n):
+        if fine or radius < params.min_radius * np.sqrt(n):
             return NewtonResult(x, False, step, products, fmax,
                                 "a step did not lower |F|^2" if fine else
                                 "the trust radius collapsed")
