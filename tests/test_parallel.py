@@ -1,10 +1,12 @@
-"""exact_sum: accurate, and the same for any split of the terms over ranks."""
+"""exact_sum: accurate, and the same for any split of the terms over ranks; the halo's ghosts."""
 
 import math
 
 import numpy as np
+import pytest
 from mpi4py import MPI
 
+from granmpi.decomposition import Halo, ownership_range
 from granmpi.parallel import exact_sum
 
 
@@ -42,9 +44,6 @@ def test_exact_sum_of_nothing_and_non_finite(comm):
 def test_halo_ghosts_are_every_other_ranks_particle_within_the_cutoff(comm):
     """The ghosts a Halo brings are exactly the other ranks' particles within the cutoff
     of one of this rank's (by brute force over all pairs), and ``out`` receives in place."""
-    import pytest
-
-    from granmpi.decomposition import Halo, ownership_range
 
     n, cutoff = 400, 1.3
     box = np.array([6.0, 7.0, 6.5])
