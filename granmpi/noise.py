@@ -39,9 +39,13 @@ uniforms, cost 4.4 to 5 times as much: ``docs/benchmarks/md.md``.)
 
 Speed. numpy's Philox fills the words of a contiguous range of counters at C
 speed, so a contiguous range of particles (what a rank owns) costs one
-generator set-up; the Box-Muller transform works in chunks that stay in cache,
-with in-place ufuncs and bit tricks instead of integer-to-float casts (slow in
-numpy). Any other set of particles is served from the runs of blocks it needs.
+generator set-up. The Box-Muller transform is a compiled loop when numba is
+there (its numpy twin otherwise, in chunks that stay in cache), and cos and
+sin of the 2**24 angles are the product of two 4096-entry tables of unit
+complex numbers: without numpy's AVX-512 versions of cos and sin (this 2-core
+machine has AVX2 only) they cost 15 ns a number, and the draw at N = 64000
+went from 7.5 to 3.5 ms. Any other set of particles is served from the runs
+of blocks it needs.
 """
 
 import math
@@ -51,6 +55,7 @@ import threading
 import numpy as np
 
 from .errors import InputError
+from .kernels import compiled
 
 __all__ = ["philox4x32", "philox4x64", "normal_forces", "NORMAL_BOUND", "RADIUS_BITS",
            "ANGLE_BITS"]
@@ -72,8 +77,15 @@ _LOCAL = threading.local()  # one numpy Philox per thread, repositioned at every
 _EXPONENT = np.uint64(0x3FF0000000000000)  # the bits of 1.0
 _RADIUS_MASK = np.uint64(2**RADIUS_BITS - 1)
 _ANGLE_SHIFT = np.uint64(RADIUS_BITS)
-# theta = 2 pi b 2**-24 = ((1 + b 2**-52) - 1) * (2 pi 2**28): scaling by 2**28 is exact
-_ANGLE_SCALE = 2.0 * math.pi * 2.0 ** (52 - ANGLE_BITS)
+# (cos theta, sin theta) for theta = 2 pi b 2**-24, b = 2**12 hi + lo, as the
+# product of two tables of unit complex numbers, exp(2 pi i hi 2**-12) and
+# exp(2 pi i lo 2**-24): the same numbers to an ulp or two, at a fraction of
+# the cost of cos and sin (15 ns a number in numpy without its SIMD versions)
+_SPLIT = ANGLE_BITS // 2
+_LOW_MASK = np.uint64(2**_SPLIT - 1)
+_HIGH_SHIFT = np.uint64(_SPLIT)
+_TURNS_HIGH = np.exp(2j * np.pi * (np.arange(2**_SPLIT) / 2.0**_SPLIT))
+_TURNS_LOW = np.exp(2j * np.pi * (np.arange(2**_SPLIT) / 2.0**ANGLE_BITS))
 # u1 = 1 - a 2**-40 = 4097 - 4096 (1 + a 2**-52): both steps exact (a < 2**40)
 _RADIUS_SCALE = float(2 ** (52 - RADIUS_BITS))
 
@@ -168,20 +180,48 @@ def _check_int(name, value, limit):
     return int(value)
 
 
+def _box_muller_body(words, out, turns_high, turns_low):
+    # the compiled transform, word by word: the operations of _box_muller_numpy
+    # (ln and sqrt may differ from numpy's by an ulp)
+    for q in range(words.shape[0]):
+        w = words[q]
+        a = w & np.uint64(2**RADIUS_BITS - 1)
+        u1 = 1.0 - np.float64(a) * 2.0**-RADIUS_BITS
+        r = np.sqrt(-2.0 * np.log(u1))
+        b = w >> np.uint64(RADIUS_BITS)
+        e = turns_high[np.intp(b >> np.uint64(_SPLIT))] * turns_low[np.intp(b & np.uint64(2**_SPLIT - 1))]
+        out[2 * q] = e.real * r
+        out[2 * q + 1] = e.imag * r
+
+
+_box_muller_jit = compiled(_box_muller_body)
+
+
 def _box_muller(words, out):
-    """Normal pairs of 64-bit ``words`` (m,) into ``out`` (2m,), as the module doc says.
+    """Normal pairs of 64-bit ``words`` (m,) into ``out`` (2m,), as the module doc says."""
+    if _box_muller_jit is not None:
+        _box_muller_jit(words, out, _TURNS_HIGH, _TURNS_LOW)
+    else:
+        _box_muller_numpy(words, out)
+
+
+def _box_muller_numpy(words, out):
+    """The numpy twin of the compiled transform.
 
     Works on chunks of _CHUNK words through scratch arrays that stay in cache.
     """
     m = len(words)
     size = min(m, _CHUNK)
     radius_bits, angle_bits = np.empty(size, dtype=np.uint64), np.empty(size, dtype=np.uint64)
-    cosine = np.empty(size)
+    high = np.empty(size, dtype=np.intp)
+    turn, low_turn = np.empty(size, dtype=np.complex128), np.empty(size, dtype=np.complex128)
+    pairs = out.reshape(-1, 2)
     for start in range(0, m, _CHUNK):
         stop = min(start + _CHUNK, m)
         k = stop - start
-        w, rb, ab, c = words[start:stop], radius_bits[:k], angle_bits[:k], cosine[:k]
-        r, theta = rb.view(np.float64), ab.view(np.float64)
+        w, rb, ab, hi = words[start:stop], radius_bits[:k], angle_bits[:k], high[:k]
+        e, e_low = turn[:k], low_turn[:k]
+        r = rb.view(np.float64)
         # radius: 1 + a 2**-52 -> u1 = 4097 - 4096 (1 + a 2**-52) = 1 - a 2**-40
         np.bitwise_and(w, _RADIUS_MASK, out=rb)
         rb |= _EXPONENT
@@ -190,15 +230,14 @@ def _box_muller(words, out):
         np.log(r, out=r)
         r *= -2.0
         np.sqrt(r, out=r)
-        # angle: 1 + b 2**-52 -> theta = ((1 + b 2**-52) - 1) 2 pi 2**28 = 2 pi b 2**-24
-        np.right_shift(w, _ANGLE_SHIFT, out=ab)  # into its own buffer: faster than in place
-        ab |= _EXPONENT
-        theta -= 1.0
-        theta *= _ANGLE_SCALE
-        np.cos(theta, out=c)
-        np.multiply(r, c, out=out[2 * start:2 * stop:2])
-        np.sin(theta, out=theta)
-        np.multiply(r, theta, out=out[2 * start + 1:2 * stop:2])
+        # angle: b = w >> 40, then its two halves through the tables
+        np.right_shift(w, _ANGLE_SHIFT, out=ab)
+        np.right_shift(ab, _HIGH_SHIFT, out=hi, casting="unsafe")
+        np.take(_TURNS_HIGH, hi, out=e, mode="wrap")  # "raise" would copy
+        np.bitwise_and(ab, _LOW_MASK, out=ab)
+        np.take(_TURNS_LOW, ab.view(np.intp), out=e_low, mode="wrap")
+        e *= e_low
+        np.multiply(e.view(np.float64).reshape(k, 2), r[:, None], out=pairs[start:stop])
 
 
 def _block_range(g0, g1):

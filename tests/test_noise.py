@@ -154,6 +154,27 @@ def test_box_muller_bounds_and_grid():
     assert np.abs(out).max() <= NORMAL_BOUND
 
 
+def test_box_muller_compiled_and_numpy_twin_agree():
+    """The compiled transform and its numpy twin: the same numbers, and both the
+    documented r cos(theta), r sin(theta) (the angle tables) to 1e-15."""
+    if noise._box_muller_jit is None:
+        pytest.skip("numba not available")
+    words = np.random.default_rng(5).integers(0, 2**64, 70_000, dtype=np.uint64,
+                                              endpoint=False)
+    words[:4] = [0, 2**64 - 1, 2**40 - 1, np.uint64(2**23) << np.uint64(40)]
+    out = [np.full(2 * len(words), np.nan) for _ in range(2)]
+    noise._box_muller(words, out[0])
+    noise._box_muller_numpy(words, out[1])
+    assert np.abs(out[0] - out[1]).max() <= 1e-15 * NORMAL_BOUND
+    a = (words & np.uint64(2**40 - 1)).astype(float)
+    b = (words >> np.uint64(40)).astype(float)
+    r = np.sqrt(-2.0 * np.log(1.0 - a * 2.0**-40))
+    theta = 2.0 * np.pi * b * 2.0**-24
+    for got in out:
+        assert np.abs(got[0::2] - r * np.cos(theta)).max() <= 1e-14
+        assert np.abs(got[1::2] - r * np.sin(theta)).max() <= 1e-14
+
+
 # ---------------------------------------------------------------- statistics
 
 @pytest.fixture(scope="module")
