@@ -476,25 +476,19 @@ def _pair_forces_py(x, a, b, shift_t, Dt, sigma, k):
 @compiled
 def _pair_forces_jit(x, a, b, shift_t, n_own, sigma, k):
     # scattering in pair order adds each particle's pair forces in the order
-    # of its partners' global indices, the order of the rows of D^T
-    # a pair out of contact adds +-0, which changes no sum that starts at +0,
-    # so it can be skipped (the margin keeps every pair with sqrt(r2) < sigma)
+    # of its partners' global indices, the order of the rows of D^T.
+    # A pair out of contact adds +-0, which changes no sum that starts at +0
+    # (no sum of nonzero terms is -0), so every pair is computed without a
+    # branch on the contact: 1.6 to 1.9 times faster than skipping the pairs
+    # out of contact (a branch mispredicted for a third to a half of them)
     f = np.zeros((n_own, 3))
-    sigma2 = (sigma * (1.0 + 1e-14)) ** 2
     for p in range(a.shape[0]):
         i, j = a[p], b[p]
         d0 = (x[i, 0] - x[j, 0]) + shift_t[0, p]
         d1 = (x[i, 1] - x[j, 1]) + shift_t[1, p]
         d2 = (x[i, 2] - x[j, 2]) + shift_t[2, p]
-        r2 = d0 * d0 + d1 * d1 + d2 * d2
-        if r2 >= sigma2:
-            continue
-        r = np.sqrt(r2)
-        s = sigma - r
-        if s < 0.0:
-            s = 0.0
-        if r > 0.0:
-            s = s / r
+        r = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        s = max(sigma - r, 0.0) / r if r > 0.0 else 0.0
         if k != 1.0:
             s = s * k
         w0, w1, w2 = d0 * s, d1 * s, d2 * s
@@ -540,14 +534,20 @@ def fire_terms(f, v):
     return np.stack([(f * v).sum(axis=1), (v * v).sum(axis=1), (f * f).sum(axis=1)], axis=1)
 
 
+# The column reductions run column by column with the accumulator in a
+# register: accumulating into out[c] row by row chains every addition through
+# memory (4 to 13 times slower at n = 16000).
+
 @compiled
 def _column_absmax_jit(terms):
     out = np.zeros(terms.shape[1])
-    for i in range(terms.shape[0]):
-        for c in range(terms.shape[1]):
+    for c in range(terms.shape[1]):
+        top, nan = 0.0, False
+        for i in range(terms.shape[0]):
             t = abs(terms[i, c])
-            if t != t or t > out[c]:  # a NaN sticks: NaN > t is False
-                out[c] = t
+            nan |= t != t  # a NaN sticks
+            top = max(top, t)
+        out[c] = np.nan if nan else top
     return out
 
 
@@ -561,9 +561,11 @@ def column_absmax(terms):
 @compiled
 def _scaled_int_sum_jit(terms, scale):
     out = np.zeros(terms.shape[1], np.int64)
-    for i in range(terms.shape[0]):
-        for c in range(terms.shape[1]):
-            out[c] += np.int64(np.rint(terms[i, c] * scale[c]))
+    for c in range(terms.shape[1]):
+        total, sc = np.int64(0), scale[c]
+        for i in range(terms.shape[0]):
+            total += np.int64(np.rint(terms[i, c] * sc))
+        out[c] = total
     return out
 
 
@@ -578,23 +580,24 @@ def scaled_int_sum(terms, scale):
 
 @compiled
 def _fire_move_jit(x, v, f, c, mix, keep, beta, dt, x_built):
-    worst = 0.0
-    for i in range(x.shape[0]):
-        r2 = 0.0
-        for q in range(3):
-            w = v[i, q] + c * f[i, q]
-            if mix:
+    # the update in loops without branches (they vectorise), the maximum apart
+    n = x.shape[0]
+    if mix:
+        for i in range(n):
+            for q in range(3):
+                w = v[i, q] + c * f[i, q]
                 w = w * keep
-                w = w + beta * f[i, q]
-            v[i, q] = w
-            x[i, q] = x[i, q] + dt * w
-            d = x[i, q] - x_built[i, q]
-            if q == 0:
-                r2 = d * d
-            else:
-                r2 = r2 + d * d
-        if r2 > worst:
-            worst = r2
+                v[i, q] = w + beta * f[i, q]
+                x[i, q] = x[i, q] + dt * v[i, q]
+    else:
+        for i in range(n):
+            for q in range(3):
+                v[i, q] = v[i, q] + c * f[i, q]
+                x[i, q] = x[i, q] + dt * v[i, q]
+    worst = 0.0
+    for i in range(n):
+        d0, d1, d2 = x[i, 0] - x_built[i, 0], x[i, 1] - x_built[i, 1], x[i, 2] - x_built[i, 2]
+        worst = max(worst, (d0 * d0 + d1 * d1) + d2 * d2)
     return worst
 
 
