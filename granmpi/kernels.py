@@ -208,6 +208,8 @@ def _pair_list_half(xw, gid, n_own, box, cutoff, half_shell):
     cap = 8 * n + 16
     pa = np.empty(cap, np.int64)
     pb = np.empty(cap, np.int64)
+    nbs = np.empty(13, np.int64)
+    shift = np.empty((13, 3))
     k = 0
     for cid in range(start.shape[0] - 1):
         lo, hi = start[cid], start[cid + 1]
@@ -222,27 +224,53 @@ def _pair_list_half(xw, gid, n_own, box, cutoff, half_shell):
             grown = np.empty(cap, np.int64)
             grown[:k] = pb[:k]
             pb = grown
+        # the 13 neighbour cells of the half shell and the periodic shift that
+        # brings each next to this one (cells of side >= cutoff, at least 3 a
+        # side: a pair within the cutoff lies in adjacent cells, and this
+        # shift is its minimum image)
         cz = cid % nc[2]
         cy = (cid // nc[2]) % nc[1]
         cx = cid // (nc[1] * nc[2])
+        own = (cx, cy, cz)
+        for q in range(13):
+            o = half_shell[q]
+            idx = 0
+            for c in range(3):
+                v = own[c] + o[c]
+                shift[q, c] = 0.0
+                if v < 0:
+                    v += nc[c]
+                    shift[q, c] = -box[c]
+                elif v >= nc[c]:
+                    v -= nc[c]
+                    shift[q, c] = box[c]
+                idx = idx * nc[c] + v
+            nbs[q] = idx
         for mi in range(lo, hi):
             i = members[mi]
             ghost_i = i >= n_own
             x0, x1, x2 = xw[i, 0], xw[i, 1], xw[i, 2]
-            for q in range(14):
-                if q == 0:  # own cell: later members only
-                    first, last = mi + 1, hi
-                else:
-                    o = half_shell[q - 1]
-                    nb = (((cx + o[0]) % nc[0]) * nc[1] + (cy + o[1]) % nc[1]) * nc[2] + (cz + o[2]) % nc[2]
-                    first, last = start[nb], start[nb + 1]
-                for m in range(first, last):
+            for m in range(mi + 1, hi):  # own cell: later members only, no shift
+                j = members[m]
+                if ghost_i and j >= n_own:
+                    continue
+                d0, d1, d2 = xw[j, 0] - x0, xw[j, 1] - x1, xw[j, 2] - x2
+                pa[k] = i
+                pb[k] = j
+                k += d0 * d0 + d1 * d1 + d2 * d2 <= c2
+            for q in range(13):
+                s0, s1, s2 = shift[q, 0], shift[q, 1], shift[q, 2]
+                nb = nbs[q]
+                for m in range(start[nb], start[nb + 1]):
                     j = members[m]
                     if ghost_i and j >= n_own:
                         continue
+                    d0 = (xw[j, 0] - x0) + s0
+                    d1 = (xw[j, 1] - x1) + s1
+                    d2 = (xw[j, 2] - x2) + s2
                     pa[k] = i
                     pb[k] = j
-                    k += _image_r2(xw, j, x0, x1, x2, box) <= c2
+                    k += d0 * d0 + d1 * d1 + d2 * d2 <= c2
     # orient by global index, then order by (gid[a], gid[b]): a counting sort
     # on the rank of gid[a], then an insertion sort within each segment
     rank = np.empty(n, np.int64)
