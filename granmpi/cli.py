@@ -18,6 +18,10 @@ from .params import (EXIT_INPUT, EXIT_INTERRUPTED, EXIT_OK, add_options, config_
 
 __all__ = ["main", "build_parser"]
 
+# commands that never touch PETSc: without PETSc options they skip its
+# initialisation (0.4 s of a packing's start-up)
+PETSC_FREE = ("pack",)
+
 
 def _subcommand(sub, stage, func, help, description):
     p = sub.add_parser(stage, help=help, description=description)
@@ -313,7 +317,8 @@ def main(argv=None):
             parser.error(f"unrecognized arguments: {' '.join(bad)}")
     except SystemExit as exc:  # --help, --version, or an argparse error
         return exc.code
-    _init_petsc(extra)
+    if extra or args.command not in PETSC_FREE:
+        _init_petsc(extra)
     args.petsc_options = petsc_options_json(_petsc_dict(extra))
     args.command_line = shlex.join(["granmpi", *(sys.argv[1:] if argv is None else argv)])
     from mpi4py import MPI

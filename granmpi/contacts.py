@@ -35,9 +35,18 @@ class PairList:
         self.n_own, self.n_local = n_own, len(x)
         self.box = box
         self._shift_t = kernels.image_shifts(x, self.a, self.b, box)
-        indptr, cols, vals = kernels.incidence_csr(self.a, self.b, n_own)
-        self.Dt = sp.csr_matrix((vals, cols, indptr), shape=(n_own, len(self.a)), copy=False)
+        self._Dt = None
         self.gid_a, self.gid_b = gid[self.a], gid[self.b]
+
+    @property
+    def Dt(self):
+        """The own rows of D^T (scipy CSR), built on first use: the compiled force pass
+        does not need it (2.5 % of a FIRE run at N = 16000 to 64000), its numpy twin does."""
+        if self._Dt is None:
+            indptr, cols, vals = kernels.incidence_csr(self.a, self.b, self.n_own)
+            self._Dt = sp.csr_matrix((vals, cols, indptr), shape=(self.n_own, len(self.a)),
+                                     copy=False)
+        return self._Dt
 
     def __len__(self):
         return len(self.a)
@@ -49,7 +58,8 @@ class PairList:
 
     def forces(self, x, sigma=1.0, k=1.0):
         """Forces (n_own, 3) on the owned particles."""
-        return kernels.pair_forces(x, self.a, self.b, self._shift_t, self.Dt, sigma, k)
+        return kernels.pair_forces(x, self.a, self.b, self._shift_t,
+                                   None if kernels.JIT else self.Dt, sigma, k, self.n_own)
 
     def contacts(self, x, sigma=1.0):
         """Mask of the pairs in contact (r < sigma), their separations and distances."""

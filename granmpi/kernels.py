@@ -531,14 +531,16 @@ def _pair_forces_jit(x, a, b, shift_t, n_own, sigma, k):
     return f
 
 
-def pair_forces(x, a, b, shift_t, Dt, sigma, k):
+def pair_forces(x, a, b, shift_t, Dt, sigma, k, n_own=None):
     """Harmonic forces (n_own, 3) from local positions and a pair list.
 
     ``shift_t`` (3, P) is each pair's periodic image shift, ``Dt`` the scipy
-    CSR own rows of D^T from :func:`incidence_csr`.
+    CSR own rows of D^T from :func:`incidence_csr` (only the numpy twin uses
+    it: with numba it may be None when ``n_own`` is given).
     """
+    n_own = Dt.shape[0] if n_own is None else int(n_own)
     if JIT:
-        return _pair_forces_jit(np.ascontiguousarray(x), a, b, shift_t, Dt.shape[0], float(sigma), float(k))
+        return _pair_forces_jit(np.ascontiguousarray(x), a, b, shift_t, n_own, float(sigma), float(k))
     return _pair_forces_py(x, a, b, shift_t, Dt, sigma, k)
 
 
