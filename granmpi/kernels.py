@@ -271,29 +271,39 @@ def _pair_list_half(xw, gid, n_own, box, cutoff, half_shell):
                     pa[k] = i
                     pb[k] = j
                     k += d0 * d0 + d1 * d1 + d2 * d2 <= c2
-    # orient by global index, then order by (gid[a], gid[b]): a counting sort
-    # on the rank of gid[a], then an insertion sort within each segment
+    # orient by global index, then order by (gid[a], gid[b]): a radix sort of
+    # two stable counting sorts on the ranks of the gids, b's first, then a's
+    # (an insertion sort of b within each a's segment took 3 times as long)
     rank = np.empty(n, np.int64)
     by_gid = np.argsort(gid)
     for t in range(n):
         rank[by_gid[t]] = t
-    first_count = np.zeros(n + 1, np.int64)
+    count_a = np.zeros(n + 1, np.int64)
+    count_b = np.zeros(n + 1, np.int64)
     for p in range(k):
         if gid[pa[p]] > gid[pb[p]]:
             pa[p], pb[p] = pb[p], pa[p]
-        first_count[rank[pa[p]] + 1] += 1
+        count_a[rank[pa[p]] + 1] += 1
+        count_b[rank[pb[p]] + 1] += 1
     for t in range(n):
-        first_count[t + 1] += first_count[t]
-    fill = first_count[:-1].copy()
+        count_a[t + 1] += count_a[t]
+        count_b[t + 1] += count_b[t]
+    ta = np.empty(k, np.int64)
+    tb = np.empty(k, np.int64)
+    for p in range(k):
+        r = rank[pb[p]]
+        q = count_b[r]
+        ta[q] = pa[p]
+        tb[q] = pb[p]
+        count_b[r] = q + 1
     a = np.empty(k, np.int64)
     b = np.empty(k, np.int64)
     for p in range(k):
-        r = rank[pa[p]]
-        a[fill[r]] = pa[p]
-        b[fill[r]] = pb[p]
-        fill[r] += 1
-    for t in range(n):
-        _sort_by_gid(b, first_count[t], first_count[t + 1], gid)
+        r = rank[ta[p]]
+        q = count_a[r]
+        a[q] = ta[p]
+        b[q] = tb[p]
+        count_a[r] = q + 1
     return a, b
 
 
