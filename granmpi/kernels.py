@@ -288,6 +288,8 @@ def _pair_list_half(xw, gid, n_own, box, cutoff, half_shell):
     for t in range(n):
         count_a[t + 1] += count_a[t]
         count_b[t + 1] += count_b[t]
+    # the two scatters are written out: as one compiled helper called twice the
+    # ordering took 10 ms instead of 8 at N = 16000
     ta = np.empty(k, np.int64)
     tb = np.empty(k, np.int64)
     for p in range(k):
