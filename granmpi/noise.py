@@ -44,7 +44,7 @@ there (its numpy twin otherwise, in chunks that stay in cache), and cos and
 sin of the 2**24 angles are the product of two 4096-entry tables of unit
 complex numbers: without numpy's AVX-512 versions of cos and sin (this 2-core
 machine has AVX2 only) they cost 15 ns a number, and the draw at N = 64000
-went from 7.5 to 3.5 ms. Any other set of particles is served from the runs
+went from 8.0 to 2.8 ms (``benchmarks/bench_noise.py``). Any other set of particles is served from the runs
 of blocks it needs.
 """
 
@@ -185,11 +185,10 @@ def _box_muller_body(words, out, turns_high, turns_low):
     # (ln and sqrt may differ from numpy's by an ulp)
     for q in range(words.shape[0]):
         w = words[q]
-        a = w & np.uint64(2**RADIUS_BITS - 1)
-        u1 = 1.0 - np.float64(a) * 2.0**-RADIUS_BITS
+        u1 = 1.0 - np.float64(w & _RADIUS_MASK) * 2.0**-RADIUS_BITS  # exact
         r = np.sqrt(-2.0 * np.log(u1))
-        b = w >> np.uint64(RADIUS_BITS)
-        e = turns_high[np.intp(b >> np.uint64(_SPLIT))] * turns_low[np.intp(b & np.uint64(2**_SPLIT - 1))]
+        b = w >> _ANGLE_SHIFT
+        e = turns_high[np.intp(b >> _HIGH_SHIFT)] * turns_low[np.intp(b & _LOW_MASK)]
         out[2 * q] = e.real * r
         out[2 * q + 1] = e.imag * r
 

@@ -155,8 +155,8 @@ def test_box_muller_bounds_and_grid():
 
 
 def test_box_muller_compiled_and_numpy_twin_agree():
-    """The compiled transform and its numpy twin: the same numbers, and both the
-    documented r cos(theta), r sin(theta) (the angle tables) to 1e-15."""
+    """The compiled transform and its numpy twin: the same numbers to 1e-15 NORMAL_BOUND,
+    and both the documented r cos(theta), r sin(theta) (the angle tables) to 1e-14."""
     if noise._box_muller_jit is None:
         pytest.skip("numba not available")
     words = np.random.default_rng(5).integers(0, 2**64, 70_000, dtype=np.uint64,
