@@ -20,9 +20,8 @@ import time
 import numpy as np
 from mpi4py import MPI
 
-from granmpi.decomposition import ownership_range, sfc_order
 from granmpi.minimize import FireParameters, fire
-from granmpi.packing import box_for
+from granmpi.packing import box_for, random_start
 
 BASE = FireParameters()
 SETS = {
@@ -56,10 +55,8 @@ def main():
     box = np.full(3, box_for(n, args.phi, 1.0))
     starts = {}
     for seed in args.seeds:
-        x_all = np.random.default_rng(seed).random((n, 3)) * box
-        order = sfc_order(x_all, box, np.arange(n), cell=1.0)
-        lo, hi = ownership_range(n, comm.Get_size(), comm.Get_rank())
-        starts[seed] = (x_all[order[lo:hi]].copy(), np.arange(lo, hi))
+        gid, x0 = random_start(comm, n, box, seed)
+        starts[seed] = (x0, gid)
     for name in args.sets:
         params = dataclasses.replace(BASE, **SETS[name])
         its, secs = [], []

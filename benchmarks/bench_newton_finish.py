@@ -31,9 +31,8 @@ import numpy as np
 import scipy.sparse.linalg as sla
 from mpi4py import MPI
 
-from granmpi.decomposition import ownership_range, sfc_order
 from granmpi.minimize import LocalForces, fire
-from granmpi.packing import box_for
+from granmpi.packing import box_for, random_start
 
 from dataclasses import dataclass
 
@@ -301,10 +300,7 @@ def main():
     n = args.n
     box = np.full(3, box_for(n, args.phi, 1.0))
     for seed in args.seeds:
-        x_all = np.random.default_rng(seed).random((n, 3)) * box
-        order = sfc_order(x_all, box, np.arange(n), cell=1.0)
-        lo, hi = ownership_range(n, comm.Get_size(), comm.Get_rank())
-        x0, gid = x_all[order[lo:hi]].copy(), np.arange(lo, hi)
+        gid, x0 = random_start(comm, n, box, seed)
         t = time.perf_counter()
         alone = fire(comm, gid, x0.copy(), box, args.ftol)
         t_alone = time.perf_counter() - t

@@ -12,18 +12,14 @@ import sys, time
 import numpy as np
 from mpi4py import MPI
 from granmpi import kernels
-from granmpi.decomposition import Halo, ownership_range, sfc_order
-from granmpi.packing import box_for
+from granmpi.decomposition import Halo
+from granmpi.packing import box_for, random_start
 
 comm = MPI.COMM_WORLD
 n = int(sys.argv[1])
 cutoff = float(sys.argv[2]) if len(sys.argv) > 2 else 1.3
 box = np.full(3, box_for(n, 0.74, 1.0))
-x_all = np.random.default_rng(1).random((n, 3)) * box
-order = sfc_order(x_all, box, np.arange(n), cell=1.0)
-lo, hi = ownership_range(n, comm.Get_size(), comm.Get_rank())
-x, gid = x_all[order[lo:hi]].copy(), np.arange(lo, hi)
-del x_all, order
+gid, x = random_start(comm, n, box, 1)
 halo = Halo(comm, x, box, cutoff)
 xl = np.concatenate([x, halo.exchange(x)])
 gl = np.concatenate([gid, halo.exchange(gid)])

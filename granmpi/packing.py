@@ -103,6 +103,19 @@ def _check_box(comm, n, box, diameter, skin):
             f"{min(limit, n)} ranks")
 
 
+def random_start(comm, n, box, seed, diameter=1.0):
+    """This rank's global indices and positions of ``make_packing``'s random start.
+
+    Every rank draws the same N positions (O(N) memory, once) and keeps its
+    own range of the space-filling-curve order, so the random numbers belong
+    to particles, never to ranks.
+    """
+    x_all = np.random.default_rng(seed).random((n, 3)) * box
+    order = sfc_order(x_all, box, np.arange(n), cell=diameter)
+    lo, hi = ownership_range(n, comm.Get_size(), comm.Get_rank())
+    return np.arange(lo, hi), x_all[order[lo:hi]].copy()
+
+
 def make_packing(comm, n, phi, seed, ftol=1e-13, min_contacts=4, diameter=1.0,
                  spring_constant=1.0, mass=1.0, max_iter=1_000_000, logger=None,
                  fire_params=FireParameters()):
@@ -116,15 +129,8 @@ def make_packing(comm, n, phi, seed, ftol=1e-13, min_contacts=4, diameter=1.0,
     validate_common(ftol, min_contacts, diameter, spring_constant, mass, max_iter)
     box = np.full(3, box_for(n, phi, diameter))
     _check_box(comm, n, box, diameter, fire_params.skin)
-    # Every rank draws the same N positions (O(N) memory, once) and keeps its
-    # own range of the space-filling-curve order, so the random numbers belong
-    # to particles, never to ranks.
-    x_all = np.random.default_rng(seed).random((n, 3)) * box
-    order = sfc_order(x_all, box, np.arange(n), cell=diameter)
-    lo, hi = ownership_range(n, comm.Get_size(), comm.Get_rank())
-    x = x_all[order[lo:hi]].copy()
-    del x_all, order
-    packing = _minimise_and_prune(comm, np.arange(lo, hi), x, box, n, ftol, min_contacts,
+    gid, x = random_start(comm, n, box, seed, diameter)
+    packing = _minimise_and_prune(comm, gid, x, box, n, ftol, min_contacts,
                                   diameter, spring_constant, mass, max_iter, True,
                                   logger, fire_params)
     packing.attrs.update(phi=float(phi), seed=int(seed))
