@@ -392,6 +392,7 @@ class NonlinearIntegrator(Destroyable):
         self.step_count = 0
         self._ref_keys = self._reference_keys()
         self._build()
+        self.energy_R = self._listed_R  # u = 0: the list holds every contact of R
         self._draw(0)
         self._forces(conservative=True)
 
@@ -439,6 +440,10 @@ class NonlinearIntegrator(Destroyable):
         order = np.flatnonzero(hit)
         self.ref_pair = np.full(len(self._ref_keys), -1, dtype=np.int64)
         self.ref_pair[np.searchsorted(self._ref_keys, keys[order])] = order
+        # each counted pair's overlap at R, for the energy change (potential_change)
+        self.r0 = np.sqrt((self.c * self.c).sum(axis=1))
+        self.s0 = np.where(self.counted & (self.r0 < self.sigma), self.sigma - self.r0, 0.0)
+        self._listed_R = 0.5 * self.k * float(exact_sum(self.comm, self.s0 * self.s0)[0])
         self.rebuilds += 1
 
     def _locals(self, with_u=True, with_v=True):
@@ -524,12 +529,34 @@ class NonlinearIntegrator(Destroyable):
         d = self.c + (self.u_l[self.a] - self.u_l[self.b])
         return np.sqrt((d * d).sum(axis=1)), d
 
-    def potential_energy(self, r=None):
-        """Total harmonic energy (rank-independent exact sum over the pairs counted here)."""
+    def potential_change(self, r=None):
+        """Harmonic energy at R + u less that at R (collective, rank-independent).
+
+        Summed per pair as (k / 2) (s - s0)(s + s0), s and s0 the overlaps
+        now and at R, not as the difference of two totals: ``exact_sum``
+        rounds each term to max|term| 2^-38, so totals of about 300 contacts
+        at overlaps of 3e-2 carried a floor of 1e-15 per particle, 4e-4 of
+        the energy at B = 1e-12, growing as 1 / B below it (tests/test_nonlinear.py).
+        For a pair closed at both, s - s0 = r0 - r = -(2 c.w + w.w) / (r + r0)
+        with w = u_a - u_b, free of the cancellation in r0 - r (whose rounding,
+        1e-16 a pair, was 2 % of u.K u / 2 at |u| = 1e-9).
+        Contacts of R that have left the pair list (a rearrangement) add
+        -(k / 2) s0^2 through the listed pairs' energy at R less ``energy_R``
+        (exactly 0 while none has: the same terms give the same rounded sum).
+        """
         if r is None:
             r, _ = self.pair_geometry()
-        s = np.where(self.counted & (r < self.sigma), self.sigma - r, 0.0)
-        return 0.5 * self.k * float(exact_sum(self.comm, s * s)[0])
+        else:
+            self._locals(with_u=True, with_v=False)
+        w = self.u_l[self.a] - self.u_l[self.b]
+        closed = self.counted & (r < self.sigma)
+        s = np.where(closed, self.sigma - r, 0.0)
+        ds = s - self.s0
+        both = closed & (self.s0 > 0)
+        cw, ww = (self.c[both] * w[both]).sum(axis=1), (w[both] * w[both]).sum(axis=1)
+        ds[both] = -(2.0 * cw + ww) / (r[both] + self.r0[both])
+        change = 0.5 * self.k * float(exact_sum(self.comm, ds * (s + self.s0))[0])
+        return change + (self._listed_R - self.energy_R)
 
     def ghost_velocities(self):
         self._locals(with_u=False, with_v=True)
@@ -662,7 +689,6 @@ class NonlinearEnergy(Observable):
     def __init__(self, setup):
         self.integ, self.comm, self.every = setup.integ, setup.comm, setup.every[0]
         self.n, self.mass = setup.packing.n, setup.packing.attrs["mass"]
-        self.e_ref = self.integ.potential_energy()
         self.blocks = {"nl_energy": BlockAverage((2,))}
 
     def sample(self, now):
@@ -672,7 +698,7 @@ class NonlinearEnergy(Observable):
             r, _ = it.pair_geometry()
         va = it.v_a
         kinetic = 0.5 * self.mass * float(exact_sum(self.comm, va.ravel() ** 2)[0]) / self.n
-        potential = (it.potential_energy(r) - self.e_ref) / self.n
+        potential = it.potential_change(r) / self.n
         self.blocks["nl_energy"].add(np.array([kinetic, potential]))
 
     def result(self):

@@ -14,6 +14,7 @@ import h5py
 import numpy as np
 import pytest
 from mpi4py import MPI
+from scipy import stats
 
 import granmpi.exact as exact_module
 from granmpi.errors import InputError
@@ -103,9 +104,21 @@ def test_samples_agree_with_the_expected_values(base, folder, model):
     cfg = ExactConfig(model=model, samples=1500, eta_s=0.2, eta_n=0.5, q_max=5.0,
                       expected_sv="all")
     d = run_exact(COMM, path, cfg, LOG)["data"]
+    # K_l: the modes are independent (Gamma is diagonal in the mode basis), so the sum of
+    # z^2 over the k modes is chi^2_k, with err^2 between once and twice the true variance
+    # of the mean (BlockAverage keeps its fitted correction in [e_j^2, 2 e_j^2]): bounds
+    # from the 0.05 % and 99.95 % quantiles, the lower one halved
+    z = (d["kinetic_energy"] - d["kinetic_energy_expected"]) / d["kinetic_energy_err"]
+    k = len(z)
+    low, high = 0.5 * stats.chi2.ppf(5e-4, k) / k, stats.chi2.ppf(1 - 5e-4, k) / k
+    assert low < np.mean(z ** 2) < high, (np.mean(z ** 2), low, high)
+    # S_v: a few bins (6 here), correlated through the common samples, so no chi^2_k: each
+    # bin's z is normal, and Bonferroni's bound holds under any correlation (familywise 1e-3;
+    # over 30 sampler seeds the mean z^2 ranged from 0.21 to 3.0: chi^2 bounds of 0.6 and
+    # 1.5 on 6 bins fail half the seeds)
+    z = (d["sv"] - d["sv_expected"]) / d["sv_err"]
+    assert np.abs(z).max() < stats.norm.isf(5e-4 / len(z)), z
     for name in ("kinetic_energy", "sv"):
-        chi2 = np.mean(((d[name] - d[f"{name}_expected"]) / d[f"{name}_err"]) ** 2)
-        assert 0.6 < chi2 < 1.5, (name, chi2)
         tau = d[f"{name}_tau"]  # independent samples: 1/2, up to the estimator's noise
         assert abs(np.median(tau) - 0.5) < 0.1 and tau.max() < 1.0
 

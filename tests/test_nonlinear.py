@@ -114,11 +114,41 @@ def test_forces_and_damping_against_brute_force(packing, R, model):
         _start(integ, packing, u, v)
         fc = gather_rows(COMM, integ.fc)
         fd = gather_rows(COMM, integ.fd)
-        energy = integ.potential_energy()
+        change = integ.potential_change()
     ref_c, ref_d, ref_e = _brute(R + u, v, packing.box, model)
+    ref_change = ref_e - _brute(R, v, packing.box, model)[2]
     assert np.abs(fc - ref_c).max() < 1e-13 * np.abs(ref_c).max()
     assert np.abs(fd - ref_d).max() < 1e-13 * np.abs(ref_d).max()
-    assert abs(energy - ref_e) < 1e-11 * ref_e
+    assert abs(change - ref_change) < 1e-11 * ref_e
+
+
+@pytest.mark.parametrize("scale", [1e-9, 1e-6])
+def test_small_energy_changes_against_the_stressed_quadratic_form(packing, R, scale):
+    """At |u| << overlaps the energy change is u.K u / 2 + O(u^3), K the stressed Hessian.
+
+    u.K u / 2 is 3e-16 at scale 1e-9, below the rounding of the total energy
+    (k / 2) sum s^2 of these contacts (each term rounded to max|term| 2^-38 = 3e-15 by
+    exact_sum): the change must be summed per pair, not as a difference of totals.
+    The residual forces of R (1e-13) add their first-order term -F.u.
+    """
+    u, _ = _random_state(packing.n, scale, 0.0, seed=9)
+    u -= u.mean(axis=0)
+    with NonlinearIntegrator(packing, "normal", 0.005, 0.0, 0, **ETA) as integ:
+        _start(integ, packing, u, np.zeros_like(u))
+        change = integ.potential_change()
+    with destroying(contact_hessian(packing, stressed=True)) as K:
+        x, y = K.createVecs()
+        x.setArray(_rows(packing, u).ravel())
+        K.mult(x, y)
+        quadratic = 0.5 * x.dot(y)
+        x.destroy()
+        y.destroy()
+    residual = _brute(R, np.zeros_like(u), packing.box, "normal")[0]  # |F| about 1e-13
+    expected = quadratic - (residual * u).sum()
+    # floors: the cubic term, relative |w| / r (measured 0.16 scale); and exact_sum's grid
+    # (2^-38 of the largest term) over the first-order per-pair terms, which cancel only in
+    # the sum (force balance): measured 3e-6 at scale 1e-9, as 1 / scale
+    assert abs(change / expected - 1) < 1e-14 / scale + 2 * scale, (change, expected)
 
 
 def test_compiled_loop_and_numpy_twin_are_bitwise_equal(packing):
@@ -381,8 +411,12 @@ def test_small_B_observables_match_the_linear_run(base, module_tmp):
     lin = run_md(COMM, path, MDConfig(**common, hessian_model="stressed"), LOG)["attrs"]
     nl = run_md(COMM, path, MDConfig(**common, dynamics="nonlinear"), LOG)
     a = nl["attrs"]
+    # the same noise drives both runs, so they differ by the anharmonic terms, to first
+    # order in u: measured on this packing, relative 0.21 (kinetic) and 0.03 (potential)
+    # times rms u / sigma from B = 1e-12 to 1e-8 (3e-6 to 3e-4), over a floor of about
+    # 1e-19 / B from the residual forces; 5 rms u / sigma bounds the first with margin
     for key in ("kinetic_energy_per_particle", "potential_energy_per_particle"):
-        assert abs(a[key] / lin[key] - 1) < 1e-4, (key, a[key], lin[key])
+        assert abs(a[key] / lin[key] - 1) < 5 * a["rms_displacement"], (key, a[key], lin[key])
     assert a["contacts_opened_fraction"] == 0 and a["new_contacts_per_contact"] == 0
     assert not a["rearranged"] and a["quench_max_displacement"] < 1e-8
     assert 0 < a["rms_displacement"] < 1e-4
