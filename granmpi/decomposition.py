@@ -50,9 +50,24 @@ def _spread_bits(v):
     return v
 
 
+def morton_cells(box, cell):
+    """Cells per side of the Morton grid: the power of two at or above L / ``cell``.
+
+    A power of two makes every level of the curve split the box into equal
+    halves, so a rank's range of the curve is a compact block. With
+    floor(L / cell) cells the curve's top level split the box at 2^k cells
+    of side ``cell``: at N = 512000 (71 cells a side) its first octant held
+    73 % of the particles, and the second of 2 ranks got the rest of it
+    plus thin shells spanning the box, with 2.7 times the ghosts of a slab
+    and a pair-list rebuild 2 to 3 times as slow as the first rank's.
+    """
+    n = np.maximum(1, np.floor(np.asarray(box, dtype=np.float64) / cell)).astype(np.int64)
+    return np.left_shift(1, np.ceil(np.log2(n)).astype(np.int64))
+
+
 def morton_keys(x, box, cell):
-    """Morton keys of the cells (side about ``cell``) holding positions ``x``."""
-    ncell = np.maximum(1, np.floor(box / cell)).astype(np.int64)
+    """Morton keys of the cells (side between ``cell`` / 2 and ``cell``) holding ``x``."""
+    ncell = morton_cells(box, cell)
     if np.any(ncell >= 2**_BITS):
         raise ValueError("box too large for 21-bit Morton keys")
     c = np.floor(wrap(x, box) / box * ncell).astype(np.int64)

@@ -79,6 +79,29 @@ def test_indices_follow_one_compact_order(small, comm):
     assert offsets == list(np.cumsum([0] + sizes[:-1]))
 
 
+def test_morton_grid_halves_the_box_at_every_level():
+    """The curve's grid is a power of two a side, so the first half of the keys is x < L/2.
+
+    With floor(L / cell) cells a side (71 at N = 512000) the first octant of
+    the curve held 73 % of the particles and the second of 2 ranks got a
+    fragmented domain spanning the box (docs/benchmarks/packing.md).
+    """
+    from granmpi.decomposition import morton_cells, morton_keys
+
+    for side, cells in ((2.5, 2), (3.0, 4), (17.8, 32), (71.3, 128), (64.0, 64)):
+        assert list(morton_cells(np.full(3, side), 1.0)) == [cells] * 3
+    side = 71.3
+    box = np.full(3, side)
+    x = np.random.default_rng(5).random((20000, 3)) * box
+    keys = morton_keys(x, box, 1.0).astype(np.int64)
+    levels = 7  # 128 cells a side
+    top = keys >> (3 * levels - 1)
+    assert np.array_equal(top == 1, x[:, 0] >= side / 2)
+    # the next two levels split y and then z in halves too
+    assert np.array_equal((keys >> (3 * levels - 2)) & 1 == 1, x[:, 1] >= side / 2)
+    assert np.array_equal((keys >> (3 * levels - 3)) & 1 == 1, x[:, 2] >= side / 2)
+
+
 def test_jammed_structure_at_phi_074(n2000):
     a = n2000.attrs
     assert a["n_rattlers"] == 0
