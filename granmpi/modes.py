@@ -15,10 +15,51 @@ Methods:
   ``positions`` and ``box`` given) or a deterministic pseudo-random block.
   Block of nev + max(8, nev / 5) columns, so a degenerate shell is not cut
   in two. Stops when every one of the nev lowest has ``||H e - lambda e|| <=
-  tol lambda`` (default 1e-9). The default for 3000 < 3N <= ``BLOCK_AUTO``:
-  at N = 16000 (50 modes, 1 rank) it is the fastest method measured
-  (``docs/benchmarks/modes-methods-16000.md``). The products with H and the
-  preconditioner applications are counted in ``settings``.
+  tol lambda`` (default 1e-9). The default for 3000 < 3N <= ``BLOCK_AUTO``
+  on several ranks. The products with H and the preconditioner applications
+  are counted in ``settings``.
+- ``sinvert-checked``: ``sinvert`` (Krylov-Schur, CHOLMOD on one rank), then a
+  missed-copy check with the same factor, falling back to ``sinvert-block``
+  (same factor again) when it fails; the default for 3000 < 3N <=
+  ``BLOCK_AUTO`` on one rank (N = 16000, 50 modes, 1 rank: ``sinvert`` 12.2 s,
+  ``sinvert-block`` 19.3 s). Krylov-Schur builds its space from one vector, so
+  of an exactly degenerate eigenvalue (a crystal's shells) it can return fewer
+  copies than there are, and then the next eigenvalues instead (15 of the 24
+  copies of the lowest shell of the FCC crystal of the tests, nev = 24): true
+  eigenpairs, not the lowest. A jammed packing
+  has no exact degeneracy and this never happens there, but the check makes it
+  safe on any input: ``CHECK_STEPS`` iterations of the block LOBPCG with
+  ``CHECK_BLOCK`` columns (the deterministic block), constrained to the
+  complement of the translations and the returned eigenvectors. Its Ritz values
+  are upper bounds of the complement's eigenvalues, so one below lambda_nev
+  (less a margin: ``CHECK_MARGIN`` relative, or the coupling the residuals
+  allow if larger) proves a missed copy, and no complete set can fail; copies
+  AT lambda_nev (a shell cut at the top) are an equally valid choice and pass.
+  Each LOBPCG iteration contains the block inverse-iteration step in its search
+  space, at the same cost (one block solve), and converges faster: with 16
+  columns, a copy missed at lambda_m is seen after 2 iterations when lambda_m <=
+  0.6 lambda_nev, after 4 when lambda_m <= 0.9 lambda_nev and after 6 up to
+  lambda_m = 0.985 lambda_nev (jammed N = 2000, nev 50, one returned vector left
+  out; plain inverse iteration needs 4 steps for 0.68 and 6 for 0.91), the
+  error falling by about ((lambda_m - sigma) / (lambda_c - sigma))^2 per step
+  (lambda_c: the complement's eigenvalue beyond the block). A miss closer to
+  the top can pass unseen; Krylov-Schur misses copies of an eigenvalue it has
+  found, so that needs two distinct shells within 1.5 % (the FCC crystal's
+  nearest are 1.0 and 1.17, every miss there is seen). The check does
+  not add the copies it sees: it finds at most its 16, only approximately, and a
+  miss shows that this spectrum defeats single-vector Krylov, so the block
+  method starts again (from its deterministic block, not from Krylov-Schur's
+  pairs, whose copies of higher shells take block columns). Cost: 16 x 6 = 96
+  columns in 6 block solves, against Krylov-Schur's 172 single solves (N =
+  2000, nev 50, one run each: 0.58 s without the check, 0.79 s with it; at
+  that size the dense work of the check weighs more than at N = 16000, where a
+  single solve costs 1/8 of a 60-column block's). Recorded in
+  ``settings["check"]`` (columns, steps, lowest Ritz value, bound, the count
+  below it, a lower bound of the copies missed, ``missed``, ``fallback``) and
+  after a fall-back ``settings["fallback"]`` (its iterations and work; its
+  tolerance is max(tol, 1e-9) in sinvert-block's sense, ||H e - lambda e|| /
+  lambda). On several ranks the factor is MUMPS's and the same path runs when
+  asked for.
 - ``lobpcg-amg``: the same block LOBPCG with one GAMG V-cycle on H - sigma I
   as preconditioner: memory linear in N.
 - ``sinvert``: Krylov-Schur on (H - sigma I)^-1 with a small negative target
@@ -26,7 +67,8 @@ Methods:
   sparse Cholesky factorisation (one solve at a time): CHOLMOD on one rank
   (1.7 times faster than MUMPS with PORD at N = 16000, 50 modes: 16.8
   against 29.3 s), MUMPS on several. The default from ``BLOCK_AUTO`` up to
-  3N = 600000.
+  3N = 600000, unchecked (a crystal that large would need ``sinvert-checked``
+  by name).
 - ``sinvert-cg``: the same Krylov-Schur on (H - sigma I)^-1, each solve by
   CG preconditioned by algebraic multigrid (GAMG; its default near-null space
   for block size 3 is the three translations) to a relative residual of
@@ -80,6 +122,10 @@ BLOCK_METHODS = ("sinvert-block", "lobpcg-amg")  # granmpi's own block LOBPCG (g
 DENSE_AUTO = 3000       # dofs up to which 'auto' takes the dense path
 BLOCK_AUTO = 200_000    # dofs up to which 'auto' takes sinvert-block (measured: docs/benchmarks)
 SINVERT_AUTO = 600_000  # dofs up to which 'auto' takes shift-and-invert
+SINVERT_METHODS = ("sinvert", "sinvert-checked", "sinvert-cg")  # Krylov-Schur on (H - sigma I)^-1
+CHECK_BLOCK = 16        # sinvert-checked: columns of the missed-copy check
+CHECK_STEPS = 6         # sinvert-checked: LOBPCG iterations (block solves) of the check
+CHECK_MARGIN = 1e-6     # a Ritz value below lambda_nev (1 - this) is a missed copy
 PREFIX = "granmpi_"
 BLOCK_TOL = 1e-9        # block methods: largest ||H e - lambda e|| / lambda
 BLOCK_GUARD, BLOCK_GUARD_MIN = 0.2, 8  # block size: nev + max(8, 0.2 nev) columns
@@ -88,7 +134,8 @@ REDUNDANT_FACTOR = True  # sinvert-block on several ranks: every rank factors th
 INNER_RTOL = 1e-12      # CG tolerance of the sinvert-cg solves (residuals ~ 1e-11 at tol 1e-10)
 # iterations each method takes, for the up-front estimate (nev 50, N = 16000 and 64000:
 # sinvert-block 24 and 21, lobpcg-amg 61, sinvert 3 Krylov-Schur restarts)
-EXPECTED_ITERATIONS = {"sinvert-block": 25, "lobpcg-amg": 60, "sinvert": 3, "sinvert-cg": 3}
+EXPECTED_ITERATIONS = {"sinvert-block": 25, "lobpcg-amg": 60, "sinvert": 3, "sinvert-checked": 3,
+                       "sinvert-cg": 3}
 # a later iteration costs about this fraction of the first: the block methods precondition
 # only the columns not yet converged (N = 8000, nev 50: 0.96 s first, 0.09 s last, 8.3 s
 # over 22), Krylov-Schur's later restarts extend a kept basis (4.5 s first, 3.8 s for two)
@@ -123,11 +170,12 @@ class Modes:
     settings: dict = field(default_factory=dict)
 
 
-def default_method(n_dofs):
+def default_method(n_dofs, ranks=1):
+    """The method ``auto`` takes for ``n_dofs`` = 3N on ``ranks`` ranks."""
     if n_dofs <= DENSE_AUTO:
         return "dense"
     if n_dofs <= BLOCK_AUTO:
-        return "sinvert-block"
+        return "sinvert-checked" if ranks == 1 else "sinvert-block"
     return "sinvert" if n_dofs <= SINVERT_AUTO else "sinvert-cg"
 
 
@@ -166,7 +214,7 @@ def lowest_modes(comm, H, nev, method="auto", tol=None, max_it=None, zero_tol=1e
     if method not in METHODS:
         raise InputError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
     if method == "auto":
-        method = default_method(n_dofs)
+        method = default_method(n_dofs, comm.Get_size())
     if nev == "all":
         if method != "dense":
             raise InputError("--nev all needs the dense method")
@@ -190,7 +238,9 @@ def lowest_modes(comm, H, nev, method="auto", tol=None, max_it=None, zero_tol=1e
         modes.vectors = np.zeros((len(modes.eigenvalues), 0))
     if len(modes.eigenvalues) < nev:
         hint = ("raise --max-it or --tol" if method in BLOCK_METHODS else
-                "raise -granmpi_eps_max_it or change -granmpi_eps_type")
+                "the missed-copy check's fall-back to sinvert-block stopped short: try "
+                "--method sinvert-block with --max-it or --tol" if "fallback" in modes.settings
+                else "raise -granmpi_eps_max_it or change -granmpi_eps_type")
         exc = ConvergenceError(
             f"{method}: only {len(modes.eigenvalues)} of {nev} eigenpairs converged to "
             f"tol {tol:g}; {hint}")
@@ -215,15 +265,15 @@ class _IterationEstimate:
                      if self.expected else "the limit: no measured count for this method")
         if self.bound:
             self.expected = int(limit)
-        self.unit = "Krylov-Schur restarts" if method in ("sinvert", "sinvert-cg") else \
-            "iterations"
+        self.unit = "Krylov-Schur restarts" if method in SINVERT_METHODS else "iterations"
         self.estimate = None
 
     def setup(self):
         self._t0 = time.perf_counter()
 
     def ready(self):
-        what = "factorisation" if self.method in ("sinvert-block", "sinvert") else "set-up"
+        what = "set-up" if self.method in ("sinvert-cg", "lobpcg-amg", "lobpcg", "davidson") \
+            else "factorisation"
         took = self.comm.allreduce(time.perf_counter() - self._t0, op=MPI.MAX)
         self.estimate = Estimate(self.comm, self.logger, f"modes ({self.method}, {what} "
                                  f"{took:.3g} s)", self.unit, self.note, self.bound)
@@ -274,7 +324,7 @@ def _block(comm, H, nev, method, tol, max_it, threshold, positions, box, logger=
 
     n_global = H.getSize()[0]
     lo, hi = H.getOwnershipRange()
-    block = min(nev + max(BLOCK_GUARD_MIN, int(np.ceil(BLOCK_GUARD * nev))), n_global - 3)
+    block = _block_size(nev, n_global)
     if positions is not None and box is not None:
         start = plane_wave_block(positions, box, block)
         if comm.allreduce(start.shape[1], op=MPI.MIN) < block:
@@ -285,10 +335,10 @@ def _block(comm, H, nev, method, tol, max_it, threshold, positions, box, logger=
     if start is None or start.shape[1] > n_global - 3:
         start, origin = _deterministic_block(lo, hi, block), "deterministic"
     translations = translation_vectors(H)
-    constraints = np.stack([v.getArray().copy() for v in translations], axis=1)
+    constraints = _columns(translations)
     for v in translations:
         v.destroy()
-    sigma = -max(threshold, 1e-12) * 1e3  # as sinvert: H - sigma I positive definite
+    sigma = _target(threshold)  # as sinvert: H - sigma I positive definite
     shifted = H.duplicate(copy=True)
     shifted.shift(-sigma)
     near = H.getNearNullSpace()
@@ -327,25 +377,8 @@ def _block(comm, H, nev, method, tol, max_it, threshold, positions, box, logger=
                                  f"(-{PREFIX}st_pc_type cholesky), got {pc.getType()}")
             split = _ColumnSplit(comm, lo, hi, n_global, solve)
 
-        def apply_h(x):
-            b = _dense_mat(comm, x, n_global)
-            c = H.matMult(b)
-            out = _from_dense(c)
-            b.destroy()
-            c.destroy()
-            return out
-
-        def apply_t(r):
-            if redundant:
-                return split(r)
-            b = _dense_mat(comm, r, n_global)
-            y = _dense_mat(comm, np.zeros_like(r), n_global)
-            solve(b, y)
-            out = _from_dense(y)
-            b.destroy()
-            y.destroy()
-            return out
-
+        apply_h = _h_products(comm, H)
+        apply_t = split if redundant else _block_solves(comm, solve, n_global)
         monitor = (lambda it, *_: timer.iteration(it)) if timer else None
         result = lobpcg(comm, apply_h, apply_t, start, nev, tol, max_it, constraints=constraints,
                         block=block, monitor=monitor)
@@ -370,6 +403,69 @@ def _block(comm, H, nev, method, tol, max_it, threshold, positions, box, logger=
     n_conv = result.converged
     return Modes(values[:n_conv].copy(), None, np.ascontiguousarray(result.vectors[:, :n_conv].T),
                  method, settings)
+
+
+def _block_size(nev, n_global):
+    """The block methods' block: nev + max(8, nev / 5) columns, so a shell is not cut in two."""
+    return min(nev + max(BLOCK_GUARD_MIN, int(np.ceil(BLOCK_GUARD * nev))), n_global - 3)
+
+
+def _target(threshold):
+    """The shift sigma of every shift-and-invert method: small and negative, so that
+    H - sigma I is positive definite despite the zero modes."""
+    return -max(threshold, 1e-12) * 1e3
+
+
+def _columns(vecs):
+    """This rank's rows of a list of PETSc Vecs, as the columns of an array."""
+    return np.stack([v.getArray().copy() for v in vecs], axis=1)
+
+
+def _h_products(comm, H):
+    """Block products x -> H x of this rank's rows (one MatMatMult; collective)."""
+    n_global = H.getSize()[0]
+
+    def apply_h(x):
+        b = _dense_mat(comm, x, n_global)
+        c = H.matMult(b)
+        out = _from_dense(c)
+        b.destroy()
+        c.destroy()
+        return out
+
+    return apply_h
+
+
+def _block_solves(comm, solve, n_global):
+    """Block solves r -> (H - sigma I)^-1 r with a distributed factor's ``matSolve``."""
+
+    def apply_t(r):
+        b = _dense_mat(comm, r, n_global)
+        y = _dense_mat(comm, np.zeros_like(r), n_global)
+        solve(b, y)
+        out = _from_dense(y)
+        b.destroy()
+        y.destroy()
+        return out
+
+    return apply_t
+
+
+def _column_solves(ksp):
+    """Block solves r -> (H - sigma I)^-1 r by a KSP, one column at a time."""
+
+    def apply_t(r):
+        x, y = ksp.getOperators()[0].createVecs()
+        out = np.empty_like(r)
+        for j in range(r.shape[1]):
+            x.setArray(r[:, j])
+            ksp.solve(x, y)
+            out[:, j] = y.getArray()
+        x.destroy()
+        y.destroy()
+        return out
+
+    return apply_t
 
 
 def _gather_matrix(comm, mat):
@@ -478,12 +574,12 @@ def _configure(eps, method, nev, tol, max_it, threshold):
     st = eps.getST()
     ksp = st.getKSP()
     pc = ksp.getPC()
-    if method in ("sinvert", "sinvert-cg"):
+    if method in SINVERT_METHODS:
         eps.setType(SLEPc.EPS.Type.KRYLOVSCHUR)
         st.setType(SLEPc.ST.Type.SINVERT)
-        eps.setTarget(-max(threshold, 1e-12) * 1e3)
+        eps.setTarget(_target(threshold))
         eps.setWhichEigenpairs(SLEPc.EPS.Which.TARGET_MAGNITUDE)
-        if method == "sinvert":
+        if method != "sinvert-cg":
             ksp.setType(PETSc.KSP.Type.PREONLY)
             pc.setType(PETSc.PC.Type.CHOLESKY)
             # CHOLMOD on one rank: 1.7 times faster than MUMPS (PORD) at N = 16000
@@ -542,19 +638,118 @@ def _slepc(comm, H, nev, method, tol, max_it, threshold, logger=None):
             lam = eps.getEigenpair(i, vr).real
             pairs.append((lam, vr.getArray().copy()))
         vr.destroy()
+        pairs.sort(key=lambda p: p[0])
+        values = np.array([p[0] for p in pairs])
+        n_zero = int(np.sum(values < threshold))
+        if n_zero:
+            raise _floppy(n_zero, threshold)
+        values = values[:nev]
+        lo, hi = H.getOwnershipRange()
+        vectors = np.array([p[1] for p in pairs[:nev]]).reshape(len(values), hi - lo)
+        if method == "sinvert-checked":
+            # the check and its fall-back solve with Krylov-Schur's own factor of H - sigma I
+            values, vectors = _checked(comm, H, st.getKSP(), nev, values, vectors,
+                                       _columns(translations), tol, threshold, settings, logger)
     finally:
         eps.destroy()
         for v in translations:
             v.destroy()
-    pairs.sort(key=lambda p: p[0])
-    values = np.array([p[0] for p in pairs])
-    n_zero = int(np.sum(values < threshold))
+    return Modes(values, None, vectors, method, settings)
+
+
+def _checked(comm, H, ksp, nev, values, vectors, constraints, tol, threshold, settings,
+             logger=None):
+    """Krylov-Schur's pairs after the missed-copy check, or sinvert-block's if it failed.
+
+    Records ``settings["check"]`` (and ``settings["fallback"]`` after a fall-back).
+    With fewer than nev converged pairs nothing is checked: sinvert-block follows.
+    """
+    from .lobpcg import lobpcg
+
+    pc = ksp.getPC()
+    factored = pc.getType() in ("cholesky", "lu")
+    settings["factor_package"] = pc.getFactorSolverType() if factored else ""
+    n_global = H.getSize()[0]
+    apply_h = _h_products(comm, H)
+    if factored:
+        apply_t = _block_solves(comm, pc.getFactorMatrix().matSolve, n_global)
+    else:  # -granmpi_st_pc_type other than a factorisation: the ST's solver, a column at a time
+        apply_t = _column_solves(ksp)
+    if len(values) < nev:  # Krylov-Schur stopped short (seen on FCC, MUMPS on 3 ranks)
+        check = dict(block=0, steps=0, solves=0, h_products=0, lowest_ritz=None,
+                     lambda_nev=None, bound=None, below=None, missed=None,
+                     converged=len(values), fallback=None)
+        outcome = f"Krylov-Schur converged only {len(values)} of {nev} pairs"
+    else:
+        check = _missed_copy_check(comm, H, apply_h, apply_t, values, vectors, constraints)
+        outcome = (f"lowest Ritz value of the complement {check['lowest_ritz']:.6g}, "
+                   f"lambda_nev {check['lambda_nev']:.6g}: "
+                   + ("copies missed" if check["missed"] else "none missed"))
+    settings["check"] = check
+    fall_back = check["missed"] is not False
+    if logger:
+        logger.info("modes check (%d columns, %d block solves): %s%s", check["block"],
+                    check["steps"], outcome, ", falling back to sinvert-block" if fall_back
+                    else "")
+    if not fall_back:
+        return values, vectors
+    # fall back to sinvert-block with the same factor, from its own deterministic block:
+    # not from Krylov-Schur's pairs, whose converged copies of higher shells take block
+    # columns that carry nothing of the shell they missed (on the FCC crystal such a start,
+    # with the check's 8 columns added, returned wrong sets for 2 of 7 nev)
+    lo, hi = H.getOwnershipRange()
+    block = _block_size(nev, n_global)
+    btol = max(float(tol), BLOCK_TOL)
+    result = lobpcg(comm, apply_h, apply_t, _deterministic_block(lo, hi, block), nev, btol,
+                    BLOCK_MAX_IT, constraints=constraints, block=block)
+    check["fallback"] = "sinvert-block"
+    settings["fallback"] = dict(method="sinvert-block", start="deterministic", block_size=block,
+                                tol=btol, max_it=BLOCK_MAX_IT,
+                                iterations=int(result.iterations),
+                                h_products=int(result.products),
+                                pc_applications=int(result.applications))
+    n_zero = int(np.sum(result.values < threshold))
     if n_zero:
         raise _floppy(n_zero, threshold)
-    values = values[:nev]
+    n_conv = result.converged
+    return (result.values[:n_conv].copy(),
+            np.ascontiguousarray(result.vectors[:, :n_conv].T))
+
+
+def _missed_copy_check(comm, H, apply_h, apply_t, values, vectors, constraints,
+                       columns=None, steps=None):
+    """Whether an eigenvector orthogonal to the returned ones lies below lambda_nev.
+
+    ``steps`` iterations of granmpi's block LOBPCG with ``columns`` columns from the
+    deterministic block, preconditioned by the same (H - sigma I)^-1 and constrained
+    to the complement of the translations and the returned eigenvectors; a Ritz
+    value of that space below ``bound`` (just under lambda_nev) proves a missed
+    eigenvector. Returns the record for ``settings["check"]`` (collective).
+    """
+    from .lobpcg import lobpcg
+
+    columns = CHECK_BLOCK if columns is None else columns
+    steps = CHECK_STEPS if steps is None else steps
     lo, hi = H.getOwnershipRange()
-    vectors = np.array([p[1] for p in pairs[:nev]]).reshape(len(values), hi - lo)
-    return Modes(values, None, vectors, method, settings)
+    known = np.hstack([constraints, vectors.T])
+    # the margin: the residuals R of the returned pairs couple them to the complement by
+    # at most ||R||, which moves each sorted eigenvalue by at most about ||R|| (Weyl), so
+    # a complete set cannot show a Ritz value below lambda_nev - (nev + 1) 2 ||R||_F;
+    # CHECK_MARGIN relative above that keeps copies AT lambda_nev (a shell cut at the
+    # top, an equally valid choice of the nev lowest) from counting as missed
+    residual = np.linalg.norm(apply_h(vectors.T) - vectors.T * values, axis=0) ** 2
+    residual = np.sqrt(comm.allreduce(float(residual.sum()), op=MPI.SUM))
+    top = float(values[-1])
+    bound = top - max(CHECK_MARGIN * top, 2.0 * (len(values) + 1) * residual)
+    # tol 0: no column converges, every one of the steps is taken
+    result = lobpcg(comm, apply_h, apply_t, _deterministic_block(lo, hi, columns), columns,
+                    0.0, steps, constraints=known)
+    ritz = result.values
+    below = int(np.sum(ritz < bound))
+    return dict(block=int(columns), steps=int(result.iterations),
+                solves=int(result.applications), h_products=int(result.products),
+                lowest_ritz=float(ritz[0]), lambda_nev=top, bound=float(bound), below=below,
+                missed=bool(below), fallback=None)
 
 
 def _prefixed_options():

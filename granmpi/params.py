@@ -38,8 +38,8 @@ __all__ = ["ETA", "MODELS", "OBSERVABLES", "MODE_METHODS", "HESSIANS", "HESSIAN_
 ETA = 0.158  # the paper's damping coefficients eta_s = eta_n (and eta_t here), sqrt(m k)
 MODELS = ("stokes", "normal", "mixed", "tangential")  # damping models
 OBSERVABLES = ("modes", "energy", "sv", "psi")
-MODE_METHODS = ("auto", "sinvert", "sinvert-cg", "sinvert-block", "lobpcg-amg", "lobpcg",
-                "davidson", "dense")
+MODE_METHODS = ("auto", "sinvert", "sinvert-checked", "sinvert-cg", "sinvert-block",
+                "lobpcg-amg", "lobpcg", "davidson", "dense")
 # "contacts": products with H straight from the contacts (matrix-free); "assembled": PETSc aij
 HESSIANS = ("contacts", "assembled")
 # the paper's unstressed H (d phi/dr = 0), or the full Hessian with the prestress term
@@ -156,8 +156,10 @@ SPEC = (
           "(dense LAPACK, 3N <= 30000), for Fig. 1", ("modes",), toml="modes.nev",
           job_default=30, check=_NONNEG,
           cli=dict(help="number of eigenpairs, or 'all' with --method dense (default 20)")),
-    Param("method", str, "auto", "eigensolver; auto: dense for 3N <= 3000, sinvert-block up "
-          "to 3N = 200000, sinvert up to 600000, then sinvert-cg", ("modes",),
+    Param("method", str, "auto", "eigensolver; auto: dense for 3N <= 3000, up to 3N = 200000 "
+          "sinvert-checked on one rank (Krylov-Schur, then a check for missed copies of "
+          "degenerate eigenvalues that falls back to sinvert-block) and sinvert-block on "
+          "several, sinvert up to 600000, then sinvert-cg", ("modes",),
           toml="modes.method", choices=MODE_METHODS),
     Param("tol", float, None, "relative tolerance: for sinvert-block and lobpcg-amg the "
           "largest ||H e - lambda e|| / lambda, for the SLEPc methods SLEPc's", ("modes",),

@@ -35,8 +35,8 @@ def _dense_spectrum(path):
     return np.linalg.eigh(H)
 
 
-@pytest.mark.parametrize("method", ["sinvert", "sinvert-cg", "sinvert-block", "lobpcg-amg",
-                                    "lobpcg", "dense"])
+@pytest.mark.parametrize("method", ["sinvert", "sinvert-checked", "sinvert-cg", "sinvert-block",
+                                    "lobpcg-amg", "lobpcg", "dense"])
 def test_modes_adds_modes_and_elastic(comm, packing_file, method):
     code = main(["modes", packing_file, "--nev", "8", "--method", method, "--store-vectors"])
     assert code == 0
@@ -54,6 +54,8 @@ def test_modes_adds_modes_and_elastic(comm, packing_file, method):
         if method in ("sinvert-block", "lobpcg-amg"):  # the work is recorded
             assert settings["start"] == "plane waves" and settings["h_products"] >= 8
             assert settings["pc_applications"] > 0 and settings["tol"] == 1e-9
+        if method == "sinvert-checked":  # the check is recorded
+            assert settings["check"]["missed"] is False and settings["check"]["solves"] > 0
         e = f["elastic"].attrs
         for key in ("bulk_modulus", "shear_modulus", "c_L", "c_T", "density"):
             assert e[key] > 0

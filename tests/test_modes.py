@@ -25,8 +25,9 @@ def system():
     H.destroy()
 
 
-@pytest.mark.parametrize("method", ["sinvert", "sinvert-cg", "sinvert-block", "sinvert-block-pw",
-                                    "lobpcg-amg-pw", "lobpcg", "davidson", "dense"])
+@pytest.mark.parametrize("method", ["sinvert", "sinvert-checked", "sinvert-cg", "sinvert-block",
+                                    "sinvert-block-pw", "lobpcg-amg-pw", "lobpcg", "davidson",
+                                    "dense"])
 def test_eigenpairs_against_lapack(comm, system, method):
     """-pw: granmpi's block LOBPCG from plane waves; without: from its deterministic block."""
     p, H, dense = system
@@ -130,13 +131,17 @@ def test_lowest_shell_is_transverse_plane_waves(comm):
 
 
 def test_automatic_method_by_size():
-    """dense up to 3N = 3000, block shift-and-invert to BLOCK_AUTO, MUMPS Krylov-Schur
+    """dense up to 3N = 3000; to BLOCK_AUTO checked Krylov-Schur (CHOLMOD) on one rank,
+    block shift-and-invert (redundant factor) on several; MUMPS Krylov-Schur
     shift-and-invert to 600000, then linear memory."""
     from granmpi.modes import BLOCK_AUTO, default_method
 
     sizes = (3000, 3001, BLOCK_AUTO, BLOCK_AUTO + 1, 600_000, 600_001)
     assert [default_method(n) for n in sizes] == \
-        ["dense", "sinvert-block", "sinvert-block", "sinvert", "sinvert", "sinvert-cg"]
+        ["dense", "sinvert-checked", "sinvert-checked", "sinvert", "sinvert", "sinvert-cg"]
+    for ranks in (2, 3):
+        assert [default_method(n, ranks) for n in sizes] == \
+            ["dense", "sinvert-block", "sinvert-block", "sinvert", "sinvert", "sinvert-cg"]
 
 
 def _fcc(comm, cells, spacing=0.98):
@@ -170,7 +175,7 @@ def _shells(values, gap=1e-6):
 
 
 @pytest.mark.invariance
-@pytest.mark.parametrize("method", ["sinvert-block", "lobpcg-amg"])
+@pytest.mark.parametrize("method", ["sinvert-block", "lobpcg-amg", "sinvert-checked"])
 def test_degenerate_shells_are_the_same_subspaces_on_any_rank_count(comm, method):
     """FCC: each exactly degenerate shell spans LAPACK's subspace, on this rank count and
     on one rank (basis-independent: the projector on the shell)."""
@@ -224,8 +229,8 @@ def test_near_jamming_block_methods_against_lapack(comm, phi):
         H.destroy()
 
 
-@pytest.mark.parametrize("method", ["sinvert-block", "lobpcg-amg", "sinvert", "lobpcg",
-                                    "dense"])
+@pytest.mark.parametrize("method", ["sinvert-block", "lobpcg-amg", "sinvert", "sinvert-checked",
+                                    "lobpcg", "dense"])
 def test_an_estimate_is_logged_early_and_changes_nothing(comm, system, method):
     """With a logger each method logs its wall-time estimate (set-up timed, then the first
     iteration times the expected count) before it finishes; the eigenpairs are bitwise
@@ -243,7 +248,7 @@ def test_an_estimate_is_logged_early_and_changes_nothing(comm, system, method):
     plain = lowest_modes(comm, H, NEV, method=method, **where)
     with LogLines(logger) as lines:
         logged = lowest_modes(comm, H, NEV, method=method, logger=logger, **where)
-    if method == "sinvert" and comm.size > 1:
+    if method in ("sinvert", "sinvert-checked") and comm.size > 1:
         again = lowest_modes(comm, H, NEV, method=method, **where).eigenvalues
         spread = np.abs(again - plain.eigenvalues).max()
         assert np.abs(logged.eigenvalues - plain.eigenvalues).max() <= max(4 * spread, 1e-14)
@@ -263,4 +268,119 @@ def test_an_estimate_is_logged_early_and_changes_nothing(comm, system, method):
         assert word == ("at most" if method == "lobpcg" else "about")
         count = int(re.search(r": (\d+) ", said[0]).group(1))
         assert count == {"sinvert-block": 25, "lobpcg-amg": 60, "sinvert": 3,
-                         "lobpcg": 20000}[method]
+                         "sinvert-checked": 3, "lobpcg": 20000}[method]
+
+
+def test_checked_krylov_schur_falls_back_when_copies_are_missed(comm, monkeypatch):
+    """FCC, nev = 24 (the lowest shell, 24-fold, whole): plain Krylov-Schur misses copies
+    of it (shown on one rank, CHOLMOD); sinvert-checked's check sees the miss, falls back to
+    sinvert-block with the same factor and returns LAPACK's shell, on one rank ('auto'
+    there, once above DENSE_AUTO) and on this rank count."""
+    import granmpi.modes
+
+    nev = 24
+    p = _fcc(comm, 4)
+    H = assemble_hessian(p)
+    serial_H = assemble_hessian(_fcc(MPI.COMM_SELF, 4))
+    try:
+        values, vectors = np.linalg.eigh(to_dense(serial_H))
+        ref, shell = values[3:3 + nev], vectors[:, 3:3 + nev]
+        plain = lowest_modes(MPI.COMM_SELF, serial_H, nev, method="sinvert")
+        monkeypatch.setattr(granmpi.modes, "DENSE_AUTO", 0)
+        auto = lowest_modes(MPI.COMM_SELF, serial_H, nev)
+        here = lowest_modes(comm, H, nev, method="sinvert-checked")
+        got = [auto.vectors.T, gather_rows(comm, here.vectors.T)]
+    finally:
+        H.destroy()
+        serial_H.destroy()
+    assert len(_shells(ref)) == 1  # one exactly degenerate shell, requested whole
+    # the test means something: Krylov-Schur alone returns true eigenpairs, not the lowest
+    assert np.sum(np.abs(plain.eigenvalues - ref) > 1e-8 * ref) > 0
+    assert plain.residuals.max() < 1e-8 * ref[-1]
+    assert auto.method == "sinvert-checked"
+    check = auto.settings["check"]
+    assert check["missed"] and check["below"] >= 1 and check["fallback"] == "sinvert-block"
+    assert check["lowest_ritz"] < check["bound"] < check["lambda_nev"] == plain.eigenvalues[-1]
+    assert auto.settings["fallback"]["pc_applications"] > 0
+    check = here.settings["check"]  # on several ranks (MUMPS) the miss is likely, not sure
+    assert (check["fallback"] == "sinvert-block") == (check["missed"] is not False)
+    for run, V in zip((auto, here), got):
+        assert np.allclose(run.eigenvalues, ref, rtol=1e-9, atol=0)
+        assert np.all(run.residuals <= 1e-9 * run.eigenvalues * (1 + 1e-6))
+        assert np.abs(shell @ (shell.T @ V) - V).max() < 1e-6  # every copy: LAPACK's shell
+        assert np.abs(V.T @ V - np.eye(nev)).max() < 1e-8
+
+
+def test_checked_krylov_schur_keeps_its_pairs_on_a_jammed_packing(comm, system, monkeypatch):
+    """A jammed packing has no exact degeneracy: the check passes, nothing falls back, and
+    the eigenpairs are LAPACK's; 'auto' above DENSE_AUTO takes this path on one rank only."""
+    import granmpi.modes
+
+    p, H, dense = system
+    ref = np.linalg.eigvalsh(dense)
+    modes = lowest_modes(comm, H, NEV, method="sinvert-checked")
+    monkeypatch.setattr(granmpi.modes, "DENSE_AUTO", 0)
+    auto = lowest_modes(comm, H, NEV)
+    assert auto.method == ("sinvert-checked" if comm.size == 1 else "sinvert-block")
+    check = modes.settings["check"]
+    assert check["missed"] is False and check["fallback"] is None
+    assert "fallback" not in modes.settings
+    assert (check["block"], check["steps"]) == (granmpi.modes.CHECK_BLOCK,
+                                                granmpi.modes.CHECK_STEPS)
+    assert check["solves"] == check["block"] * check["steps"]
+    # Ritz values of the complement bound its eigenvalues (lambda_{nev+1} on) from above
+    assert check["lowest_ritz"] >= ref[3 + NEV] * (1 - 1e-9)
+    assert np.allclose(modes.eigenvalues, ref[3:3 + NEV], rtol=1e-8, atol=0)
+    V = gather_rows(comm, modes.vectors.T)
+    true = np.linalg.norm(dense @ V - V * modes.eigenvalues, axis=0)
+    assert np.allclose(modes.residuals, true, rtol=1e-6, atol=1e-14)
+    assert modes.residuals.max() < 1e-8 * ref[-1]
+
+
+def _dense_operators(comm, H, dense):
+    """The check's block products with H and with (H - sigma I)^-1, by dense numpy."""
+    from granmpi.modes import _target, _zero_threshold
+
+    lo, hi = H.getOwnershipRange()
+    sigma = _target(_zero_threshold(H, 1e-9))
+    inverse = np.linalg.inv(dense - sigma * np.eye(len(dense)))
+    return [lambda x, m=m: (m @ gather_rows(comm, x))[lo:hi] for m in (dense, inverse)]
+
+
+@pytest.mark.parametrize("case", ["jammed", "jammed-drop", "fcc-top-cut", "fcc-drop"])
+def test_missed_copy_check_against_lapack_vectors(comm, system, case):
+    """The check alone, on LAPACK's eigenvectors as the 'returned' set: complete (also
+    with a shell cut at the top: copies AT lambda_nev are no miss) it passes; with
+    copies taken out below lambda_nev it fails, and counts them."""
+    from granmpi.modes import _missed_copy_check
+    from granmpi.operators import translation_vectors
+
+    if case.startswith("fcc"):
+        H = assemble_hessian(_fcc(comm, 4))
+        dense = to_dense(H)
+        nev, drop = 30, [0, 1, 2] if case == "fcc-drop" else []  # 24 + 6 of 16 at 1.0
+    else:
+        _, H, dense = system
+        nev, drop = NEV, [NEV - 4] if case == "jammed-drop" else []
+    try:
+        values, vectors = np.linalg.eigh(dense)
+        keep = np.setdiff1d(np.arange(3, 3 + nev), np.array(drop, dtype=int) + 3)
+        lo, hi = H.getOwnershipRange()
+        apply_h, apply_t = _dense_operators(comm, H, dense)
+        translations = translation_vectors(H)
+        constraints = np.stack([v.getArray().copy() for v in translations], axis=1)
+        for v in translations:
+            v.destroy()
+        check = _missed_copy_check(comm, H, apply_h, apply_t, values[keep],
+                                   np.ascontiguousarray(vectors[lo:hi, keep].T), constraints)
+    finally:
+        if case.startswith("fcc"):
+            H.destroy()
+    assert check["lambda_nev"] == values[2 + nev]
+    assert check["missed"] == bool(drop)
+    assert check["below"] == len(drop)  # the copies at lambda_1 = 0.586 are all seen
+    if drop:
+        assert abs(check["lowest_ritz"] / values[3 + drop[0]] - 1) < 1e-3
+    else:
+        assert check["lowest_ritz"] >= check["bound"]
+        assert check["lowest_ritz"] >= values[3 + nev] * (1 - 1e-9)
