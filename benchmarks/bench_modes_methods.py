@@ -124,8 +124,10 @@ def log_counts(path):
     return counts
 
 
-def run_granmpi(work, packing, nev, method, ranks, tol, extra):
-    tag = f"{method}-{ranks}"
+def run_granmpi(work, packing, nev, method, ranks, tol, extra, package=""):
+    tag = f"{method}-{ranks}{'-' + package if package else ''}"
+    if package:  # the factorisation package of the shift-and-invert methods
+        extra = extra + ["-granmpi_st_pc_factor_mat_solver_type", package]
     copy = os.path.join(work, f"{tag}.h5")
     shutil.copyfile(packing, copy)
     rss, log = os.path.join(work, f"{tag}.rss"), os.path.join(work, f"{tag}.log")
@@ -140,7 +142,7 @@ def run_granmpi(work, packing, nev, method, ranks, tol, extra):
     start = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV)
     wall = time.perf_counter() - start
-    row = dict(name=f"granmpi {method}", ranks=ranks, wall=wall, mem=peak_mib(rss),
+    row = dict(name=f"granmpi {method}{' (' + package + ')' if package else ''}", ranks=ranks, wall=wall, mem=peak_mib(rss),
                ok=proc.returncode == 0, events=log_counts(log))
     if not row["ok"]:
         print(proc.stderr[-3000:], file=sys.stderr)
@@ -157,6 +159,10 @@ def run_granmpi(work, packing, nev, method, ranks, tol, extra):
     row["products"] = s.get("h_products")
     row["applications"] = s.get("pc_applications")
     row["detail"] = ", ".join(str(s[k]) for k in ("pc_type", "factor_package") if s.get(k))
+    check = s.get("check")
+    if check:  # sinvert-checked: the missed-copy check's work, and any fall-back
+        row["detail"] += (f"; check {check['solves']} solves in {check['steps']} blocks, "
+                          f"missed {check['missed']}, fall-back {check['fallback']}")
     print(f"[bench]   -> {wall:.1f} s", flush=True)
     return row
 
@@ -200,7 +206,8 @@ def main():
     ap.add_argument("packing")
     ap.add_argument("--nev", type=int, default=50)
     ap.add_argument("--runs", nargs="+", default=["sinvert:1", "sinvert-block:1"],
-                    help="METHOD:RANKS of granmpi runs, in this order")
+                    help="METHOD:RANKS[:PACKAGE] of granmpi runs, in this order (PACKAGE: "
+                    "the factorisation of the shift-and-invert methods, e.g. mumps)")
     ap.add_argument("--anchors", nargs="*", default=["scipy-lobpcg-pyamg", "primme"])
     ap.add_argument("--tol", type=float, default=None, help="granmpi --tol (method default)")
     ap.add_argument("--anchor-tol", type=float, default=1e-9,
@@ -219,8 +226,9 @@ def main():
     work = tempfile.mkdtemp(prefix="granmpi-bench-methods-")
     rows = []
     for spec in args.runs:
-        method, ranks = spec.split(":")
-        rows.append(run_granmpi(work, args.packing, args.nev, method, int(ranks), args.tol, []))
+        method, ranks, *package = spec.split(":")
+        rows.append(run_granmpi(work, args.packing, args.nev, method, int(ranks), args.tol, [],
+                                package[0] if package else ""))
     lam1 = next((r["values"][0] for r in rows if r.get("ok")), None)
     for which in args.anchors:
         if lam1 is None:
