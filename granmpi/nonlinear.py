@@ -544,10 +544,8 @@ class NonlinearIntegrator(Destroyable):
         -(k / 2) s0^2 through the listed pairs' energy at R less ``energy_R``
         (exactly 0 while none has: the same terms give the same rounded sum).
         """
-        if r is None:
+        if r is None:  # given, r is pair_geometry()'s at this u, which made u_l current
             r, _ = self.pair_geometry()
-        else:
-            self._locals(with_u=True, with_v=False)
         w = self.u_l[self.a] - self.u_l[self.b]
         closed = self.counted & (r < self.sigma)
         s = np.where(closed, self.sigma - r, 0.0)
