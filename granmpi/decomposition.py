@@ -58,7 +58,7 @@ def morton_cells(box, cell):
     floor(L / cell) cells the curve's top level split the box at 2^k cells
     of side ``cell``: at N = 512000 (71 cells a side) its first octant held
     73 % of the particles, and the second of 2 ranks got the rest of it
-    plus thin shells spanning the box, with 2.7 times the ghosts of a slab
+    plus thin shells spanning the box, with 2.6 times the ghosts of a slab
     and a pair-list rebuild 2 to 3 times as slow as the first rank's.
     """
     n = np.maximum(1, np.floor(np.asarray(box, dtype=np.float64) / cell)).astype(np.int64)
