@@ -169,6 +169,9 @@ class Halo:
             self._build(x_own, box, cutoff, size, rank)
         self.rcounts = np.array(comm.alltoall(self.scounts.tolist()), dtype=np.int64) if size > 1 else np.zeros(1, np.int64)
         self.n_ghost = int(self.rcounts.sum())
+        # per (row shape, dtype): the Alltoallv layout and a send buffer, made on first use
+        # (FIRE exchanges positions at every step; rebuilding these took a sixth of it)
+        self._plans = {}
 
     def _build(self, x_own, box, cutoff, size, rank):
         ncell = np.maximum(1, np.floor(box / cutoff)).astype(np.int64)
@@ -198,11 +201,18 @@ class Halo:
                                  f"{own_values.dtype}, got {recv.shape} {recv.dtype}")
         if self.comm.Get_size() == 1:
             return recv
-        width = int(np.prod(shape, dtype=np.int64))
-        send = np.take(own_values, self.send_index, axis=0)  # 3 times faster than [index]
-        mpitype = MPI._typedict[own_values.dtype.char]
-        self.comm.Alltoallv(
-            [send, self.scounts * width, _displs(self.scounts) * width, mpitype],
-            [recv, self.rcounts * width, _displs(self.rcounts) * width, mpitype],
-        )
+        key = (shape, own_values.dtype.char)
+        plan = self._plans.get(key)
+        if plan is None:
+            width = int(np.prod(shape, dtype=np.int64))
+            mpitype = MPI._typedict[own_values.dtype.char]
+            plan = self._plans[key] = (
+                np.empty((len(self.send_index),) + shape, dtype=own_values.dtype),
+                (self.scounts * width, _displs(self.scounts) * width, mpitype),
+                (self.rcounts * width, _displs(self.rcounts) * width, mpitype))
+        send, slayout, rlayout = plan
+        # (mode "clip": with the default "raise" numpy buffers the output; the indices are
+        # this rank's own rows by construction)
+        np.take(own_values, self.send_index, axis=0, out=send, mode="clip")
+        self.comm.Alltoallv([send, *slayout], [recv, *rlayout])
         return recv

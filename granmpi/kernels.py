@@ -28,7 +28,7 @@ except ImportError:
     numba = None
 
 __all__ = ["JIT", "compiled", "pair_list", "image_shifts", "separations", "halo_sends", "incidence_csr", "pair_forces", "fire_terms",
-           "column_absmax", "scaled_int_sum", "fire_move", "contact_product"]
+           "fire_terms_max", "column_absmax", "scaled_int_sum", "fire_move", "contact_product"]
 
 #: True when the compiled versions are in use.
 JIT = numba is not None
@@ -576,6 +576,44 @@ def fire_terms(f, v):
     return np.stack([(f * v).sum(axis=1), (v * v).sum(axis=1), (f * f).sum(axis=1)], axis=1)
 
 
+@compiled
+def _fire_terms_max_jit(f, v, out):
+    n = f.shape[0]
+    for i in range(n):
+        out[i, 0] = (f[i, 0] * v[i, 0] + f[i, 1] * v[i, 1]) + f[i, 2] * v[i, 2]
+        out[i, 1] = (v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1]) + v[i, 2] * v[i, 2]
+        out[i, 2] = (f[i, 0] * f[i, 0] + f[i, 1] * f[i, 1]) + f[i, 2] * f[i, 2]
+    # the largest |term| by its IEEE pattern with the sign cleared: for doubles >= 0 the
+    # patterns order as the numbers, and every NaN's lies above +inf's (an integer
+    # maximum vectorises, a float one does not)
+    bits = out.reshape(-1).view(np.int64)
+    no_sign = 0x7FFFFFFFFFFFFFFF
+    t0, t1, t2 = np.int64(0), np.int64(0), np.int64(0)
+    for i in range(n):
+        t0 = max(t0, bits[3 * i] & no_sign)
+        t1 = max(t1, bits[3 * i + 1] & no_sign)
+        t2 = max(t2, bits[3 * i + 2] & no_sign)
+    top = np.empty(3, np.int64)
+    top[0], top[1], top[2] = t0, t1, t2
+    res = top.view(np.float64).copy()
+    for q in range(3):
+        if top[q] > 0x7FF0000000000000:
+            res[q] = np.nan
+    return res
+
+
+def fire_terms_max(f, v, out):
+    """:func:`fire_terms` into ``out`` (n, 3), and its :func:`column_absmax`, in one pass.
+
+    The FIRE loop's per-iteration sums: one kernel call instead of two and no
+    allocation (at N = 8000 on 2 ranks an iteration is about 0.6 ms, so the
+    calls' overhead counts)."""
+    if JIT and len(f):
+        return out, _fire_terms_max_jit(f, v, out)
+    out[...] = fire_terms(f, v)
+    return out, column_absmax(out)
+
+
 # The column reductions run column by column with the accumulator in a
 # register: accumulating into out[c] row by row chains every addition through
 # memory (4 to 13 times slower at n = 16000).
@@ -611,10 +649,47 @@ def _scaled_int_sum_jit(terms, scale):
     return out
 
 
-def scaled_int_sum(terms, scale):
-    """Column sums of rint(terms * scale) as int64 (exact, order-free)."""
+# y + 1.5 * 2**52 rounds y to an integer, ties to even as np.rint does, for |y| < 2**51:
+# the sum lies in [2**52, 2**53), where the spacing of doubles is 1, and the low bits of
+# its IEEE pattern are then rint(y) + 2**51 + 2**52 as an integer. Branch-free, so the
+# 3-column loop vectorises: twice as fast as np.rint and a conversion per term.
+_ROUNDER = 6755399441055744.0
+_ROUNDER_BITS = int(np.array([_ROUNDER]).view(np.int64)[0])
+_ROUNDER_LIMIT = 2.0 ** 51
+
+
+@compiled
+def _scaled_int_sum3_jit(terms, scale, rounder_bits):
+    n = terms.shape[0]
+    tmp = np.empty((n, 3))
+    s0, s1, s2 = scale[0], scale[1], scale[2]
+    for i in range(n):
+        tmp[i, 0] = terms[i, 0] * s0 + 6755399441055744.0
+        tmp[i, 1] = terms[i, 1] * s1 + 6755399441055744.0
+        tmp[i, 2] = terms[i, 2] * s2 + 6755399441055744.0
+    bits = tmp.reshape(-1).view(np.int64)
+    a0, a1, a2 = np.int64(0), np.int64(0), np.int64(0)
+    for i in range(n):
+        a0 += bits[3 * i] - rounder_bits
+        a1 += bits[3 * i + 1] - rounder_bits
+        a2 += bits[3 * i + 2] - rounder_bits
+    out = np.empty(3, np.int64)
+    out[0], out[1], out[2] = a0, a1, a2
+    return out
+
+
+def scaled_int_sum(terms, scale, absmax=None):
+    """Column sums of rint(terms * scale) as int64 (exact, order-free).
+
+    ``absmax``: the columns' largest |term| (:func:`column_absmax`), if known; with
+    three columns and every |term * scale| below 2**51 by it, the sums take a
+    branch-free path that gives the same integers."""
     if JIT and terms.shape[0]:
-        return _scaled_int_sum_jit(np.ascontiguousarray(terms), scale)
+        terms = np.ascontiguousarray(terms)
+        if (absmax is not None and terms.shape[1] == 3
+                and all(m * c < _ROUNDER_LIMIT for m, c in zip(absmax.tolist(), scale.tolist()))):
+            return _scaled_int_sum3_jit(terms, scale, _ROUNDER_BITS)
+        return _scaled_int_sum_jit(terms, scale)
     if not terms.shape[0]:
         return np.zeros(terms.shape[1], np.int64)
     return np.rint(terms * scale).astype(np.int64).sum(axis=0)

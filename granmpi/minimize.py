@@ -149,8 +149,10 @@ def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=1_000_000
                             f"ftol 1e-13{other}; a later one costs about {LATER_FRACTION:g} "
                             "of these")
     fmax = np.inf
+    terms_buffer = np.empty((len(x), 3))
     for it in range(max_iter + 1):
-        (p, vnorm2, fnorm2), gmax = exact_sum(comm, kernels.fire_terms(f, v), return_max=True)
+        terms, local_max = kernels.fire_terms_max(f, v, terms_buffer)
+        (p, vnorm2, fnorm2), gmax = exact_sum(comm, terms, return_max=True, local_max=local_max)
         fmax = np.sqrt(gmax[2])
         if fmax < ftol:
             break

@@ -35,31 +35,39 @@ def global_max(comm, values):
     return out
 
 
-def exact_sum(comm, terms, return_max=False):
+def exact_sum(comm, terms, return_max=False, local_max=None):
     """Rank-independent global sums of the columns of a (n_local, k) array.
 
     A 1-D array is one column. Returns an array of k floats. The result does
     not depend on how the terms are split among ranks or ordered within a
     rank; with ``return_max`` the global maxima of |term| per column come too
     (they are exact). Its absolute error is at most n * max|term| * 2**-38 (a relative
-    error below 4e-12 for sums of positive terms).
+    error below 4e-12 for sums of positive terms). ``local_max``: this rank's
+    :func:`~granmpi.kernels.column_absmax` of ``terms``, if the caller has it
+    (:func:`~granmpi.kernels.fire_terms_max`).
     """
     terms = np.asarray(terms, dtype=np.float64)
     if terms.ndim == 1:
         terms = terms[:, None]
-    local_max = kernels.column_absmax(terms)
-    gmax = global_max(comm, local_max)
-    usable = np.isfinite(gmax) & (gmax > 0)
-    exps = np.array([_MANTISSA - math.frexp(g)[1] if u else 0 for g, u in zip(gmax, usable)], dtype=np.int64)
-    # multiplying by a power of two is exact; rint rounds each term once
-    scale = np.where(usable, np.ldexp(1.0, exps), 0.0)
-    if not np.all(usable):
-        terms = np.where(usable, terms, 0.0)
-    local = kernels.scaled_int_sum(terms, scale)
+    if local_max is None:
+        local_max = kernels.column_absmax(terms)
+    gmax = np.empty(terms.shape[1])
+    comm.Allreduce(np.ascontiguousarray(local_max, dtype=np.float64), gmax, op=MPI.MAX)
+    # per column, in scalars (k is a few; numpy's per-call cost would dominate)
+    usable = [math.isfinite(g) and g > 0 for g in gmax.tolist()]
+    exps = np.array([_MANTISSA - math.frexp(g)[1] if u else 0 for g, u in zip(gmax.tolist(), usable)],
+                    dtype=np.int64)
+    scale = np.ldexp(1.0, exps)  # multiplying by a power of two is exact
+    all_usable = all(usable)
+    if not all_usable:
+        scale[~np.array(usable)] = 0.0
+        terms = np.where(scale > 0.0, terms, 0.0)
+    local = kernels.scaled_int_sum(terms, scale, gmax)  # rint rounds each term once
     total = np.empty_like(local)
-    comm.Allreduce(np.ascontiguousarray(local), total, op=MPI.SUM)
+    comm.Allreduce(local, total, op=MPI.SUM)
     result = np.ldexp(total.astype(np.float64), -exps)
-    result[~np.isfinite(gmax)] = np.nan
+    if not all_usable:
+        result[~np.isfinite(gmax)] = np.nan
     return (result, gmax) if return_max else result
 
 

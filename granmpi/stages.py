@@ -24,8 +24,8 @@ __all__ = ["pack", "modes", "md", "sample", "consolidate", "petsc_options"]
 
 
 def _petsc_value(value):
-    if value is True:
-        return None  # a flag, as on a command line
+    if value is True or value is None:
+        return None  # a flag: true in a job file, null when recorded from a command line
     if value is False:
         return "false"
     return repr(value) if isinstance(value, float) else str(value)

@@ -5,6 +5,7 @@ same with or without numba. The pair list is also checked against an O(N^2)
 search, and the forces against the O(N^2) sum of ``contacts.brute_force``.
 """
 
+import math
 import numpy as np
 import pytest
 
@@ -104,6 +105,39 @@ def test_fire_step_kernels_equal_numpy_bitwise(monkeypatch):
     assert np.array_equal(results[0]["sum"], np.rint(terms * scale).astype(np.int64).sum(axis=0))
     d = results[0]["xTrue"] - built
     assert results[0]["movedTrue"] == np.max((d * d).sum(axis=1))
+
+
+@jit
+def test_fused_fire_sums_equal_the_separate_kernels_bitwise(monkeypatch):
+    """fire_terms_max (terms and maxima in one pass, the maxima by bit patterns) and the
+    branch-free 3-column scaled_int_sum give exactly the separate kernels' numbers,
+    including signed zeros, ties at .5 (rint rounds them to even), and NaN."""
+    rng = np.random.default_rng(5)
+    f, v = rng.standard_normal((2, 999, 3))
+    f[7] = -0.0
+    v[7] = [np.inf, 0.0, 1.0]  # F.v = -0 * inf: NaN; v.v: inf
+    out = np.empty_like(f)
+    for use_jit in (True, False):
+        monkeypatch.setattr(kernels, "JIT", use_jit)
+        terms, top = kernels.fire_terms_max(f, v, out)
+        assert terms is out and np.array_equal(out, kernels.fire_terms(f, v), equal_nan=True)
+        want = np.abs(out).max(axis=0)  # column 0 has inf*0 = NaN, column 1 an inf
+        assert np.isnan(top[0]) and np.isnan(want[0]) and top[1] == want[1] == np.inf
+        assert top[2] == want[2]
+    monkeypatch.setattr(kernels, "JIT", True)
+    g = np.abs(rng.standard_normal((5000, 3))) * np.array([1e-3, 1.0, 1e5])
+    g[:, 0] *= np.sign(rng.standard_normal(5000))
+    for terms in (g, np.array([[0.5, 1.5, 2.5], [-0.5, -1.5, -2.5], [3.5, -0.0, -7.5]])):
+        top = np.abs(terms).max(axis=0)
+        for scale in (np.ldexp(1.0, np.array([38 - math.frexp(t)[1] for t in top])),
+                      np.ones(3), np.ldexp(1.0, np.array([50, 49, 51 - math.frexp(top[2])[1]]))):
+            want = np.rint(terms * scale).astype(np.int64).sum(axis=0)
+            assert np.array_equal(kernels.scaled_int_sum(terms, scale, top), want)
+            assert np.array_equal(kernels.scaled_int_sum(terms, scale), want)
+    # beyond 2**51 the bound sends it to the rint path, which stays exact
+    big = np.array([[2.0 ** 52 + 2.0, 1.0, 1.0], [1.0, 1.0, 1.0]])
+    assert np.array_equal(kernels.scaled_int_sum(big, np.ones(3), np.abs(big).max(axis=0)),
+                          np.array([2 ** 52 + 3, 2, 2]))
 
 
 @jit

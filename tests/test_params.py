@@ -185,13 +185,16 @@ def test_stage_options_are_in_petsc_only_while_the_stage_runs():
     db = PETSc.Options()
     db.setValue("granmpi_test_kept", "1")
     try:
+        # a flag is true in a job file and null as recorded from a command line
+        # (-granmpi_eps_view); either must reach PETSc as a flag, not as "None"
         with petsc_options(json.dumps({"granmpi_test_a": 1e-12, "granmpi_test_flag": True,
-                                       "granmpi_test_kept": "2"})):
+                                       "granmpi_test_null": None, "granmpi_test_kept": "2"})):
             got = db.getAll()
             assert got["granmpi_test_a"] == "1e-12" and got["granmpi_test_flag"] is None
+            assert got["granmpi_test_null"] is None and db.getBool("granmpi_test_null")
             assert got["granmpi_test_kept"] == "2"
         got = db.getAll()
-        assert "granmpi_test_a" not in got and "granmpi_test_flag" not in got
+        assert not {"granmpi_test_a", "granmpi_test_flag", "granmpi_test_null"} & set(got)
         assert got["granmpi_test_kept"] == "1"  # restored
     finally:
         db.delValue("granmpi_test_kept")
