@@ -27,6 +27,7 @@ from mpi4py import MPI
 __all__ = ["lobpcg", "LobpcgResult"]
 
 DROP = 1e-12  # SVQB: directions with relative Gram eigenvalue below this are dropped
+CLUSTER = 1e-10  # Ritz values this close (relative) are one degenerate eigenvalue
 
 
 class LobpcgResult:
@@ -165,15 +166,48 @@ def lobpcg(comm, apply_h, apply_t, x0, nev, tol, max_it, constraints=None, monit
             p, hp = _combine(basis, z), _combine(hbasis, z)
         else:
             p = hp = php = None
-    # the basis stays orthonormal to rounding; one last Rayleigh-Ritz makes it exact
-    x, hx = np.hstack([locked, x]), np.hstack([hlocked, hx])
-    x, hx = _svqb(comm, x, hx)
-    theta, c = np.linalg.eigh(_sym(_gram(comm, x, hx)))
+    # the basis stays orthonormal to rounding; one last Rayleigh-Ritz makes it exact. Only
+    # over the nev wanted columns: where a degenerate shell reaches past them into the guard
+    # columns, which need not have converged, a Rayleigh-Ritz over the whole block would mix
+    # those into the converged copies of the same eigenvalue (seen on FCC crystals: 59 of 60
+    # converged pairs left after it)
+    want = nev - locked.shape[1]
+    x, hx = np.hstack([locked, x[:, :want]]), np.hstack([hlocked, hx[:, :want]])
+    # Rayleigh-Ritz with the Gram matrix (x^T H x) c = (x^T x) c theta through its Cholesky
+    # factor, whose map is triangular and close to the identity: an SVQB first would
+    # rotate the columns arbitrarily (its Gram matrix is the identity to rounding)
+    try:
+        lt = np.linalg.inv(np.linalg.cholesky(_sym(_gram(comm, x, x)))).T
+        theta, c = np.linalg.eigh(_sym(lt.T @ _gram(comm, x, hx) @ lt))
+        c = lt @ c
+    except np.linalg.LinAlgError:  # dependent columns: drop them (SVQB), as in the loop
+        x, hx = _svqb(comm, x, hx)
+        theta, c = np.linalg.eigh(_sym(_gram(comm, x, hx)))
+    c = _nearest_in_clusters(theta, c)
     x, hx = x @ c, hx @ c
     res = _norms(comm, hx - x * theta)
     conv = int(np.argmin(np.append(res[:nev] <= tol * np.abs(theta[:nev]), False)))
     return LobpcgResult(theta[:nev].copy(), x[:, :nev].copy(), res[:nev].copy(), it, products,
                         applications, conv)
+
+
+def _nearest_in_clusters(theta, c, rtol=CLUSTER):
+    """``c`` with the eigenvectors of each cluster of equal ``theta`` rotated within it to
+    the basis nearest the original columns (the orthogonal polar factor).
+
+    Within an exactly degenerate eigenvalue any orthonormal basis is one of Ritz vectors,
+    and LAPACK returns an arbitrary one. The columns going in have converged one by one;
+    an arbitrary rotation of m of them can raise a residual by up to sqrt(m), past the
+    tolerance. The nearest rotation keeps each column what it was."""
+    cuts = np.flatnonzero(np.diff(theta) > rtol * np.abs(theta[1:])) + 1
+    for group in np.split(np.arange(len(theta)), cuts):
+        if len(group) > 1:
+            cg = c[:, group]
+            # the original columns the cluster is made of: its m largest rows
+            rows = np.sort(np.argsort(-np.einsum("ij,ij->i", cg, cg), kind="stable")[:len(group)])
+            u, _, vt = np.linalg.svd(cg[rows].T)  # q = u vt minimises ||cg q - I_rows||
+            c[:, group] = cg @ (u @ vt)
+    return c
 
 
 def _combine(blocks, c):

@@ -299,6 +299,10 @@ def default_tol(method):
     return BLOCK_TOL if method in BLOCK_METHODS else 1e-10
 
 
+# relative size of the perturbation of the plane-wave start (see _block)
+PLANE_WAVE_NOISE = 1e-3
+
+
 def _deterministic_block(lo, hi, count):
     """A start block that depends on the global row only (the same on any rank count)."""
     g = np.arange(lo, hi, dtype=np.float64)[:, None]
@@ -329,6 +333,13 @@ def _block(comm, H, nev, method, tol, max_it, threshold, positions, box, logger=
         start = plane_wave_block(positions, box, block)
         if comm.allreduce(start.shape[1], op=MPI.MIN) < block:
             start = None
+        else:
+            # On a crystal the plane waves are exact eigenvectors: unperturbed, the start is
+            # an invariant subspace, every residual is zero at once, and the solver returns
+            # the lowest of the start's waves, not the lowest modes (on FCC with 256 spheres,
+            # nev 30: 17 % too high). A small perturbation that depends on the global row
+            # only gives every mode a component, which the next iterations amplify.
+            start = start + PLANE_WAVE_NOISE * _deterministic_block(lo, hi, start.shape[1])
     else:
         start = None
     origin = "plane waves"

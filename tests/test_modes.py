@@ -208,6 +208,36 @@ def test_degenerate_shells_are_the_same_subspaces_on_any_rank_count(comm, method
     assert np.abs(P0 - got[1] @ got[1].T).max() < 1e-6
 
 
+@pytest.mark.invariance
+@pytest.mark.parametrize("method", ["sinvert-block", "lobpcg-amg"])
+@pytest.mark.parametrize("start", ["plane waves", "deterministic"])
+def test_crystal_with_shells_cut_anywhere_against_lapack(comm, method, start):
+    """FCC, whose modes are exactly plane waves: for nev that cut a shell (30, 60) or end
+    one where the guard columns cut the next (82), the eigenvalues equal LAPACK's and every
+    stored residual meets the tolerance. Before: the unperturbed plane-wave start was an
+    invariant subspace (zero iterations, the lowest of its waves returned: 17 % too high at
+    nev 30), and the last Rayleigh-Ritz, over the guard columns and after an SVQB that
+    rotates at random, mixed converged and unconverged copies of a shell
+    (ConvergenceError)."""
+    p = _fcc(comm, 4)
+    H = assemble_hessian(p)
+    serial_H = assemble_hessian(_fcc(MPI.COMM_SELF, 4))
+    where = dict(positions=p.positions, box=p.box) if start == "plane waves" else {}
+    try:
+        ref = np.linalg.eigvalsh(to_dense(serial_H))[3:]
+        shells = _shells(ref)
+        ends = np.cumsum([len(s) for s in shells])
+        assert 30 not in ends and 60 not in ends and 82 in ends  # two cuts, one end
+        for nev in (30, 60, 82):
+            modes = lowest_modes(comm, H, nev, method=method, **where)
+            assert modes.settings["start"] == start
+            assert np.allclose(modes.eigenvalues, ref[:nev], rtol=1e-9, atol=0), nev
+            assert np.all(modes.residuals <= 1e-9 * modes.eigenvalues * (1 + 1e-6)), nev
+    finally:
+        H.destroy()
+        serial_H.destroy()
+
+
 @pytest.mark.parametrize("phi", [0.645, 0.66])
 def test_near_jamming_block_methods_against_lapack(comm, phi):
     """The near-jamming packings of docs/reliability.md (N = 400, z near 6, tiny
