@@ -265,7 +265,9 @@ def test_an_estimate_is_logged_early_and_changes_nothing(comm, system, method):
     """With a logger each method logs its wall-time estimate (set-up timed, then the first
     iteration times the expected count) before it finishes; the eigenpairs are bitwise
     those computed without one (for sinvert on several ranks, where MUMPS itself is not
-    bitwise reproducible from one run to the next, as close as two runs without one)."""
+    bitwise reproducible from one run to the next, and for lobpcg-amg on 3 or more, where
+    GAMG's set-up is not: two set-ups differ by about 1e-14 relative, as close as two
+    runs without one)."""
     import re
 
     from granmpi.log import get_logger
@@ -278,7 +280,8 @@ def test_an_estimate_is_logged_early_and_changes_nothing(comm, system, method):
     plain = lowest_modes(comm, H, NEV, method=method, **where)
     with LogLines(logger) as lines:
         logged = lowest_modes(comm, H, NEV, method=method, logger=logger, **where)
-    if method in ("sinvert", "sinvert-checked") and comm.size > 1:
+    if ((method in ("sinvert", "sinvert-checked") and comm.size > 1)
+            or (method == "lobpcg-amg" and comm.size > 2)):
         again = lowest_modes(comm, H, NEV, method=method, **where).eigenvalues
         spread = np.abs(again - plain.eigenvalues).max()
         assert np.abs(logged.eigenvalues - plain.eigenvalues).max() <= max(4 * spread, 1e-14)
