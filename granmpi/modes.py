@@ -56,10 +56,15 @@ Methods:
   single solve costs 1/8 of a 60-column block's). Recorded in
   ``settings["check"]`` (columns, steps, lowest Ritz value, bound, the count
   below it, a lower bound of the copies missed, ``missed``, ``fallback``) and
-  after a fall-back ``settings["fallback"]`` (its iterations and work; its
-  tolerance is max(tol, 1e-9) in sinvert-block's sense, ||H e - lambda e|| /
-  lambda). On several ranks the factor is MUMPS's and the same path runs when
-  asked for.
+  after a fall-back ``settings["fallback"]`` (its iterations and work). Its
+  ``--tol`` is sinvert-block's, the largest ||H e - lambda e|| / lambda
+  (default 1e-9): Krylov-Schur runs with SLEPc's relative test at
+  tol / ``KS_TOL_DIVISOR``, and after a passed check the pairs still above it
+  (Krylov-Schur's test is in the transformed problem, and its true residuals
+  grow with N) are refined by the block LOBPCG with the same factor, from
+  Krylov-Schur's pairs and the check's Ritz vectors (``settings["refine"]``).
+  On several ranks the factor is MUMPS's and the same path runs when asked
+  for.
 - ``lobpcg-amg``: the same block LOBPCG with one GAMG V-cycle on H - sigma I
   as preconditioner: memory linear in N.
 - ``sinvert``: Krylov-Schur on (H - sigma I)^-1 with a small negative target
@@ -125,6 +130,10 @@ SINVERT_AUTO = 600_000  # dofs up to which 'auto' takes shift-and-invert
 SINVERT_METHODS = ("sinvert", "sinvert-checked", "sinvert-cg")  # Krylov-Schur on (H - sigma I)^-1
 CHECK_BLOCK = 16        # sinvert-checked: columns of the missed-copy check
 CHECK_STEPS = 6         # sinvert-checked: LOBPCG iterations (block solves) of the check
+# sinvert-checked: --tol is the largest ||H e - lambda e|| / lambda, as for the block
+# methods; Krylov-Schur runs with SLEPc's relative test at tol / KS_TOL_DIVISOR (1e-10 at
+# the default 1e-9, its setting before), and pairs still above tol are refined
+KS_TOL_DIVISOR = 10.0
 CHECK_MARGIN = 1e-6     # a Ritz value below lambda_nev (1 - this) is a missed copy
 PREFIX = "granmpi_"
 BLOCK_TOL = 1e-9        # block methods: largest ||H e - lambda e|| / lambda
@@ -296,7 +305,7 @@ def _dense_estimate(comm, logger, n):
 
 def default_tol(method):
     """The default relative tolerance of each method (``--tol``)."""
-    return BLOCK_TOL if method in BLOCK_METHODS else 1e-10
+    return BLOCK_TOL if method in BLOCK_METHODS + ("sinvert-checked",) else 1e-10
 
 
 # relative size of the perturbation of the plane-wave start (see _block)
@@ -611,7 +620,8 @@ def _configure(eps, method, nev, tol, max_it, threshold):
     else:
         eps.setDimensions(nev)
     default_it = 20_000 if method in ("lobpcg", "davidson") else PETSc.DEFAULT
-    eps.setTolerances(tol, max_it if max_it else default_it)
+    ks_tol = tol / KS_TOL_DIVISOR if method == "sinvert-checked" else tol
+    eps.setTolerances(ks_tol, max_it if max_it else default_it)
 
 
 def _slepc(comm, H, nev, method, tol, max_it, threshold, logger=None):
@@ -680,6 +690,7 @@ def _checked(comm, H, ksp, nev, values, vectors, constraints, tol, threshold, se
     pc = ksp.getPC()
     factored = pc.getType() in ("cholesky", "lu")
     settings["factor_package"] = pc.getFactorSolverType() if factored else ""
+    settings["krylov_schur_tol"], settings["tol"] = settings["tol"], float(tol)
     n_global = H.getSize()[0]
     apply_h = _h_products(comm, H)
     if factored:
@@ -692,7 +703,10 @@ def _checked(comm, H, ksp, nev, values, vectors, constraints, tol, threshold, se
                      converged=len(values), fallback=None)
         outcome = f"Krylov-Schur converged only {len(values)} of {nev} pairs"
     else:
-        check = _missed_copy_check(comm, H, apply_h, apply_t, values, vectors, constraints)
+        residuals = _block_residuals(comm, apply_h, values, vectors)
+        check, guard = _missed_copy_check(comm, H, apply_h, apply_t, values, vectors,
+                                          constraints, residuals=residuals,
+                                          return_vectors=True)
         outcome = (f"lowest Ritz value of the complement {check['lowest_ritz']:.6g}, "
                    f"lambda_nev {check['lambda_nev']:.6g}: "
                    + ("copies missed" if check["missed"] else "none missed"))
@@ -703,14 +717,15 @@ def _checked(comm, H, ksp, nev, values, vectors, constraints, tol, threshold, se
                     check["steps"], outcome, ", falling back to sinvert-block" if fall_back
                     else "")
     if not fall_back:
-        return values, vectors
+        return _refined(comm, apply_h, apply_t, values, vectors, residuals, guard,
+                        constraints, tol, settings, logger)
     # fall back to sinvert-block with the same factor, from its own deterministic block:
     # not from Krylov-Schur's pairs, whose converged copies of higher shells take block
     # columns that carry nothing of the shell they missed (on the FCC crystal such a start,
     # with the check's 8 columns added, returned wrong sets for 2 of 7 nev)
     lo, hi = H.getOwnershipRange()
     block = _block_size(nev, n_global)
-    btol = max(float(tol), BLOCK_TOL)
+    btol = float(tol)
     result = lobpcg(comm, apply_h, apply_t, _deterministic_block(lo, hi, block), nev, btol,
                     BLOCK_MAX_IT, constraints=constraints, block=block)
     check["fallback"] = "sinvert-block"
@@ -727,8 +742,51 @@ def _checked(comm, H, ksp, nev, values, vectors, constraints, tol, threshold, se
             np.ascontiguousarray(result.vectors[:, :n_conv].T))
 
 
+def _block_residuals(comm, apply_h, values, vectors):
+    """True residuals ||H e - lambda e|| of the pairs (rows of ``vectors``), one block product."""
+    r = apply_h(np.ascontiguousarray(vectors.T)) - vectors.T * values
+    squares = np.einsum("ij,ij->j", r, r)
+    comm.Allreduce(MPI.IN_PLACE, squares, op=MPI.SUM)
+    return np.sqrt(squares)
+
+
+def _refined(comm, apply_h, apply_t, values, vectors, residuals, guard, constraints, tol,
+             settings, logger=None):
+    """Krylov-Schur's pairs, those above ``tol`` (||r|| / lambda) refined by block LOBPCG.
+
+    Krylov-Schur's test is relative in the transformed problem, and its true residuals
+    grow with N (4.5e-9 lambda at N = 64000 with SLEPc's 1e-10). After a passed check its
+    pairs are the right ones, so LOBPCG with the same factor starts from them, with the
+    check's Ritz vectors of the complement as guard columns, and only the pairs above
+    ``tol`` take solves (the others are locked at once). Recorded in
+    ``settings["refine"]``; with every pair within ``tol`` nothing runs."""
+    from .lobpcg import lobpcg
+
+    above = int(np.sum(residuals > tol * values))
+    settings["refine"] = dict(pairs_above=above, iterations=0, solves=0, h_products=0,
+                              converged=None)
+    if not above:
+        return values, vectors
+    nev = len(values)
+    start = np.hstack([vectors.T, guard])
+    result = lobpcg(comm, apply_h, apply_t, start, nev, float(tol), BLOCK_MAX_IT,
+                    constraints=constraints)
+    converged = result.converged == nev
+    settings["refine"].update(iterations=int(result.iterations),
+                              solves=int(result.applications),
+                              h_products=int(result.products), converged=bool(converged))
+    if logger:
+        logger.info("modes (sinvert-checked): %d pairs above --tol %g refined: %d block "
+                    "iterations, %d solve columns%s", above, tol, result.iterations,
+                    result.applications, "" if converged else ", not converged (kept "
+                    "Krylov-Schur's pairs)")
+    if not converged:
+        return values, vectors
+    return result.values.copy(), np.ascontiguousarray(result.vectors.T)
+
+
 def _missed_copy_check(comm, H, apply_h, apply_t, values, vectors, constraints,
-                       columns=None, steps=None):
+                       columns=None, steps=None, residuals=None, return_vectors=False):
     """Whether an eigenvector orthogonal to the returned ones lies below lambda_nev.
 
     ``steps`` iterations of granmpi's block LOBPCG with ``columns`` columns from the
@@ -748,8 +806,9 @@ def _missed_copy_check(comm, H, apply_h, apply_t, values, vectors, constraints,
     # a complete set cannot show a Ritz value below lambda_nev - (nev + 1) 2 ||R||_F;
     # CHECK_MARGIN relative above that keeps copies AT lambda_nev (a shell cut at the
     # top, an equally valid choice of the nev lowest) from counting as missed
-    residual = np.linalg.norm(apply_h(vectors.T) - vectors.T * values, axis=0) ** 2
-    residual = np.sqrt(comm.allreduce(float(residual.sum()), op=MPI.SUM))
+    if residuals is None:
+        residuals = _block_residuals(comm, apply_h, values, vectors)
+    residual = float(np.sqrt(np.sum(np.asarray(residuals) ** 2)))
     top = float(values[-1])
     bound = top - max(CHECK_MARGIN * top, 2.0 * (len(values) + 1) * residual)
     # tol 0: no column converges, every one of the steps is taken
@@ -757,10 +816,11 @@ def _missed_copy_check(comm, H, apply_h, apply_t, values, vectors, constraints,
                     0.0, steps, constraints=known)
     ritz = result.values
     below = int(np.sum(ritz < bound))
-    return dict(block=int(columns), steps=int(result.iterations),
-                solves=int(result.applications), h_products=int(result.products),
-                lowest_ritz=float(ritz[0]), lambda_nev=top, bound=float(bound), below=below,
-                missed=bool(below), fallback=None)
+    record = dict(block=int(columns), steps=int(result.iterations),
+                  solves=int(result.applications), h_products=int(result.products),
+                  lowest_ritz=float(ritz[0]), lambda_nev=top, bound=float(bound), below=below,
+                  missed=bool(below), fallback=None)
+    return (record, result.vectors) if return_vectors else record
 
 
 def _prefixed_options():

@@ -161,10 +161,11 @@ SPEC = (
           "degenerate eigenvalues that falls back to sinvert-block) and sinvert-block on "
           "several, sinvert up to 600000, then sinvert-cg", ("modes",),
           toml="modes.method", choices=MODE_METHODS),
-    Param("tol", float, None, "relative tolerance: for sinvert-block and lobpcg-amg the "
-          "largest ||H e - lambda e|| / lambda, for the SLEPc methods SLEPc's", ("modes",),
+    Param("tol", float, None, "relative tolerance: for sinvert-block, lobpcg-amg and "
+          "sinvert-checked the largest ||H e - lambda e|| / lambda, for the other SLEPc "
+          "methods SLEPc's", ("modes",),
           toml="modes.tol", check=_UNIT,
-          shown="1e-9 for the block methods, 1e-10 for SLEPc's"),
+          shown="1e-9 for the block methods and sinvert-checked, 1e-10 for SLEPc's"),
     Param("max_it", int, None, "SLEPc iteration limit", ("modes",), shown="SLEPc's"),
     Param("store_vectors", bool, False, "also store the eigenvectors as /modes/eigenvectors "
           "(K, 3N)", ("modes",)),

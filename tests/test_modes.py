@@ -238,6 +238,31 @@ def test_crystal_with_shells_cut_anywhere_against_lapack(comm, method, start):
         serial_H.destroy()
 
 
+@pytest.mark.parametrize("divisor", [10.0, 1e-4])
+def test_checked_krylov_schur_meets_tol_in_the_true_residual(comm, system, monkeypatch,
+                                                            divisor):
+    """sinvert-checked's --tol is the largest ||H e - lambda e|| / lambda, as for the block
+    methods: pairs Krylov-Schur leaves above it are refined with the same factor. With
+    Krylov-Schur held far looser than tol (divisor 1e-4: SLEPc's test at 1e-5) every pair
+    starts above it; after the refinement all meet it and equal LAPACK's to 1e-9."""
+    import granmpi.modes as modes_module
+
+    p, H, dense = system
+    ref = np.linalg.eigvalsh(dense)[3:3 + 40]
+    monkeypatch.setattr(modes_module, "KS_TOL_DIVISOR", divisor)
+    modes = lowest_modes(comm, H, 40, method="sinvert-checked")
+    refine = modes.settings["refine"]
+    assert modes.settings["tol"] == 1e-9 and modes.settings["krylov_schur_tol"] == 1e-9 / divisor
+    assert np.allclose(modes.eigenvalues, ref, rtol=1e-9, atol=0)
+    e = gather_rows(comm, modes.vectors.T)
+    true = np.linalg.norm(dense @ e - e * modes.eigenvalues, axis=0)
+    assert np.all(true <= 1e-9 * modes.eigenvalues * (1 + 1e-6))
+    if divisor < 1:
+        assert refine["pairs_above"] > 0 and refine["converged"] and refine["solves"] > 0
+    else:
+        assert refine["pairs_above"] == 0 and refine["solves"] == 0  # nothing to do
+
+
 @pytest.mark.parametrize("phi", [0.645, 0.66])
 def test_near_jamming_block_methods_against_lapack(comm, phi):
     """The near-jamming packings of docs/reliability.md (N = 400, z near 6, tiny
