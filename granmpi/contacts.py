@@ -36,6 +36,7 @@ class PairList:
         self.box = box
         self._shift_t = kernels.image_shifts(x, self.a, self.b, box)
         self._Dt = None
+        self._scratch = None  # the three-pass force form's, made on first use (() for none)
         self.gid_a, self.gid_b = gid[self.a], gid[self.b]
 
     @property
@@ -58,8 +59,11 @@ class PairList:
 
     def forces(self, x, sigma=1.0, k=1.0):
         """Forces (n_own, 3) on the owned particles."""
+        if self._scratch is None:
+            self._scratch = kernels.pair_scratch(len(self.a)) or ()
         return kernels.pair_forces(x, self.a, self.b, self._shift_t,
-                                   None if kernels.JIT else self.Dt, sigma, k, self.n_own)
+                                   None if kernels.JIT else self.Dt, sigma, k, self.n_own,
+                                   self._scratch or None)
 
     def contacts(self, x, sigma=1.0):
         """Mask of the pairs in contact (r < sigma), their separations and distances."""

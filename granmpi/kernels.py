@@ -27,16 +27,19 @@ try:
 except ImportError:
     numba = None
 
-__all__ = ["JIT", "compiled", "pair_list", "image_shifts", "separations", "halo_sends", "incidence_csr", "pair_forces", "fire_terms",
+__all__ = ["JIT", "compiled", "pair_list", "image_shifts", "separations", "halo_sends", "incidence_csr", "pair_forces", "pair_scratch", "fire_terms",
            "fire_terms_max", "column_absmax", "scaled_int_sum", "fire_move", "contact_product"]
 
 #: True when the compiled versions are in use.
 JIT = numba is not None
 
 
-def compiled(fn):
-    """fn compiled with numba (cached, no GIL), or None without numba (use the twin)."""
-    return numba.njit(cache=True, nogil=True)(fn) if JIT else None
+def compiled(fn=None, **options):
+    """fn compiled with numba (cached, no GIL, and ``options``), or None without numba
+    (use the twin). As ``@compiled`` or ``@compiled(error_model="numpy")``."""
+    if fn is None:
+        return lambda f: compiled(f, **options)
+    return numba.njit(cache=True, nogil=True, **options)(fn) if JIT else None
 
 
 # ---------------------------------------------------------------- pair list
@@ -543,17 +546,88 @@ def _pair_forces_jit(x, a, b, shift_t, n_own, sigma, k):
     return f
 
 
-def pair_forces(x, a, b, shift_t, Dt, sigma, k, n_own=None):
+# The pass in three (pair_forces with scratch): the square root and the division are what
+# the fused loop waits for (7.7 ns a pair at N = 8000, all in cache), and numba does not
+# vectorise a loop with gathers and scatters. Apart, the force factors vectorise (1.1 ns a
+# pair, with error_model "numpy": no zero-division branch), and the whole is 6.6 ns. It
+# needs 32 bytes of scratch a pair, and pays only while that stays near the core: the
+# FIRE loop at N = 8000 (60000 pairs, 1.9 MB) was 9 % faster on 1 rank and 7 % on 2, at
+# N = 64000 on 2 ranks (about 300000 pairs a rank) 20 % slower, on 1 rank (550000) even
+# (docs/benchmarks/packing.md). Hence the limit, 4 MB of scratch.
+THREE_PASS_MAX_PAIRS = 1 << 17
+
+
+@compiled
+def _pair_separations_jit(x, a, b, shift_t, d, r2):
+    for p in range(a.shape[0]):
+        i, j = a[p], b[p]
+        d0 = (x[i, 0] - x[j, 0]) + shift_t[0, p]
+        d1 = (x[i, 1] - x[j, 1]) + shift_t[1, p]
+        d2 = (x[i, 2] - x[j, 2]) + shift_t[2, p]
+        d[0, p], d[1, p], d[2, p] = d0, d1, d2
+        r2[p] = d0 * d0 + d1 * d1 + d2 * d2
+
+
+@compiled(error_model="numpy")
+def _pair_factors_jit(r2, sigma, k):
+    # in place, r^2 -> max(sigma - r, 0) / r (0 for r = 0), the fused loop's s exactly
+    for p in range(r2.shape[0]):
+        r = np.sqrt(r2[p])
+        t = sigma - r
+        t = t if t > 0.0 else 0.0
+        q = t / r
+        r2[p] = q if r > 0.0 else 0.0
+    if k != 1.0:
+        for p in range(r2.shape[0]):
+            r2[p] = r2[p] * k
+
+
+@compiled
+def _pair_scatter_jit(a, b, d, s, n_own):
+    # f allocated here: with f an argument that might alias the others, the loop is slower
+    f = np.zeros((n_own, 3))
+    for p in range(a.shape[0]):
+        i, j = a[p], b[p]
+        sp = s[p]
+        w0, w1, w2 = d[0, p] * sp, d[1, p] * sp, d[2, p] * sp
+        if i < n_own:
+            f[i, 0] += w0
+            f[i, 1] += w1
+            f[i, 2] += w2
+        if j < n_own:
+            f[j, 0] -= w0
+            f[j, 1] -= w1
+            f[j, 2] -= w2
+    return f
+
+
+def pair_forces(x, a, b, shift_t, Dt, sigma, k, n_own=None, scratch=None):
     """Harmonic forces (n_own, 3) from local positions and a pair list.
 
     ``shift_t`` (3, P) is each pair's periodic image shift, ``Dt`` the scipy
     CSR own rows of D^T from :func:`incidence_csr` (only the numpy twin uses
-    it: with numba it may be None when ``n_own`` is given).
+    it: with numba it may be None when ``n_own`` is given). ``scratch``: arrays
+    (3, P) and (P,) from :func:`pair_scratch`, for the three-pass form (the same
+    forces bit for bit).
     """
     n_own = Dt.shape[0] if n_own is None else int(n_own)
     if JIT:
-        return _pair_forces_jit(np.ascontiguousarray(x), a, b, shift_t, n_own, float(sigma), float(k))
+        x = np.ascontiguousarray(x)
+        if scratch is not None:
+            d, r2 = scratch
+            _pair_separations_jit(x, a, b, shift_t, d, r2)
+            _pair_factors_jit(r2, float(sigma), float(k))
+            return _pair_scatter_jit(a, b, d, r2, n_own)
+        return _pair_forces_jit(x, a, b, shift_t, n_own, float(sigma), float(k))
     return _pair_forces_py(x, a, b, shift_t, Dt, sigma, k)
+
+
+def pair_scratch(n_pairs):
+    """Scratch for the three-pass :func:`pair_forces`, or None where it is not used
+    (without numba, or above ``THREE_PASS_MAX_PAIRS``)."""
+    if not JIT or not 0 < n_pairs <= THREE_PASS_MAX_PAIRS:
+        return None
+    return np.empty((3, n_pairs)), np.empty(n_pairs)
 
 
 # ------------------------------------------------------------ FIRE per step

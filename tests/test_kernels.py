@@ -80,6 +80,31 @@ def test_incidence_and_forces_equal_numpy_bitwise(monkeypatch, n_own):
 
 
 @jit
+@pytest.mark.parametrize("n_own,k", [(500, 1.0), (350, 2.5)])
+def test_three_pass_forces_equal_the_fused_pass_bitwise(monkeypatch, n_own, k):
+    """The three-pass form (separations, vectorised force factors, scatter) gives the fused
+    kernel's forces bit for bit: with ghosts, k != 1, a pair at distance 0 and pairs out of
+    contact; above THREE_PASS_MAX_PAIRS PairList uses the fused kernel, with the same
+    result."""
+    x, gid, n_own, box = _cloud(500, 0.8, 5, n_own)
+    x = x + np.random.default_rng(8).uniform(-0.05, 0.05, x.shape)
+    x[7] = x[3]  # coincident: r = 0 contributes nothing
+    sigma = 1.1
+    pl = PairList(x, gid, n_own, box, sigma + 0.3)
+    a, b, shift = pl.a, pl.b, pl._shift_t
+    assert np.any((a == 3) & (b == 7) | (a == 7) & (b == 3))
+    fused = kernels.pair_forces(x, a, b, shift, None, sigma, k, n_own)
+    three = kernels.pair_forces(x, a, b, shift, None, sigma, k, n_own,
+                                kernels.pair_scratch(len(a)))
+    assert np.array_equal(fused, three) and np.all(np.isfinite(three))
+    assert np.array_equal(pl.forces(x, sigma, k), fused) and pl._scratch  # PairList's form
+    monkeypatch.setattr(kernels, "THREE_PASS_MAX_PAIRS", len(a) - 1)
+    assert kernels.pair_scratch(len(a)) is None
+    above = PairList(x, gid, n_own, box, sigma + 0.3)
+    assert np.array_equal(above.forces(x, sigma, k), fused) and above._scratch == ()
+
+
+@jit
 def test_fire_step_kernels_equal_numpy_bitwise(monkeypatch):
     rng = np.random.default_rng(11)
     f, v = rng.standard_normal((2, 1000, 3))
