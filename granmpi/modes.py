@@ -758,7 +758,8 @@ def _refined(comm, apply_h, apply_t, values, vectors, residuals, guard, constrai
     grow with N (4.5e-9 lambda at N = 64000 with SLEPc's 1e-10). After a passed check its
     pairs are the right ones, so LOBPCG with the same factor starts from them, with the
     check's Ritz vectors of the complement as guard columns, and only the pairs above
-    ``tol`` take solves (the others are locked at once). Recorded in
+    ``tol`` and the guard take solves (LOBPCG solves for unconverged columns only; the
+    leading converged pairs are locked at once). Recorded in
     ``settings["refine"]``; with every pair within ``tol`` nothing runs."""
     from .lobpcg import lobpcg
 
