@@ -157,8 +157,11 @@ def run_granmpi(work, packing, nev, method, ranks, tol, extra, package=""):
     row["solve"] = s.get("seconds")
     row["iterations"] = s.get("iterations")
     row["products"] = s.get("h_products")
-    row["applications"] = s.get("pc_applications")
+    row["applications"] = s.get("pc_applications", s.get("solves"))
     row["detail"] = ", ".join(str(s[k]) for k in ("pc_type", "factor_package") if s.get(k))
+    if s.get("eps_type") == "granmpi-krylov-schur":  # sinvert-checked: its block Krylov-Schur
+        row["detail"] += (f"; block Krylov-Schur: blocks of {s['block_size']}, basis "
+                          f"{s['basis']}, {s['iterations']} restarts, {s['solves']} solve columns")
     check = s.get("check")
     if check:  # sinvert-checked: the missed-copy check's work, and any fall-back
         row["detail"] += (f"; check {check['solves']} solves in {check['steps']} blocks, "

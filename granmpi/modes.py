@@ -127,14 +127,24 @@ BLOCK_METHODS = ("sinvert-block", "lobpcg-amg")  # granmpi's own block LOBPCG (g
 DENSE_AUTO = 3000       # dofs up to which 'auto' takes the dense path
 BLOCK_AUTO = 200_000    # dofs up to which 'auto' takes sinvert-block (measured: docs/benchmarks)
 SINVERT_AUTO = 600_000  # dofs up to which 'auto' takes shift-and-invert
-SINVERT_METHODS = ("sinvert", "sinvert-checked", "sinvert-cg")  # Krylov-Schur on (H - sigma I)^-1
+SINVERT_METHODS = ("sinvert", "sinvert-checked", "sinvert-cg")  # (block) Krylov-Schur on (H - sigma I)^-1
 CHECK_BLOCK = 16        # sinvert-checked: columns of the missed-copy check
 CHECK_STEPS = 6         # sinvert-checked: LOBPCG iterations (block solves) of the check
-# sinvert-checked: --tol is the largest ||H e - lambda e|| / lambda, as for the block
-# methods; Krylov-Schur runs with SLEPc's relative test at tol / KS_TOL_DIVISOR (1e-10 at
-# the default 1e-9, its setting before), and pairs still above tol are refined
-KS_TOL_DIVISOR = 10.0
+# sinvert-checked's block Krylov-Schur (granmpi/krylov.py): blocks of KRYLOV_BLOCK columns (a
+# block solve of 8 costs 2.6 single solves at N = 16000), a basis of KRYLOV_BASIS nev
+# columns, KRYLOV_KEEP nev kept at a restart (N = 16000, nev 50: 296 solve columns in 37
+# block solves against Krylov-Schur's 175 single solves; docs/benchmarks/modes-methods-16000.md)
+KRYLOV_BLOCK = 8
+KRYLOV_BASIS = 3.2
+KRYLOV_KEEP = 1.6
+KRYLOV_MAX_RESTARTS = 200
+# it stops on the true residual (from its Krylov decomposition) at tol / KRYLOV_TOL_DIVISOR;
+# the pairs the final check still finds above tol are refined by block LOBPCG
+KRYLOV_TOL_DIVISOR = 1.0
 CHECK_MARGIN = 1e-6     # a Ritz value below lambda_nev (1 - this) is a missed copy
+# the check runs when at least a block's worth (KRYLOV_BLOCK) of the returned eigenvalues lie
+# within this relative distance of one another (a crystal's shell, or a near-degenerate one)
+CHECK_CLUSTER = 1e-3
 PREFIX = "granmpi_"
 BLOCK_TOL = 1e-9        # block methods: largest ||H e - lambda e|| / lambda
 BLOCK_GUARD, BLOCK_GUARD_MIN = 0.2, 8  # block size: nev + max(8, 0.2 nev) columns
@@ -237,6 +247,8 @@ def lowest_modes(comm, H, nev, method="auto", tol=None, max_it=None, zero_tol=1e
         if logger:
             _dense_estimate(comm, logger, n_dofs)
         modes = _dense(comm, H, nev, threshold)
+    elif method == "sinvert-checked":
+        modes = _krylov(comm, H, nev, tol, max_it, threshold, logger)
     elif method in BLOCK_METHODS:
         modes = _block(comm, H, nev, method, tol, max_it, threshold, positions, box, logger)
     else:
@@ -358,47 +370,20 @@ def _block(comm, H, nev, method, tol, max_it, threshold, positions, box, logger=
     constraints = _columns(translations)
     for v in translations:
         v.destroy()
-    sigma = _target(threshold)  # as sinvert: H - sigma I positive definite
-    shifted = H.duplicate(copy=True)
-    shifted.shift(-sigma)
-    near = H.getNearNullSpace()
-    if near:
-        shifted.setNearNullSpace(near)
     redundant = method == "sinvert-block" and comm.Get_size() > 1 and REDUNDANT_FACTOR
-    ksp = PETSc.KSP().create(PETSc.COMM_SELF if redundant else comm)
-    gathered = None
     max_it = max_it if max_it else BLOCK_MAX_IT
     timer = _IterationEstimate(comm, logger, method, max_it) if logger else None
+    if timer:
+        timer.setup()
+    ksp, shifted, gathered = _shifted_ksp(comm, H, _target(threshold), redundant,
+                                          factor=method == "sinvert-block")
     try:
-        if timer:
-            timer.setup()
-        ksp.setOptionsPrefix(PREFIX + "st_")
-        if redundant:
-            gathered = _gather_matrix(comm, shifted)
-            ksp.setOperators(gathered)
-        else:
-            ksp.setOperators(shifted)
-        ksp.setType(PETSc.KSP.Type.PREONLY)
-        pc = ksp.getPC()
-        if method == "sinvert-block":
-            pc.setType(PETSc.PC.Type.CHOLESKY)
-            pc.setFactorSolverType(_factor_package(PETSc.COMM_SELF if redundant else comm))
-        else:
-            pc.setType(PETSc.PC.Type.GAMG)
-        ksp.setFromOptions()
         ksp.setUp()
         if timer:
             timer.ready()
-        factored = pc.getType() in ("cholesky", "lu")
-        solve = pc.getFactorMatrix().matSolve if factored else pc.matApply
-        if redundant:
-            if not factored:
-                raise InputError("sinvert-block on several ranks needs a factorisation "
-                                 f"(-{PREFIX}st_pc_type cholesky), got {pc.getType()}")
-            split = _ColumnSplit(comm, lo, hi, n_global, solve)
-
+        pc = ksp.getPC()
+        apply_t, factored = _shifted_solves(comm, H, ksp, redundant, method)
         apply_h = _h_products(comm, H)
-        apply_t = split if redundant else _block_solves(comm, solve, n_global)
         monitor = (lambda it, *_: timer.iteration(it)) if timer else None
         result = lobpcg(comm, apply_h, apply_t, start, nev, tol, max_it, constraints=constraints,
                         block=block, monitor=monitor)
@@ -425,9 +410,135 @@ def _block(comm, H, nev, method, tol, max_it, threshold, positions, box, logger=
                  method, settings)
 
 
+def _krylov_sizes(nev, n_global):
+    """sinvert-checked's block Krylov-Schur: (block, basis columns, columns kept at a
+    restart), within the complement of the translations."""
+    room = n_global - 3
+    block = min(KRYLOV_BLOCK, room)
+    keep = max(nev + block, int(np.ceil(KRYLOV_KEEP * nev)))
+    basis = max(block * int(np.ceil(KRYLOV_BASIS * nev / block)), keep + 2 * block)
+    if basis >= room:  # the whole space fits: it is exhausted before the basis is full
+        return block, room + block, min(keep, room)
+    return block, basis, keep
+
+
+def _krylov(comm, H, nev, tol, max_it, threshold, logger=None):
+    """sinvert-checked: granmpi's block Krylov-Schur on (H - sigma I)^-1 with a sparse
+    Cholesky factor, then the missed-copy check with the same factor (``_checked``)."""
+    from .krylov import block_krylov_schur
+    from .operators import translation_vectors
+
+    n_global = H.getSize()[0]
+    lo, hi = H.getOwnershipRange()
+    translations = translation_vectors(H)
+    constraints = _columns(translations)
+    for v in translations:
+        v.destroy()
+    sigma = _target(threshold)
+    redundant = comm.Get_size() > 1 and REDUNDANT_FACTOR
+    block, basis, keep = _krylov_sizes(nev, n_global)
+    max_restarts = max_it if max_it else KRYLOV_MAX_RESTARTS
+    krylov_tol = float(tol) / KRYLOV_TOL_DIVISOR
+    timer = _IterationEstimate(comm, logger, "sinvert-checked", max_restarts) if logger else None
+    if timer:
+        timer.setup()
+    ksp, shifted, gathered = _shifted_ksp(comm, H, sigma, redundant)
+    try:
+        ksp.setUp()
+        if timer:
+            timer.ready()
+            timer.iteration(0)
+        pc = ksp.getPC()
+        apply_t, factored = _shifted_solves(comm, H, ksp, redundant, "sinvert-checked")
+        if not factored:
+            raise InputError("sinvert-checked needs a factorisation "
+                             f"(-{PREFIX}st_pc_type cholesky), got {pc.getType()}")
+        apply_h = _h_products(comm, H)
+        cycles = [0]
+
+        def monitor(restarts, *_):
+            if timer and restarts > cycles[-1]:  # once per restart
+                cycles.append(restarts)
+                timer.iteration(restarts)
+
+        result = block_krylov_schur(comm, apply_t, apply_h, _deterministic_block(lo, hi, block),
+                                    nev, krylov_tol, sigma, basis, keep, max_restarts,
+                                    constraints=constraints, monitor=monitor)
+        settings = dict(eps_type="granmpi-krylov-schur", st_type="sinvert",
+                        factor="redundant (every rank factors the whole matrix and solves a "
+                               "share of the block's columns)" if redundant else "distributed",
+                        ksp_type=ksp.getType(), pc_type=pc.getType(),
+                        factor_package=pc.getFactorSolverType(), start="deterministic",
+                        block_size=int(block), basis=int(basis), keep=int(keep),
+                        krylov_schur_tol=krylov_tol, tol=float(tol),
+                        max_it=int(max_restarts), iterations=int(result.restarts),
+                        solves=int(result.applications), h_products=int(result.products),
+                        options=_prefixed_options())
+        values, vectors = result.values, np.ascontiguousarray(result.vectors.T)
+        n_zero = int(np.sum(values < threshold))
+        if n_zero:
+            raise _floppy(n_zero, threshold)
+        n_conv = min(result.converged, nev)
+        values, vectors = values[:nev], vectors[:nev]
+        if n_conv < nev:  # the check needs nev pairs: keep only the converged ones
+            values, vectors = values[:n_conv], vectors[:n_conv]
+        values, vectors = _checked(comm, H, apply_t, apply_h, nev, values, vectors,
+                                   constraints, tol, threshold, settings, block, logger)
+    finally:
+        ksp.destroy()
+        shifted.destroy()
+        if gathered is not None:
+            gathered.destroy()
+    return Modes(values, None, vectors, "sinvert-checked", settings)
+
+
 def _block_size(nev, n_global):
     """The block methods' block: nev + max(8, nev / 5) columns, so a shell is not cut in two."""
     return min(nev + max(BLOCK_GUARD_MIN, int(np.ceil(BLOCK_GUARD * nev))), n_global - 3)
+
+
+def _shifted_ksp(comm, H, sigma, redundant, factor=True):
+    """A KSP (prefix ``granmpi_st_``, options read, not set up) for H - sigma I: a sparse
+    Cholesky factorisation (``factor``) or one GAMG V-cycle; with ``redundant``, of the
+    whole matrix gathered on every rank. Returns (ksp, shifted, gathered) to destroy."""
+    shifted = H.duplicate(copy=True)
+    shifted.shift(-sigma)
+    near = H.getNearNullSpace()
+    if near:
+        shifted.setNearNullSpace(near)
+    ksp = PETSc.KSP().create(PETSc.COMM_SELF if redundant else comm)
+    gathered = None
+    ksp.setOptionsPrefix(PREFIX + "st_")
+    if redundant:
+        gathered = _gather_matrix(comm, shifted)
+        ksp.setOperators(gathered)
+    else:
+        ksp.setOperators(shifted)
+    ksp.setType(PETSc.KSP.Type.PREONLY)
+    pc = ksp.getPC()
+    if factor:
+        pc.setType(PETSc.PC.Type.CHOLESKY)
+        pc.setFactorSolverType(_factor_package(PETSc.COMM_SELF if redundant else comm))
+    else:
+        pc.setType(PETSc.PC.Type.GAMG)
+    ksp.setFromOptions()
+    return ksp, shifted, gathered
+
+
+def _shifted_solves(comm, H, ksp, redundant, method):
+    """Block solves r -> (H - sigma I)^-1 r (or V-cycles) with a set-up ``_shifted_ksp``:
+    (apply_t, factored)."""
+    pc = ksp.getPC()
+    n_global = H.getSize()[0]
+    lo, hi = H.getOwnershipRange()
+    factored = pc.getType() in ("cholesky", "lu")
+    solve = pc.getFactorMatrix().matSolve if factored else pc.matApply
+    if not redundant:
+        return _block_solves(comm, solve, n_global), factored
+    if not factored:
+        raise InputError(f"{method} on several ranks needs a factorisation "
+                         f"(-{PREFIX}st_pc_type cholesky), got {pc.getType()}")
+    return _ColumnSplit(comm, lo, hi, n_global, solve), factored
 
 
 def _target(threshold):
@@ -620,8 +731,7 @@ def _configure(eps, method, nev, tol, max_it, threshold):
     else:
         eps.setDimensions(nev)
     default_it = 20_000 if method in ("lobpcg", "davidson") else PETSc.DEFAULT
-    ks_tol = tol / KS_TOL_DIVISOR if method == "sinvert-checked" else tol
-    eps.setTolerances(ks_tol, max_it if max_it else default_it)
+    eps.setTolerances(tol, max_it if max_it else default_it)
 
 
 def _slepc(comm, H, nev, method, tol, max_it, threshold, logger=None):
@@ -667,10 +777,6 @@ def _slepc(comm, H, nev, method, tol, max_it, threshold, logger=None):
         values = values[:nev]
         lo, hi = H.getOwnershipRange()
         vectors = np.array([p[1] for p in pairs[:nev]]).reshape(len(values), hi - lo)
-        if method == "sinvert-checked":
-            # the check and its fall-back solve with Krylov-Schur's own factor of H - sigma I
-            values, vectors = _checked(comm, H, st.getKSP(), nev, values, vectors,
-                                       _columns(translations), tol, threshold, settings, logger)
     finally:
         eps.destroy()
         for v in translations:
@@ -678,38 +784,44 @@ def _slepc(comm, H, nev, method, tol, max_it, threshold, logger=None):
     return Modes(values, None, vectors, method, settings)
 
 
-def _checked(comm, H, ksp, nev, values, vectors, constraints, tol, threshold, settings,
-             logger=None):
-    """Krylov-Schur's pairs after the missed-copy check, or sinvert-block's if it failed.
+def _checked(comm, H, apply_t, apply_h, nev, values, vectors, constraints, tol, threshold,
+             settings, block, logger=None):
+    """The block Krylov-Schur pairs after the missed-copy check, or sinvert-block's if it
+    failed, both with the same block solves ``apply_t`` (and products ``apply_h``).
 
     Records ``settings["check"]`` (and ``settings["fallback"]`` after a fall-back).
     With fewer than nev converged pairs nothing is checked: sinvert-block follows.
     """
     from .lobpcg import lobpcg
 
-    pc = ksp.getPC()
-    factored = pc.getType() in ("cholesky", "lu")
-    settings["factor_package"] = pc.getFactorSolverType() if factored else ""
-    settings["krylov_schur_tol"], settings["tol"] = settings["tol"], float(tol)
     n_global = H.getSize()[0]
-    apply_h = _h_products(comm, H)
-    if factored:
-        apply_t = _block_solves(comm, pc.getFactorMatrix().matSolve, n_global)
-    else:  # -granmpi_st_pc_type other than a factorisation: the ST's solver, a column at a time
-        apply_t = _column_solves(ksp)
-    if len(values) < nev:  # Krylov-Schur stopped short (seen on FCC, MUMPS on 3 ranks)
+    if len(values) < nev:  # the Krylov solve stopped short of nev pairs
         check = dict(block=0, steps=0, solves=0, h_products=0, lowest_ritz=None,
                      lambda_nev=None, bound=None, below=None, missed=None,
-                     converged=len(values), fallback=None)
-        outcome = f"Krylov-Schur converged only {len(values)} of {nev} pairs"
+                     converged=len(values), fallback=None, ran=False, largest_cluster=None)
+        outcome = f"block Krylov-Schur converged only {len(values)} of {nev} pairs"
     else:
         residuals = _block_residuals(comm, apply_h, values, vectors)
-        check, guard = _missed_copy_check(comm, H, apply_h, apply_t, values, vectors,
-                                          constraints, residuals=residuals,
-                                          return_vectors=True)
-        outcome = (f"lowest Ritz value of the complement {check['lowest_ritz']:.6g}, "
-                   f"lambda_nev {check['lambda_nev']:.6g}: "
-                   + ("copies missed" if check["missed"] else "none missed"))
+        cluster = _largest_cluster(values, CHECK_CLUSTER)
+        if cluster < block:
+            # from a start block of b columns the block Krylov space holds min(b, m) copies
+            # of an eigenvalue of multiplicity m: a miss needs m > b, and then at least b
+            # copies are among the returned pairs, within CHECK_CLUSTER of one another
+            check = dict(block=0, steps=0, solves=0, h_products=0, lowest_ritz=None,
+                         lambda_nev=float(values[-1]), bound=None, below=None, missed=False,
+                         fallback=None, ran=False, largest_cluster=int(cluster))
+            guard = _deterministic_block(*H.getOwnershipRange(), CHECK_BLOCK)
+            outcome = (f"not needed: at most {cluster} of the pairs within {CHECK_CLUSTER:g} "
+                       f"relative of one another, fewer than the {block} columns of a block")
+        else:
+            check, guard = _missed_copy_check(comm, H, apply_h, apply_t, values, vectors,
+                                              constraints, residuals=residuals,
+                                              return_vectors=True)
+            check.update(ran=True, largest_cluster=int(cluster))
+            outcome = (f"{cluster} pairs within {CHECK_CLUSTER:g} relative of one another; "
+                       f"lowest Ritz value of the complement {check['lowest_ritz']:.6g}, "
+                       f"lambda_nev {check['lambda_nev']:.6g}: "
+                       + ("copies missed" if check["missed"] else "none missed"))
     settings["check"] = check
     fall_back = check["missed"] is not False
     if logger:
@@ -740,6 +852,15 @@ def _checked(comm, H, ksp, nev, values, vectors, constraints, tol, threshold, se
     n_conv = result.converged
     return (result.values[:n_conv].copy(),
             np.ascontiguousarray(result.vectors[:, :n_conv].T))
+
+
+def _largest_cluster(values, rtol):
+    """The most sorted ``values`` that lie within ``rtol`` (relative) of one another."""
+    v = np.sort(np.asarray(values, dtype=float))
+    if not len(v):
+        return 0
+    ends = np.searchsorted(v, v * (1.0 + rtol), side="right")
+    return int(np.max(ends - np.arange(len(v))))
 
 
 def _block_residuals(comm, apply_h, values, vectors):

@@ -54,8 +54,11 @@ def test_modes_adds_modes_and_elastic(comm, packing_file, method):
         if method in ("sinvert-block", "lobpcg-amg"):  # the work is recorded
             assert settings["start"] == "plane waves" and settings["h_products"] >= 8
             assert settings["pc_applications"] > 0 and settings["tol"] == 1e-9
-        if method == "sinvert-checked":  # the check is recorded
-            assert settings["check"]["missed"] is False and settings["check"]["solves"] > 0
+        if method == "sinvert-checked":  # the block Krylov-Schur's work and the check's
+            assert settings["solves"] > 0 and settings["block_size"] == 8
+            check = settings["check"]  # 8 modes: no 8 within 1e-3 of one another
+            assert check["missed"] is False and check["ran"] is False
+            assert check["solves"] == 0 and check["largest_cluster"] < 8
         e = f["elastic"].attrs
         for key in ("bulk_modulus", "shear_modulus", "c_L", "c_T", "density"):
             assert e[key] > 0

@@ -238,18 +238,20 @@ def test_crystal_with_shells_cut_anywhere_against_lapack(comm, method, start):
         serial_H.destroy()
 
 
-@pytest.mark.parametrize("divisor", [10.0, 1e-4])
+@pytest.mark.parametrize("divisor", [1.0, 1e-4])
 def test_checked_krylov_schur_meets_tol_in_the_true_residual(comm, system, monkeypatch,
                                                             divisor):
     """sinvert-checked's --tol is the largest ||H e - lambda e|| / lambda, as for the block
-    methods: pairs Krylov-Schur leaves above it are refined with the same factor. With
-    Krylov-Schur held far looser than tol (divisor 1e-4: SLEPc's test at 1e-5) every pair
-    starts above it; after the refinement all meet it and equal LAPACK's to 1e-9."""
+    methods. Its block Krylov-Schur stops on the true residual from its Krylov
+    decomposition (divisor 1: nothing is left above tol, the dense residuals agree); with
+    it held far looser than tol (divisor 1e-4: a test at 1e-5) every pair starts above
+    tol, the pairs are refined with the same factor, and after that all meet it and equal
+    LAPACK's to 1e-9."""
     import granmpi.modes as modes_module
 
     p, H, dense = system
     ref = np.linalg.eigvalsh(dense)[3:3 + 40]
-    monkeypatch.setattr(modes_module, "KS_TOL_DIVISOR", divisor)
+    monkeypatch.setattr(modes_module, "KRYLOV_TOL_DIVISOR", divisor)
     modes = lowest_modes(comm, H, 40, method="sinvert-checked")
     refine = modes.settings["refine"]
     assert modes.settings["tol"] == 1e-9 and modes.settings["krylov_schur_tol"] == 1e-9 / divisor
@@ -331,7 +333,8 @@ def test_an_estimate_is_logged_early_and_changes_nothing(comm, system, method):
 
 def test_checked_krylov_schur_falls_back_when_copies_are_missed(comm, monkeypatch):
     """FCC, nev = 24 (the lowest shell, 24-fold, whole): plain Krylov-Schur misses copies
-    of it (shown on one rank, CHOLMOD); sinvert-checked's check sees the miss, falls back to
+    of it (shown on one rank, CHOLMOD), and so does sinvert-checked's block Krylov-Schur with
+    its 8 columns; sinvert-checked's check sees the miss, falls back to
     sinvert-block with the same factor and returns LAPACK's shell, on one rank ('auto'
     there, once above DENSE_AUTO) and on this rank count."""
     import granmpi.modes
@@ -358,7 +361,9 @@ def test_checked_krylov_schur_falls_back_when_copies_are_missed(comm, monkeypatc
     assert auto.method == "sinvert-checked"
     check = auto.settings["check"]
     assert check["missed"] and check["below"] >= 1 and check["fallback"] == "sinvert-block"
-    assert check["lowest_ritz"] < check["bound"] < check["lambda_nev"] == plain.eigenvalues[-1]
+    # the block Krylov-Schur's nev-th pair lay beyond the shell: the miss was real
+    assert check["lowest_ritz"] < check["bound"] < check["lambda_nev"]
+    assert check["lambda_nev"] > ref[-1] * (1 + 1e-6)
     assert auto.settings["fallback"]["pc_applications"] > 0
     check = here.settings["check"]  # on several ranks (MUMPS) the miss is likely, not sure
     assert (check["fallback"] == "sinvert-block") == (check["missed"] is not False)
@@ -370,29 +375,39 @@ def test_checked_krylov_schur_falls_back_when_copies_are_missed(comm, monkeypatc
 
 
 def test_checked_krylov_schur_keeps_its_pairs_on_a_jammed_packing(comm, system, monkeypatch):
-    """A jammed packing has no exact degeneracy: the check passes, nothing falls back, and
-    the eigenpairs are LAPACK's; 'auto' above DENSE_AUTO takes this path on one rank only."""
+    """A jammed packing has no exact degeneracy: no 8 of its eigenvalues lie within 1e-3 of
+    one another, so the block Krylov-Schur (8 columns) cannot have missed a copy and the
+    check is not run; forced to run, it passes and nothing falls back. The eigenpairs are
+    LAPACK's either way; 'auto' above DENSE_AUTO takes this path on one rank only."""
     import granmpi.modes
 
     p, H, dense = system
     ref = np.linalg.eigvalsh(dense)
     modes = lowest_modes(comm, H, NEV, method="sinvert-checked")
+    check = modes.settings["check"]
+    assert check["ran"] is False and check["missed"] is False and check["solves"] == 0
+    assert 1 <= check["largest_cluster"] < granmpi.modes.KRYLOV_BLOCK
+    assert check["largest_cluster"] == max(
+        np.sum(np.abs(modes.eigenvalues - lam) <= 1e-3 * lam) for lam in modes.eigenvalues)
+    monkeypatch.setattr(granmpi.modes, "CHECK_CLUSTER", np.inf)  # every pair in one cluster
+    forced = lowest_modes(comm, H, NEV, method="sinvert-checked")
     monkeypatch.setattr(granmpi.modes, "DENSE_AUTO", 0)
     auto = lowest_modes(comm, H, NEV)
     assert auto.method == ("sinvert-checked" if comm.size == 1 else "sinvert-block")
-    check = modes.settings["check"]
-    assert check["missed"] is False and check["fallback"] is None
-    assert "fallback" not in modes.settings
+    check = forced.settings["check"]
+    assert check["ran"] and check["missed"] is False and check["fallback"] is None
+    assert "fallback" not in forced.settings
     assert (check["block"], check["steps"]) == (granmpi.modes.CHECK_BLOCK,
                                                 granmpi.modes.CHECK_STEPS)
     assert check["solves"] == check["block"] * check["steps"]
     # Ritz values of the complement bound its eigenvalues (lambda_{nev+1} on) from above
     assert check["lowest_ritz"] >= ref[3 + NEV] * (1 - 1e-9)
-    assert np.allclose(modes.eigenvalues, ref[3:3 + NEV], rtol=1e-8, atol=0)
-    V = gather_rows(comm, modes.vectors.T)
-    true = np.linalg.norm(dense @ V - V * modes.eigenvalues, axis=0)
-    assert np.allclose(modes.residuals, true, rtol=1e-6, atol=1e-14)
-    assert modes.residuals.max() < 1e-8 * ref[-1]
+    for run in (modes, forced):
+        assert np.allclose(run.eigenvalues, ref[3:3 + NEV], rtol=1e-8, atol=0)
+        V = gather_rows(comm, run.vectors.T)
+        true = np.linalg.norm(dense @ V - V * run.eigenvalues, axis=0)
+        assert np.allclose(run.residuals, true, rtol=1e-6, atol=1e-14)
+        assert run.residuals.max() < 1e-8 * ref[-1]
 
 
 def _dense_operators(comm, H, dense):

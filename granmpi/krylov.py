@@ -1,0 +1,166 @@
+"""Distributed block Krylov-Schur (thick-restart block Lanczos) for shift-and-invert.
+
+The lowest eigenpairs of a symmetric H from the largest ones of the operator
+A = (H - sigma I)^-1, applied to a whole block at once: with a sparse
+Cholesky factor a block triangular solve of 8 to 16 columns costs what 2.5 to
+4 single solves cost (the factor is read once for the whole block, and a
+single solve runs at memory bandwidth), while SLEPc's Krylov-Schur applies A
+one vector at a time.
+
+The method (Stewart, SIAM J. Matrix Anal. Appl. 23, 601, 2001; Zhou and Saad,
+Math. Comput. 77, 2321, 2008, for the block form): an orthonormal basis V of
+this rank's rows, expanded a block Q at a time by W = A Q, orthogonalised
+against the constraints and the whole of V twice (classical block Gram-Schmidt
+with reorthogonalisation), so that the Krylov decomposition
+
+    A V = V T + Q_next B E^T       (T = V^T A V, symmetric; E: the last block)
+
+holds; T is filled from the Gram-Schmidt coefficients. Rayleigh-Ritz on T
+gives the Ritz pairs (theta, y = V s), and their residuals follow from the
+decomposition without touching V: A y - theta y = Q_next B (E^T s), so
+
+    H y - lambda y = -(H - sigma I) Q_next B (E^T s) / theta,  lambda = sigma + 1 / theta,
+
+which is a product of H with the b columns of Q_next only: the true residual
+of every Ritz pair at the cost of one block product. When the basis is full, the
+``keep`` Ritz vectors of the largest theta are kept (V <- V S_keep, T <- diag
+theta_keep) and the expansion goes on from Q_next: the thick restart. The
+solve ends when the ``nev`` wanted pairs have ||H y - lambda y|| <= tol lambda.
+
+A block of b columns finds up to b copies of an exactly degenerate eigenvalue
+from a start that has components in all of them (a crystal's shells can hold
+more; :mod:`granmpi.modes` checks for missed copies after this solver).
+"""
+
+import numpy as np
+from mpi4py import MPI
+
+from .lobpcg import _gram, _norms, _svqb
+
+__all__ = ["block_krylov_schur", "KrylovResult"]
+
+# the true residuals (one product of H with the block q) are computed at most every
+# TEST_EVERY blocks, or sooner when the Krylov residuals, times each pair's ratio of true to
+# Krylov residual at the last test, predict every wanted pair within PREDICT tol
+TEST_EVERY = 4
+# a new column whose norm fell below this fraction in the Gram-Schmidt lies in the basis
+DEPENDENT = 1e-12
+PREDICT = 2.0
+
+
+class KrylovResult:
+    def __init__(self, values, vectors, residuals, restarts, applications, products,
+                 converged):
+        self.values = values          # the nev lowest eigenvalues of H found, ascending
+        self.vectors = vectors        # their Ritz vectors (n_own, nev)
+        self.residuals = residuals    # ||H y - lambda y|| from the Krylov decomposition
+        self.restarts = restarts
+        self.applications = applications  # columns through A
+        self.products = products          # columns multiplied by H
+        self.converged = converged        # leading pairs within tol
+
+
+def _orthonormal_block(comm, w, basis, constraints):
+    """w made orthogonal to the constraints and the basis (twice) and orthonormal.
+
+    Returns (q, coefficients of basis, r) with w = basis c + q r (c's rows: the basis
+    columns), q (n_own, <= b): columns dependent on the basis are dropped."""
+    c = np.zeros((basis.shape[1], w.shape[1]))
+    before = _norms(comm, w)
+    for _ in range(2):
+        if constraints is not None and constraints.shape[1]:
+            w = w - constraints @ _gram(comm, constraints, w)
+        if basis.shape[1]:
+            d = _gram(comm, basis, w)
+            w = w - basis @ d
+            c += d
+    # columns that were in the span to rounding carry no new direction: an exhausted space
+    w = np.where(_norms(comm, w) > DEPENDENT * before, 1.0, 0.0) * w
+    # w = q r by SVQB twice (the second mends the first's rounding): r = q^T w
+    q, _ = _svqb(comm, w)
+    q, _ = _svqb(comm, q)
+    r = _gram(comm, q, w)
+    return q, c, r
+
+
+def block_krylov_schur(comm, apply_a, apply_h, start, nev, tol, sigma, max_columns, keep,
+                       max_restarts, constraints=None, monitor=None):
+    """The ``nev`` lowest eigenpairs of H, from A = (H - sigma I)^-1 (collective).
+
+    ``apply_a`` and ``apply_h`` map a block (n_own, m) to a block (n_own, m);
+    ``start`` (n_own, b) is the first block (its column count is the block size);
+    ``constraints`` (n_own, c), orthonormal and invariant under A (the translations),
+    is kept out of the space. The basis holds at most ``max_columns`` columns, and
+    ``keep`` Ritz vectors are kept at a restart. A pair has converged when
+    ||H y - lambda y|| <= tol lambda. Returns a :class:`KrylovResult`.
+    """
+    x = np.array(start, dtype=np.float64)
+    if constraints is not None and constraints.shape[1]:
+        x = x - constraints @ _gram(comm, constraints, x)
+    q, _ = _svqb(comm, x)
+    q, _ = _svqb(comm, q)
+    b = q.shape[1]
+    n_own = q.shape[0]
+    if not nev <= keep < max_columns:
+        raise ValueError(f"block Krylov-Schur needs nev <= keep < max_columns, "
+                         f"got nev {nev}, keep {keep}, max_columns {max_columns}")
+    v = np.empty((n_own, max_columns + b), order="F")  # column blocks contiguous
+    t = np.zeros((max_columns + b, max_columns + b))
+    m = 0
+    applications = products = restarts = 0
+    ratio, since = None, 0
+    while True:
+        # expand by one block: one block solve
+        k = q.shape[1]
+        v[:, m:m + k] = q
+        w = apply_a(q)
+        applications += k
+        q, c, r = _orthonormal_block(comm, w, v[:, :m + k], constraints)
+        t[:m + k, m:m + k] = c
+        t[m:m + k, :m + k] = c.T
+        lo, m = m, m + k
+        full = m + b > max_columns or not q.shape[1]
+        if m < nev + b and not full:
+            continue
+        # Rayleigh-Ritz, largest theta first
+        theta, s = np.linalg.eigh(0.5 * (t[:m, :m] + t[:m, :m].T))
+        theta, s = theta[::-1].copy(), np.ascontiguousarray(s[:, ::-1])  # BLAS needs + strides
+        lam = sigma + 1.0 / theta
+        want = min(nev, m)
+        # A y - theta y = q r (E^T s): the coefficients of q for every Ritz pair, and
+        # ||A y - theta y|| = ||coefficients|| (q is orthonormal)
+        coupling = r[:q.shape[1]] @ s[lo:m, :want]
+        estimate = np.sqrt(np.einsum("ij,ij->j", coupling, coupling))
+        since += 1
+        if ratio is not None and not full and since < TEST_EVERY and np.any(
+                estimate * ratio > PREDICT * tol * np.abs(lam[:want] * theta[:want])):
+            continue  # the true residuals, predicted from the last test, are not there yet
+        since = 0
+        if q.shape[1]:
+            hq = apply_h(q) - sigma * q
+            products += q.shape[1]
+            res = _norms(comm, hq @ coupling) / np.abs(theta[:want])
+        else:  # an invariant subspace: the Ritz pairs are exact
+            res = np.zeros(want)
+        # ||H y - lambda y|| theta / ||A y - theta y||, per pair: the prediction's factor
+        ratio = res * np.abs(theta[:want]) / np.maximum(estimate, np.finfo(float).tiny)
+        done = res <= tol * np.abs(lam[:want])
+        converged = int(np.argmin(np.append(done, False)))
+        if monitor:
+            monitor(restarts, lam[:want], res, converged)
+        if converged >= nev or not q.shape[1] or (full and restarts >= max_restarts):
+            break
+        if full:
+            # thick restart: keep the `keep` Ritz vectors of the largest theta; their
+            # coupling to q (A Y = Y Theta + q (r E^T S)) enters T when q is expanded, as
+            # the Gram-Schmidt coefficients of A q against Y
+            restarts += 1
+            kept = min(keep, m)
+            v[:, :kept] = v[:, :m] @ s[:, :kept]
+            t[:] = 0.0
+            t[:kept, :kept] = np.diag(theta[:kept])
+            m = kept
+    order = np.argsort(lam[:want])
+    y = v[:, :m] @ s[:, :want][:, order]
+    return KrylovResult(lam[:want][order].copy(), y, res[order].copy(), restarts, applications,
+                        products, converged)

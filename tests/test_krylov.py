@@ -1,0 +1,97 @@
+"""granmpi's block Krylov-Schur (granmpi/krylov.py) against dense LAPACK."""
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from granmpi.krylov import block_krylov_schur
+from granmpi.modes import _deterministic_block, _target, _zero_threshold
+from granmpi.operators import assemble_hessian, to_dense
+from granmpi.packing import make_packing
+
+from conftest import gather_rows
+
+
+@pytest.fixture(scope="module")
+def system():
+    p = make_packing(MPI.COMM_WORLD, 200, 0.74, seed=5)
+    H = assemble_hessian(p)
+    dense = to_dense(H)
+    yield p, H, dense
+    H.destroy()
+
+
+def _operators(comm, H, dense):
+    """Block products with H and (H - sigma I)^-1 of this rank's rows, by dense numpy."""
+    lo, hi = H.getOwnershipRange()
+    sigma = _target(_zero_threshold(H, 1e-9))
+    inverse = np.linalg.inv(dense - sigma * np.eye(len(dense)))
+
+    def full(x):
+        return gather_rows(comm, x)
+
+    return (lambda x: (inverse @ full(x))[lo:hi], lambda x: (dense @ full(x))[lo:hi], sigma)
+
+
+def _translations(comm, H, n):
+    lo, hi = H.getOwnershipRange()
+    return (np.kron(np.ones((n, 1)), np.eye(3)) / np.sqrt(n))[lo:hi]
+
+
+@pytest.mark.parametrize("block, basis, keep", [(8, 96, 48), (4, 40, 24), (12, 60, 36)])
+def test_lowest_pairs_against_lapack(comm, system, block, basis, keep):
+    """The nev lowest eigenpairs of H above the translations equal LAPACK's, with thick
+    restarts (the basis holds far fewer columns than the space); the residuals it reports
+    from its Krylov decomposition are the dense ||H y - lambda y||; orthonormal vectors."""
+    p, H, dense = system
+    nev = 20
+    apply_a, apply_h, sigma = _operators(comm, H, dense)
+    lo, hi = H.getOwnershipRange()
+    ref = np.linalg.eigvalsh(dense)[3:3 + nev]
+    tol = 1e-8
+    r = block_krylov_schur(comm, apply_a, apply_h, _deterministic_block(lo, hi, block), nev,
+                           tol, sigma, basis, keep, 100,
+                           constraints=_translations(comm, H, p.n))
+    assert r.converged >= nev and r.restarts >= 1
+    assert np.allclose(r.values, ref, rtol=1e-9, atol=0)
+    y = gather_rows(comm, r.vectors)
+    true = np.linalg.norm(dense @ y - y * r.values, axis=0)
+    assert np.all(true <= tol * r.values * 1.01)
+    # the decomposition's residuals are the true ones above the rounding floor of the
+    # dense inverse (about 1e-11 here: what a pair converged far past tol shows)
+    assert np.all(np.abs(r.residuals - true) <= 1e-3 * true + 3e-11)
+    assert true.max() > 1e-2 * tol * r.values.max()  # some pair is above the floor
+    assert np.abs(y.T @ y - np.eye(nev)).max() < 1e-12
+    translations = np.kron(np.ones((p.n, 1)), np.eye(3)) / np.sqrt(p.n)
+    assert np.abs(translations.T @ y).max() < 1e-10  # the translations stay out
+    assert r.applications % block == 0 and r.products > 0
+
+
+def test_an_exhausted_space_ends_with_exact_pairs(comm):
+    """A basis as large as the whole complement of the translations: the space becomes
+    invariant (the next block is dependent and dropped), and every pair is exact."""
+    p = make_packing(comm, 40, 0.74, seed=2)
+    H = assemble_hessian(p)
+    try:
+        dense = to_dense(H)
+        n = len(dense)
+        apply_a, apply_h, sigma = _operators(comm, H, dense)
+        lo, hi = H.getOwnershipRange()
+        nev = n - 9
+        r = block_krylov_schur(comm, apply_a, apply_h, _deterministic_block(lo, hi, 8), nev,
+                               1e-9, sigma, n, nev, 5, constraints=_translations(comm, H, p.n))
+    finally:
+        H.destroy()
+    ref = np.linalg.eigvalsh(dense)[3:3 + nev]
+    assert r.converged >= nev and r.restarts == 0
+    assert r.applications <= n - 3 + 8  # at most one dependent block beyond the space
+    assert np.allclose(r.values, ref, rtol=1e-9, atol=1e-12)
+
+
+def test_bad_sizes_are_refused(comm, system):
+    p, H, dense = system
+    apply_a, apply_h, sigma = _operators(comm, H, dense)
+    lo, hi = H.getOwnershipRange()
+    with pytest.raises(ValueError, match="nev <= keep"):
+        block_krylov_schur(comm, apply_a, apply_h, _deterministic_block(lo, hi, 8), 20, 1e-9,
+                           sigma, 24, 16, 10)
