@@ -18,17 +18,27 @@ Methods:
   tol lambda`` (default 1e-9). The default for 3000 < 3N <= ``BLOCK_AUTO``
   on several ranks. The products with H and the preconditioner applications
   are counted in ``settings``.
-- ``sinvert-checked``: ``sinvert`` (Krylov-Schur, CHOLMOD on one rank), then a
-  missed-copy check with the same factor, falling back to ``sinvert-block``
-  (same factor again) when it fails; the default for 3000 < 3N <=
-  ``BLOCK_AUTO`` on one rank (N = 16000, 50 modes, 1 rank: ``sinvert`` 12.2 s,
-  ``sinvert-block`` 19.3 s). Krylov-Schur builds its space from one vector, so
-  of an exactly degenerate eigenvalue (a crystal's shells) it can return fewer
-  copies than there are, and then the next eigenvalues instead (15 of the 24
-  copies of the lowest shell of the FCC crystal of the tests, nev = 24): true
-  eigenpairs, not the lowest. A jammed packing
-  has no exact degeneracy and this never happens there, but the check makes it
-  safe on any input: ``CHECK_STEPS`` iterations of the block LOBPCG with
+- ``sinvert-checked``: granmpi's block Krylov-Schur (:mod:`granmpi.krylov`, a
+  thick-restart block Lanczos) on (H - sigma I)^-1 with the CHOLMOD factor, in
+  blocks of ``KRYLOV_BLOCK`` = 8 columns (a block solve of 8 costs what 2.6 single
+  solves cost: each reads the whole factor), then a missed-copy check with the
+  same factor, falling back to ``sinvert-block`` (same factor again) when it
+  fails; the default for 3000 < 3N <= ``BLOCK_AUTO`` on one rank (N = 16000, 50
+  modes: 12.0 s, SLEPc's Krylov-Schur with CHOLMOD 14.7 s, with MUMPS 27.2 s).
+  It stops on the true residual ``||H e - lambda e|| <= tol lambda`` (default
+  1e-9), which its Krylov decomposition gives for every Ritz pair from one
+  product of H with the next block; pairs still above tol after the final
+  recomputation are refined by the block LOBPCG with the same factor
+  (``settings["refine"]``; the Krylov solve runs at tol / ``KRYLOV_TOL_DIVISOR``).
+  A Krylov space from b start columns holds min(b, m) copies of an exactly
+  degenerate eigenvalue of multiplicity m (a crystal's shells: of the 24 copies
+  of the lowest shell of the FCC crystal of the tests it returned 16, then the
+  next shell): true eigenpairs, not the lowest. A miss needs m > b, and then at
+  least b copies are among the returned pairs, so the check runs only when
+  ``KRYLOV_BLOCK`` or more returned eigenvalues lie within ``CHECK_CLUSTER`` =
+  1e-3 relative of one another (never on a jammed packing, whose eigenvalues are
+  about 2 % apart; ``settings["check"]["ran"]`` and ``largest_cluster`` record
+  it). The check: ``CHECK_STEPS`` iterations of the block LOBPCG with
   ``CHECK_BLOCK`` columns (the deterministic block), constrained to the
   complement of the translations and the returned eigenvectors. Its Ritz values
   are upper bounds of the complement's eigenvalues, so one below lambda_nev
@@ -40,31 +50,17 @@ Methods:
   columns, a copy missed at lambda_m is seen after 2 iterations when lambda_m <=
   0.6 lambda_nev, after 4 when lambda_m <= 0.9 lambda_nev and after 6 up to
   lambda_m = 0.985 lambda_nev (jammed N = 2000, nev 50, one returned vector left
-  out; plain inverse iteration needs 4 steps for 0.68 and 6 for 0.91), the
-  error falling by about ((lambda_m - sigma) / (lambda_c - sigma))^2 per step
-  (lambda_c: the complement's eigenvalue beyond the block). A miss closer to
-  the top can pass unseen; Krylov-Schur misses copies of an eigenvalue it has
-  found, so that needs two distinct shells within 1.5 % (the FCC crystal's
-  nearest are 1.0 and 1.17, every miss there is seen). The check does
-  not add the copies it sees: it finds at most its 16, only approximately, and a
-  miss shows that this spectrum defeats single-vector Krylov, so the block
-  method starts again (from its deterministic block, not from Krylov-Schur's
-  pairs, whose copies of higher shells take block columns). Cost: 16 x 6 = 96
-  columns in 6 block solves, against Krylov-Schur's 172 single solves (N =
-  2000, nev 50, one run each: 0.58 s without the check, 0.79 s with it; at
-  that size the dense work of the check weighs more than at N = 16000, where a
-  single solve costs 1/8 of a 60-column block's). Recorded in
+  out), the error falling by about ((lambda_m - sigma) / (lambda_c - sigma))^2
+  per step (lambda_c: the complement's eigenvalue beyond the block). The check
+  does not add the copies it sees: a miss shows that this spectrum defeats the
+  Krylov space, so the block LOBPCG starts again from its deterministic block
+  (not from the Krylov pairs, whose copies of higher shells take block columns).
+  Cost: 16 x 6 = 96 columns in 6 block solves (1.5 s at N = 16000). Recorded in
   ``settings["check"]`` (columns, steps, lowest Ritz value, bound, the count
-  below it, a lower bound of the copies missed, ``missed``, ``fallback``) and
-  after a fall-back ``settings["fallback"]`` (its iterations and work). Its
-  ``--tol`` is sinvert-block's, the largest ||H e - lambda e|| / lambda
-  (default 1e-9): Krylov-Schur runs with SLEPc's relative test at
-  tol / ``KS_TOL_DIVISOR``, and after a passed check the pairs still above it
-  (Krylov-Schur's test is in the transformed problem, and its true residuals
-  grow with N) are refined by the block LOBPCG with the same factor, from
-  Krylov-Schur's pairs and the check's Ritz vectors (``settings["refine"]``).
-  On several ranks the factor is MUMPS's and the same path runs when asked
-  for.
+  below it, ``missed``, ``fallback``) and after a fall-back
+  ``settings["fallback"]`` (its iterations and work). On several ranks every
+  rank factors the whole matrix, as ``sinvert-block`` does, and solves a share
+  of each block's columns.
 - ``lobpcg-amg``: the same block LOBPCG with one GAMG V-cycle on H - sigma I
   as preconditioner: memory linear in N.
 - ``sinvert``: Krylov-Schur on (H - sigma I)^-1 with a small negative target
@@ -99,7 +95,7 @@ soft modes.
 With a ``logger``, each method logs an estimate of its wall time early, from
 its own work count (timing only; the results are the same without it): the
 factorisation or preconditioner set-up is timed, then the first iteration
-(a block LOBPCG iteration, a Krylov-Schur restart, a SLEPc LOBPCG or Davidson
+(a block LOBPCG iteration, a (block) Krylov-Schur restart, a SLEPc LOBPCG or Davidson
 iteration) times the iterations the method is expected to take after it,
 each at ``LATER_FRACTION`` of the first's cost (``EXPECTED_ITERATIONS``,
 measured in ``docs/benchmarks/modes-methods-*.md``;
@@ -832,7 +828,7 @@ def _checked(comm, H, apply_t, apply_h, nev, values, vectors, constraints, tol, 
         return _refined(comm, apply_h, apply_t, values, vectors, residuals, guard,
                         constraints, tol, settings, logger)
     # fall back to sinvert-block with the same factor, from its own deterministic block:
-    # not from Krylov-Schur's pairs, whose converged copies of higher shells take block
+    # not from the Krylov pairs, whose converged copies of higher shells take block
     # columns that carry nothing of the shell they missed (on the FCC crystal such a start,
     # with the check's 8 columns added, returned wrong sets for 2 of 7 nev)
     lo, hi = H.getOwnershipRange()
@@ -873,14 +869,17 @@ def _block_residuals(comm, apply_h, values, vectors):
 
 def _refined(comm, apply_h, apply_t, values, vectors, residuals, guard, constraints, tol,
              settings, logger=None):
-    """Krylov-Schur's pairs, those above ``tol`` (||r|| / lambda) refined by block LOBPCG.
+    """The block Krylov-Schur's pairs, those above ``tol`` (||r|| / lambda) refined by
+    block LOBPCG.
 
-    Krylov-Schur's test is relative in the transformed problem, and its true residuals
-    grow with N (4.5e-9 lambda at N = 64000 with SLEPc's 1e-10). After a passed check its
-    pairs are the right ones, so LOBPCG with the same factor starts from them, with the
-    check's Ritz vectors of the complement as guard columns, and only the pairs above
-    ``tol`` and the guard take solves (LOBPCG solves for unconverged columns only; the
-    leading converged pairs are locked at once). Recorded in
+    The Krylov solve stops on its decomposition's residuals, which are the true ones
+    above the solves' rounding floor; a pair the recomputation still finds above
+    ``tol`` (or every pair, with ``KRYLOV_TOL_DIVISOR`` < 1) is refined here. After a
+    passed (or unneeded) check the pairs are the right ones, so LOBPCG with the same
+    factor starts from them, with guard columns (the check's Ritz vectors of the
+    complement, or the deterministic block when the check did not run), and only the
+    pairs above ``tol`` and the guard take solves (LOBPCG solves for unconverged columns
+    only; the leading converged pairs are locked at once). Recorded in
     ``settings["refine"]``; with every pair within ``tol`` nothing runs."""
     from .lobpcg import lobpcg
 
@@ -901,7 +900,7 @@ def _refined(comm, apply_h, apply_t, values, vectors, residuals, guard, constrai
         logger.info("modes (sinvert-checked): %d pairs above --tol %g refined: %d block "
                     "iterations, %d solve columns%s", above, tol, result.iterations,
                     result.applications, "" if converged else ", not converged (kept "
-                    "Krylov-Schur's pairs)")
+                    "the Krylov pairs)")
     if not converged:
         return values, vectors
     return result.values.copy(), np.ascontiguousarray(result.vectors.T)
