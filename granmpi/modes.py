@@ -15,16 +15,19 @@ Methods:
   ``positions`` and ``box`` given) or a deterministic pseudo-random block.
   Block of nev + max(8, nev / 5) columns, so a degenerate shell is not cut
   in two. Stops when every one of the nev lowest has ``||H e - lambda e|| <=
-  tol lambda`` (default 1e-9). The default for 3000 < 3N <= ``BLOCK_AUTO``
-  on several ranks. The products with H and the preconditioner applications
+  tol lambda`` (default 1e-9); the default for 3000 < 3N <= ``BLOCK_AUTO``
+  on several ranks until ``sinvert-checked`` became faster there too (N = 16000,
+  2 ranks: 13.8 / 14.2 s against 20.6 / 19.2 s; N = 64000: 123.9 against 133.9 s).
+  The products with H and the preconditioner applications
   are counted in ``settings``.
 - ``sinvert-checked``: granmpi's block Krylov-Schur (:mod:`granmpi.krylov`, a
   thick-restart block Lanczos) on (H - sigma I)^-1 with the CHOLMOD factor, in
   blocks of ``KRYLOV_BLOCK`` = 8 columns (a block solve of 8 costs what 2.6 single
   solves cost: each reads the whole factor), then a missed-copy check with the
   same factor, falling back to ``sinvert-block`` (same factor again) when it
-  fails; the default for 3000 < 3N <= ``BLOCK_AUTO`` on one rank (N = 16000, 50
-  modes: 12.0 s, SLEPc's Krylov-Schur with CHOLMOD 14.7 s, with MUMPS 27.2 s).
+  fails; the default for 3000 < 3N <= ``BLOCK_AUTO`` on any number of ranks
+  (N = 16000, 50 modes, 1 rank: 12.0 s, SLEPc's Krylov-Schur with CHOLMOD 14.7 s,
+  with MUMPS 27.2 s).
   It stops on the true residual ``||H e - lambda e|| <= tol lambda`` (default
   1e-9), which its Krylov decomposition gives for every Ritz pair from one
   product of H with the next block; pairs still above tol after the final
@@ -190,7 +193,7 @@ def default_method(n_dofs, ranks=1):
     if n_dofs <= DENSE_AUTO:
         return "dense"
     if n_dofs <= BLOCK_AUTO:
-        return "sinvert-checked" if ranks == 1 else "sinvert-block"
+        return "sinvert-checked"
     return "sinvert" if n_dofs <= SINVERT_AUTO else "sinvert-cg"
 
 

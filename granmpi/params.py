@@ -157,9 +157,9 @@ SPEC = (
           job_default=30, check=_NONNEG,
           cli=dict(help="number of eigenpairs, or 'all' with --method dense (default 20)")),
     Param("method", str, "auto", "eigensolver; auto: dense for 3N <= 3000, up to 3N = 200000 "
-          "sinvert-checked on one rank (granmpi's block Krylov-Schur, then a check for missed "
-          "copies of degenerate eigenvalues that falls back to sinvert-block) and sinvert-block on "
-          "several, sinvert up to 600000, then sinvert-cg", ("modes",),
+          "sinvert-checked (granmpi's block Krylov-Schur, then a check for missed copies of "
+          "degenerate eigenvalues that falls back to sinvert-block), sinvert up to 600000, then "
+          "sinvert-cg", ("modes",),
           toml="modes.method", choices=MODE_METHODS),
     Param("tol", float, None, "relative tolerance: for sinvert-block, lobpcg-amg and "
           "sinvert-checked the largest ||H e - lambda e|| / lambda, for the other SLEPc "

@@ -131,9 +131,9 @@ def test_lowest_shell_is_transverse_plane_waves(comm):
 
 
 def test_automatic_method_by_size():
-    """dense up to 3N = 3000; to BLOCK_AUTO checked Krylov-Schur (CHOLMOD) on one rank,
-    block shift-and-invert (redundant factor) on several; MUMPS Krylov-Schur
-    shift-and-invert to 600000, then linear memory."""
+    """dense up to 3N = 3000; to BLOCK_AUTO the checked block Krylov-Schur (CHOLMOD; a
+    redundant factor on several ranks); Krylov-Schur shift-and-invert to 600000, then
+    linear memory."""
     from granmpi.modes import BLOCK_AUTO, default_method
 
     sizes = (3000, 3001, BLOCK_AUTO, BLOCK_AUTO + 1, 600_000, 600_001)
@@ -141,7 +141,7 @@ def test_automatic_method_by_size():
         ["dense", "sinvert-checked", "sinvert-checked", "sinvert", "sinvert", "sinvert-cg"]
     for ranks in (2, 3):
         assert [default_method(n, ranks) for n in sizes] == \
-            ["dense", "sinvert-block", "sinvert-block", "sinvert", "sinvert", "sinvert-cg"]
+            ["dense", "sinvert-checked", "sinvert-checked", "sinvert", "sinvert", "sinvert-cg"]
 
 
 def _fcc(comm, cells, spacing=0.98):
@@ -292,8 +292,8 @@ def test_an_estimate_is_logged_early_and_changes_nothing(comm, system, method):
     """With a logger each method logs its wall-time estimate (set-up timed, then the first
     iteration times the expected count) before it finishes; the eigenpairs are bitwise
     those computed without one (for sinvert on several ranks, where MUMPS itself is not
-    bitwise reproducible from one run to the next, and for lobpcg-amg on 3 or more, where
-    GAMG's set-up is not: two set-ups differ by about 1e-14 relative, as close as two
+    bitwise reproducible from one run to the next, and for lobpcg-amg and SLEPc's lobpcg
+    on 3 or more, where GAMG's set-up is not: two set-ups differ by about 1e-14 relative, as close as two
     runs without one)."""
     import re
 
@@ -308,7 +308,7 @@ def test_an_estimate_is_logged_early_and_changes_nothing(comm, system, method):
     with LogLines(logger) as lines:
         logged = lowest_modes(comm, H, NEV, method=method, logger=logger, **where)
     if ((method in ("sinvert", "sinvert-checked") and comm.size > 1)
-            or (method == "lobpcg-amg" and comm.size > 2)):
+            or (method in ("lobpcg-amg", "lobpcg") and comm.size > 2)):
         again = lowest_modes(comm, H, NEV, method=method, **where).eigenvalues
         spread = np.abs(again - plain.eigenvalues).max()
         assert np.abs(logged.eigenvalues - plain.eigenvalues).max() <= max(4 * spread, 1e-14)
@@ -365,8 +365,8 @@ def test_checked_krylov_schur_falls_back_when_copies_are_missed(comm, monkeypatc
     assert check["lowest_ritz"] < check["bound"] < check["lambda_nev"]
     assert check["lambda_nev"] > ref[-1] * (1 + 1e-6)
     assert auto.settings["fallback"]["pc_applications"] > 0
-    check = here.settings["check"]  # on several ranks (MUMPS) the miss is likely, not sure
-    assert (check["fallback"] == "sinvert-block") == (check["missed"] is not False)
+    check = here.settings["check"]  # the same block space on this rank count: the same miss
+    assert check["ran"] and check["missed"] and check["fallback"] == "sinvert-block"
     for run, V in zip((auto, here), got):
         assert np.allclose(run.eigenvalues, ref, rtol=1e-9, atol=0)
         assert np.all(run.residuals <= 1e-9 * run.eigenvalues * (1 + 1e-6))
@@ -378,7 +378,7 @@ def test_checked_krylov_schur_keeps_its_pairs_on_a_jammed_packing(comm, system, 
     """A jammed packing has no exact degeneracy: no 8 of its eigenvalues lie within 1e-3 of
     one another, so the block Krylov-Schur (8 columns) cannot have missed a copy and the
     check is not run; forced to run, it passes and nothing falls back. The eigenpairs are
-    LAPACK's either way; 'auto' above DENSE_AUTO takes this path on one rank only."""
+    LAPACK's either way; 'auto' above DENSE_AUTO takes this path on any rank count."""
     import granmpi.modes
 
     p, H, dense = system
@@ -393,7 +393,7 @@ def test_checked_krylov_schur_keeps_its_pairs_on_a_jammed_packing(comm, system, 
     forced = lowest_modes(comm, H, NEV, method="sinvert-checked")
     monkeypatch.setattr(granmpi.modes, "DENSE_AUTO", 0)
     auto = lowest_modes(comm, H, NEV)
-    assert auto.method == ("sinvert-checked" if comm.size == 1 else "sinvert-block")
+    assert auto.method == "sinvert-checked"
     check = forced.settings["check"]
     assert check["ran"] and check["missed"] is False and check["fallback"] is None
     assert "fallback" not in forced.settings
