@@ -151,7 +151,9 @@ BLOCK_MAX_IT = 500
 REDUNDANT_FACTOR = True  # sinvert-block on several ranks: every rank factors the whole matrix
 INNER_RTOL = 1e-12      # CG tolerance of the sinvert-cg solves (residuals ~ 1e-11 at tol 1e-10)
 # iterations each method takes, for the up-front estimate (nev 50, N = 16000 and 64000:
-# sinvert-block 24 and 21, lobpcg-amg 61, sinvert 3 Krylov-Schur restarts)
+# sinvert-block 24 and 21, lobpcg-amg 61, sinvert 3 Krylov-Schur restarts; sinvert-checked's
+# block Krylov-Schur 2 restarts at both, so 3 fills of its basis, the first the whole basis
+# and the later ones half of it, as LATER_FRACTION says)
 EXPECTED_ITERATIONS = {"sinvert-block": 25, "lobpcg-amg": 60, "sinvert": 3, "sinvert-checked": 3,
                        "sinvert-cg": 3}
 # a later iteration costs about this fraction of the first: the block methods precondition
