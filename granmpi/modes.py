@@ -130,12 +130,15 @@ SINVERT_METHODS = ("sinvert", "sinvert-checked", "sinvert-cg")  # (block) Krylov
 CHECK_BLOCK = 16        # sinvert-checked: columns of the missed-copy check
 CHECK_STEPS = 6         # sinvert-checked: LOBPCG iterations (block solves) of the check
 # sinvert-checked's block Krylov-Schur (granmpi/krylov.py): blocks of KRYLOV_BLOCK columns (a
-# block solve of 8 costs 2.6 single solves at N = 16000), a basis of KRYLOV_BASIS nev
-# columns, KRYLOV_KEEP nev kept at a restart (N = 16000, nev 50: 296 solve columns in 37
-# block solves against Krylov-Schur's 175 single solves; docs/benchmarks/modes-methods-16000.md)
+# block solve of 8 costs 2.6 single solves at N = 16000), a basis of max(KRYLOV_BASIS nev,
+# nev + KRYLOV_BASIS_EXTRA) columns, max(KRYLOV_KEEP nev, nev + KRYLOV_KEEP_EXTRA) kept at a
+# restart. N = 16000, solve columns to 1e-9: nev 50 296 in 37 block solves (basis 160, keep
+# 80; Krylov-Schur: 175 single solves); nev 10 152 to 160 (basis 80 to 96; a basis of 34
+# took 192), nev 20 240 to 256 (basis 96 to 128; 64 took 584), nev 30 240 (basis 128;
+# docs/benchmarks/modes-methods-16000.md)
 KRYLOV_BLOCK = 8
-KRYLOV_BASIS = 3.2
-KRYLOV_KEEP = 1.6
+KRYLOV_BASIS, KRYLOV_BASIS_EXTRA = 3.2, 80
+KRYLOV_KEEP, KRYLOV_KEEP_EXTRA = 1.6, 24
 KRYLOV_MAX_RESTARTS = 200
 # it stops on the true residual (from its Krylov decomposition) at tol / KRYLOV_TOL_DIVISOR;
 # the pairs the final check still finds above tol are refined by block LOBPCG
@@ -416,8 +419,9 @@ def _krylov_sizes(nev, n_global):
     restart), within the complement of the translations."""
     room = n_global - 3
     block = min(KRYLOV_BLOCK, room)
-    keep = max(nev + block, int(np.ceil(KRYLOV_KEEP * nev)))
-    basis = max(block * int(np.ceil(KRYLOV_BASIS * nev / block)), keep + 2 * block)
+    keep = max(nev + KRYLOV_KEEP_EXTRA, int(np.ceil(KRYLOV_KEEP * nev)))
+    basis = max(KRYLOV_BASIS * nev, nev + KRYLOV_BASIS_EXTRA, keep + 2 * block)
+    basis = block * int(np.ceil(basis / block))
     if basis >= room:  # the whole space fits: it is exhausted before the basis is full
         return block, room + block, min(keep, room)
     return block, basis, keep
