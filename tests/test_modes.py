@@ -268,14 +268,15 @@ def test_checked_krylov_schur_meets_tol_in_the_true_residual(comm, system, monke
 @pytest.mark.parametrize("phi", [0.645, 0.66])
 def test_near_jamming_block_methods_against_lapack(comm, phi):
     """The near-jamming packings of docs/reliability.md (N = 400, z near 6, tiny
-    lambda_min): the block methods' eigenvalues equal LAPACK's to 1e-8 and the stored
+    lambda_min): the block methods' and the checked block Krylov-Schur's eigenvalues
+    equal LAPACK's to 1e-8 and the stored
     residuals are the dense ||H e - lambda e||."""
     p = make_packing(comm, 400, phi, seed=11)
     H = assemble_hessian(p)
     try:
         dense = to_dense(H)
         ref = np.linalg.eigvalsh(dense)
-        for method in ("sinvert-block", "lobpcg-amg"):
+        for method in ("sinvert-block", "lobpcg-amg", "sinvert-checked"):
             modes = lowest_modes(comm, H, 8, method=method, positions=p.positions, box=p.box)
             assert np.allclose(modes.eigenvalues, ref[3:11], rtol=1e-8, atol=1e-12)
             e = gather_rows(comm, modes.vectors.T)
