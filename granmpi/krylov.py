@@ -33,7 +33,6 @@ more; :mod:`granmpi.modes` checks for missed copies after this solver).
 """
 
 import numpy as np
-from mpi4py import MPI
 
 from .lobpcg import _gram, _norms, _svqb
 
@@ -43,9 +42,9 @@ __all__ = ["block_krylov_schur", "KrylovResult"]
 # TEST_EVERY blocks, or sooner when the Krylov residuals, times each pair's ratio of true to
 # Krylov residual at the last test, predict every wanted pair within PREDICT tol
 TEST_EVERY = 4
+PREDICT = 2.0
 # a new column whose norm fell below this fraction in the Gram-Schmidt lies in the basis
 DEPENDENT = 1e-12
-PREDICT = 2.0
 
 
 class KrylovResult:

@@ -587,23 +587,6 @@ def _block_solves(comm, solve, n_global):
     return apply_t
 
 
-def _column_solves(ksp):
-    """Block solves r -> (H - sigma I)^-1 r by a KSP, one column at a time."""
-
-    def apply_t(r):
-        x, y = ksp.getOperators()[0].createVecs()
-        out = np.empty_like(r)
-        for j in range(r.shape[1]):
-            x.setArray(r[:, j])
-            ksp.solve(x, y)
-            out[:, j] = y.getArray()
-        x.destroy()
-        y.destroy()
-        return out
-
-    return apply_t
-
-
 def _gather_matrix(comm, mat):
     """The whole of a distributed AIJ matrix on every rank, as a sequential matrix (collective)."""
     n = mat.getSize()[0]
