@@ -68,7 +68,7 @@ def test_extra_zero_modes_are_refused(comm):
     p = make_packing(comm, 300, 0.66, seed=2, min_contacts=0)
     H = assemble_hessian(p)
     try:
-        for method in ("dense", "sinvert", "sinvert-block", "lobpcg-amg"):
+        for method in ("dense", "sinvert", "sinvert-checked", "sinvert-block", "lobpcg-amg"):
             with pytest.raises(FloppyError, match="zero modes"):
                 lowest_modes(comm, H, 6, method=method, positions=p.positions, box=p.box)
     finally:
