@@ -551,10 +551,12 @@ def _pair_forces_jit(x, a, b, shift_t, n_own, sigma, k):
 # vectorise a loop with gathers and scatters. Apart, the force factors vectorise (1.1 ns a
 # pair, with error_model "numpy": no zero-division branch), and the whole is 6.6 ns. It
 # needs 32 bytes of scratch a pair, and pays only while that stays near the core: the
-# FIRE loop at N = 8000 (60000 pairs, 1.9 MB) was 9 % faster on 1 rank and 7 % on 2, at
-# N = 64000 on 2 ranks (about 300000 pairs a rank) 20 % slower, on 1 rank (550000) even
-# (docs/benchmarks/packing.md). Hence the limit, 4 MB of scratch.
-THREE_PASS_MAX_PAIRS = 1 << 17
+# FIRE loop at N = 8000 (60000 pairs, 1.9 MB) was 9 % faster on 1 rank and 7 % on 2; at
+# N = 16000 on 1 rank (120000 pairs) 3 %, N = 32000 on 1 rank (240000) 4 % and on 2 ranks
+# (120000 a rank) 8 % faster; at N = 64000 on 2 ranks (about 300000 pairs a rank) 20 %
+# slower in one measurement (seed 3) and even in two later ones (seeds 1 and 3), on 1 rank
+# (550000) even (docs/benchmarks/packing.md). Hence the limit: 2^18 pairs, 8 MB of scratch.
+THREE_PASS_MAX_PAIRS = 1 << 18
 
 
 @compiled
