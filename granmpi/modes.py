@@ -202,17 +202,18 @@ def default_method(n_dofs, ranks=1):
     return "sinvert" if n_dofs <= SINVERT_AUTO else "sinvert-cg"
 
 
+RESIDUAL_CHUNK = 64  # columns per block product when the returned residuals are recomputed
+
+
 def _residuals(H, values, vectors):
-    """True residuals ||H e - lambda e|| of local eigenvector rows (collective)."""
-    x, y = H.createVecs()
+    """True residuals ||H e - lambda e|| of local eigenvector rows (collective): one
+    block product with H per RESIDUAL_CHUNK pairs."""
+    comm = H.getComm().tompi4py()
+    apply_h = _h_products(comm, H)
     res = np.empty(len(values))
-    for i, (lam, e) in enumerate(zip(values, vectors)):
-        x.setArray(e)
-        H.mult(x, y)
-        y.axpy(-lam, x)
-        res[i] = y.norm()
-    x.destroy()
-    y.destroy()
+    for at in range(0, len(values), RESIDUAL_CHUNK):  # the pairs are global: same on every rank
+        part = slice(at, at + RESIDUAL_CHUNK)
+        res[part] = _block_residuals(comm, apply_h, values[part], vectors[part])
     return res
 
 
