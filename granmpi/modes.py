@@ -266,6 +266,8 @@ def lowest_modes(comm, H, nev, method="auto", tol=None, max_it=None, zero_tol=1e
         hint = ("raise --max-it or --tol" if method in BLOCK_METHODS else
                 "the missed-copy check's fall-back to sinvert-block stopped short: try "
                 "--method sinvert-block with --max-it or --tol" if "fallback" in modes.settings
+                else "raise --max-it (its block Krylov-Schur's restarts) or --tol"
+                if method == "sinvert-checked"
                 else "raise -granmpi_eps_max_it or change -granmpi_eps_type")
         exc = ConvergenceError(
             f"{method}: only {len(modes.eigenvalues)} of {nev} eigenpairs converged to "
@@ -892,10 +894,11 @@ def _refined(comm, apply_h, apply_t, values, vectors, residuals, guard, constrai
     if logger:
         logger.info("modes (sinvert-checked): %d pairs above --tol %g refined: %d block "
                     "iterations, %d solve columns%s", above, tol, result.iterations,
-                    result.applications, "" if converged else ", not converged (kept "
-                    "the Krylov pairs)")
-    if not converged:
-        return values, vectors
+                    result.applications, "" if converged else ", not converged (only the "
+                    "leading pairs within --tol are kept)")
+    if not converged:  # only the leading pairs within tol count as converged
+        within = int(np.argmin(np.append(residuals <= tol * values, False)))
+        return values[:within], vectors[:within]
     return result.values.copy(), np.ascontiguousarray(result.vectors.T)
 
 

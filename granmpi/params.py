@@ -166,7 +166,9 @@ SPEC = (
           "methods SLEPc's", ("modes",),
           toml="modes.tol", check=_UNIT,
           shown="1e-9 for the block methods and sinvert-checked, 1e-10 for SLEPc's"),
-    Param("max_it", int, None, "SLEPc iteration limit", ("modes",), shown="SLEPc's"),
+    Param("max_it", int, None, "iteration limit: SLEPc's iterations, the block methods' "
+          "iterations (500), sinvert-checked's block Krylov-Schur restarts (200)", ("modes",),
+          shown="the method's"),
     Param("store_vectors", bool, False, "also store the eigenvectors as /modes/eigenvectors "
           "(K, 3N)", ("modes",)),
     Param("elastic", bool, True, "skip the elastic moduli", ("modes",), flag="--no-elastic",

@@ -265,6 +265,28 @@ def test_checked_krylov_schur_meets_tol_in_the_true_residual(comm, system, monke
         assert refine["pairs_above"] == 0 and refine["solves"] == 0  # nothing to do
 
 
+def test_checked_refinement_that_stops_short_is_a_convergence_error(comm, system,
+                                                                   monkeypatch):
+    """With the Krylov solve held at 1e-5 and the refinement given no iterations, no
+    pair above --tol gets there: sinvert-checked raises ConvergenceError naming --max-it,
+    and keeps only the leading pairs within tol, not pairs that miss the promised
+    residual."""
+    import granmpi.modes as modes_module
+
+    p, H, dense = system
+    monkeypatch.setattr(modes_module, "KRYLOV_TOL_DIVISOR", 1e-4)
+    monkeypatch.setattr(modes_module, "BLOCK_MAX_IT", 0)
+    with pytest.raises(ConvergenceError, match="--max-it") as caught:
+        lowest_modes(comm, H, 20, method="sinvert-checked")
+    modes = caught.value.modes
+    refine = modes.settings["refine"]
+    assert refine["converged"] is False and refine["iterations"] == 0
+    assert 0 < refine["pairs_above"] and len(modes.eigenvalues) < 20
+    kept = len(modes.eigenvalues)
+    assert np.all(modes.residuals <= 1e-9 * modes.eigenvalues * (1 + 1e-6))
+    assert np.allclose(modes.eigenvalues, np.linalg.eigvalsh(dense)[3:3 + kept], rtol=1e-9)
+
+
 @pytest.mark.parametrize("phi", [0.645, 0.66])
 def test_near_jamming_block_methods_against_lapack(comm, phi):
     """The near-jamming packings of docs/reliability.md (N = 400, z near 6, tiny
