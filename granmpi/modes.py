@@ -293,7 +293,8 @@ class _IterationEstimate:
                      if self.expected else "the limit: no measured count for this method")
         if self.bound:
             self.expected = int(limit)
-        self.unit = "Krylov-Schur restarts" if method in SINVERT_METHODS else "iterations"
+        self.unit = ("block Krylov-Schur restarts" if method == "sinvert-checked" else
+                     "Krylov-Schur restarts" if method in SINVERT_METHODS else "iterations")
         self.estimate = None
 
     def setup(self):
