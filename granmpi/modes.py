@@ -151,7 +151,9 @@ PREFIX = "granmpi_"
 BLOCK_TOL = 1e-9        # block methods: largest ||H e - lambda e|| / lambda
 BLOCK_GUARD, BLOCK_GUARD_MIN = 0.2, 8  # block size: nev + max(8, 0.2 nev) columns
 BLOCK_MAX_IT = 500
-REDUNDANT_FACTOR = True  # sinvert-block on several ranks: every rank factors the whole matrix
+REDUNDANT_FACTOR = True  # block solves on several ranks: every rank factors the whole matrix
+REDUNDANT_RECORD = ("redundant (every rank factors the whole matrix and solves a share of "
+                    "the block's columns)")
 INNER_RTOL = 1e-12      # CG tolerance of the sinvert-cg solves (residuals ~ 1e-11 at tol 1e-10)
 # iterations each method takes, for the up-front estimate (nev 50, N = 16000 and 64000:
 # sinvert-block 24 and 21, lobpcg-amg 61, sinvert 3 Krylov-Schur restarts; sinvert-checked's
@@ -352,7 +354,6 @@ def _from_dense(mat):
 
 def _block(comm, H, nev, method, tol, max_it, threshold, positions, box, logger=None):
     from .lobpcg import lobpcg
-    from .operators import translation_vectors
     from .planewaves import plane_wave_block
 
     n_global = H.getSize()[0]
@@ -374,10 +375,7 @@ def _block(comm, H, nev, method, tol, max_it, threshold, positions, box, logger=
     origin = "plane waves"
     if start is None or start.shape[1] > n_global - 3:
         start, origin = _deterministic_block(lo, hi, block), "deterministic"
-    translations = translation_vectors(H)
-    constraints = _columns(translations)
-    for v in translations:
-        v.destroy()
+    constraints = _translation_columns(H)
     redundant = method == "sinvert-block" and comm.Get_size() > 1 and REDUNDANT_FACTOR
     max_it = max_it if max_it else BLOCK_MAX_IT
     timer = _IterationEstimate(comm, logger, method, max_it) if logger else None
@@ -396,8 +394,7 @@ def _block(comm, H, nev, method, tol, max_it, threshold, positions, box, logger=
         result = lobpcg(comm, apply_h, apply_t, start, nev, tol, max_it, constraints=constraints,
                         block=block, monitor=monitor)
         settings = dict(eps_type="granmpi-lobpcg", st_type="sinvert" if factored else "precond",
-                        factor="redundant (every rank factors the whole matrix and solves a "
-                               "share of the block's columns)" if redundant else "distributed",
+                        factor=REDUNDANT_RECORD if redundant else "distributed",
                         ksp_type=ksp.getType(), pc_type=pc.getType(),
                         factor_package=pc.getFactorSolverType() if factored else "",
                         start=origin,
@@ -435,14 +432,10 @@ def _krylov(comm, H, nev, tol, max_it, threshold, logger=None):
     """sinvert-checked: granmpi's block Krylov-Schur on (H - sigma I)^-1 with a sparse
     Cholesky factor, then the missed-copy check with the same factor (``_checked``)."""
     from .krylov import block_krylov_schur
-    from .operators import translation_vectors
 
     n_global = H.getSize()[0]
     lo, hi = H.getOwnershipRange()
-    translations = translation_vectors(H)
-    constraints = _columns(translations)
-    for v in translations:
-        v.destroy()
+    constraints = _translation_columns(H)
     sigma = _target(threshold)
     redundant = comm.Get_size() > 1 and REDUNDANT_FACTOR
     block, basis, keep = _krylov_sizes(nev, n_global)
@@ -474,8 +467,7 @@ def _krylov(comm, H, nev, tol, max_it, threshold, logger=None):
                                     nev, krylov_tol, sigma, basis, keep, max_restarts,
                                     constraints=constraints, monitor=monitor)
         settings = dict(eps_type="granmpi-krylov-schur", st_type="sinvert",
-                        factor="redundant (every rank factors the whole matrix and solves a "
-                               "share of the block's columns)" if redundant else "distributed",
+                        factor=REDUNDANT_RECORD if redundant else "distributed",
                         ksp_type=ksp.getType(), pc_type=pc.getType(),
                         factor_package=pc.getFactorSolverType(), start="deterministic",
                         block_size=int(block), basis=int(basis), keep=int(keep),
@@ -554,6 +546,17 @@ def _target(threshold):
     """The shift sigma of every shift-and-invert method: small and negative, so that
     H - sigma I is positive definite despite the zero modes."""
     return -max(threshold, 1e-12) * 1e3
+
+
+def _translation_columns(H):
+    """This rank's rows of the three orthonormal translations, as the columns of an array."""
+    from .operators import translation_vectors
+
+    translations = translation_vectors(H)
+    constraints = _columns(translations)
+    for v in translations:
+        v.destroy()
+    return constraints
 
 
 def _columns(vecs):
