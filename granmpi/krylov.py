@@ -33,10 +33,11 @@ more; :mod:`granmpi.modes` checks for missed copies after this solver).
 """
 
 import numpy as np
+from mpi4py import MPI
 
 from .lobpcg import _gram, _norms, _svqb
 
-__all__ = ["block_krylov_schur", "KrylovResult"]
+__all__ = ["block_krylov_schur", "KrylovResult", "ShiftInvert", "Negated", "Chebyshev"]
 
 # the true residuals (one product of H with the block q) are computed at most every
 # TEST_EVERY blocks, or sooner when the Krylov residuals, times each pair's ratio of true to
@@ -82,11 +83,87 @@ def _orthonormal_block(comm, w, basis, constraints):
     return q, c, r
 
 
-def block_krylov_schur(comm, apply_a, apply_h, start, nev, tol, sigma, max_columns, keep,
-                       max_restarts, constraints=None, monitor=None):
-    """The ``nev`` lowest eigenpairs of H, from A = (H - sigma I)^-1 (collective).
+class ShiftInvert:
+    """A = (H - sigma I)^-1: lambda = sigma + 1 / theta, and the true residual of a Ritz pair
+    from one product of H with the next block, H y - lambda y = -(H - sigma I) q c / theta
+    (c = r E^T s, the pair's coefficients of q)."""
 
-    ``apply_a`` and ``apply_h`` map a block (n_own, m) to a block (n_own, m);
+    free = False  # a residual test costs a block product
+
+    def __init__(self, sigma, apply_h):
+        self.sigma, self.apply_h = sigma, apply_h
+
+    def eigenvalues(self, theta):
+        return self.sigma + 1.0 / theta
+
+    def test(self, comm, ritz, q, coupling, theta):
+        """(lambda, ||H y - lambda y||, columns multiplied by H) of the wanted pairs."""
+        hq = self.apply_h(q) - self.sigma * q
+        return self.eigenvalues(theta), _norms(comm, hq @ coupling) / np.abs(theta), q.shape[1]
+
+
+class Negated:
+    """A = -H (a plain block Lanczos on H, lowest first): lambda = -theta, and
+    H y - lambda y = -(A y - theta y) = -q c, so the true residual is ||c||, free
+    (q is orthonormal; c = r E^T s)."""
+
+    free = True
+
+    @staticmethod
+    def eigenvalues(theta):
+        return -theta
+
+    def test(self, comm, ritz, q, coupling, theta):
+        return -theta, np.sqrt(np.einsum("ij,ij->j", coupling, coupling)), 0
+
+
+class Chebyshev:
+    """A = T_d((c - H) / e), c = (cut + upper) / 2, e = (upper - cut) / 2: a Chebyshev
+    polynomial of degree d in H that stays within [-1, 1] on [cut, upper] and grows as
+    cosh(d arccosh(x)) below the cut, so the lowest eigenvalues become the largest and
+    best separated ones of A (a polynomial filter: d products with H per column).
+
+    ``upper`` must bound the spectrum of H from above (above it |T_d| grows again).
+    lambda = c - e cosh(arccosh(theta) / d) for theta > 1; a test multiplies the
+    wanted Ritz vectors by H and returns their Rayleigh quotients and true residuals.
+    """
+
+    free = False
+
+    def __init__(self, apply_h, cut, upper, degree):
+        if not 0 < cut < upper or degree < 1:
+            raise ValueError(f"a Chebyshev filter needs 0 < cut < upper and degree >= 1, got "
+                             f"cut {cut}, upper {upper}, degree {degree}")
+        self.apply_h, self.degree = apply_h, int(degree)
+        self.centre, self.half = 0.5 * (upper + cut), 0.5 * (upper - cut)
+
+    def __call__(self, x):
+        """T_d((c - H) / e) x by the three-term recurrence (d products with H)."""
+        scale = 1.0 / self.half
+        prev, cur = x, scale * (self.centre * x - self.apply_h(x))
+        for _ in range(self.degree - 1):
+            prev, cur = cur, 2.0 * scale * (self.centre * cur - self.apply_h(cur)) - prev
+        return cur
+
+    def eigenvalues(self, theta):
+        x = np.cosh(np.arccosh(np.maximum(theta, 1.0)) / self.degree)
+        return self.centre - self.half * x
+
+    def test(self, comm, ritz, q, coupling, theta):
+        y = ritz()
+        hy = self.apply_h(y)
+        squares = np.stack([np.einsum("ij,ij->j", y, hy), np.einsum("ij,ij->j", y, y)])
+        comm.Allreduce(MPI.IN_PLACE, squares, op=MPI.SUM)
+        lam = squares[0] / squares[1]
+        return lam, _norms(comm, hy - y * lam), y.shape[1]
+
+
+def block_krylov_schur(comm, apply_a, transform, start, nev, tol, max_columns, keep,
+                       max_restarts, constraints=None, monitor=None):
+    """The ``nev`` lowest eigenpairs of H, from the largest ones of A (collective).
+
+    A is (H - sigma I)^-1 (``transform`` a :class:`ShiftInvert`) or -H (a
+    :class:`Negated`); ``apply_a`` maps a block (n_own, m) to a block (n_own, m);
     ``start`` (n_own, b) is the first block (its column count is the block size);
     ``constraints`` (n_own, c), orthonormal and invariant under A (the translations),
     is kept out of the space. The basis holds at most ``max_columns`` columns, and
@@ -124,25 +201,25 @@ def block_krylov_schur(comm, apply_a, apply_h, start, nev, tol, sigma, max_colum
         # Rayleigh-Ritz, largest theta first
         theta, s = np.linalg.eigh(0.5 * (t[:m, :m] + t[:m, :m].T))
         theta, s = theta[::-1].copy(), np.ascontiguousarray(s[:, ::-1])  # BLAS needs + strides
-        lam = sigma + 1.0 / theta
+        lam = transform.eigenvalues(theta)
         want = min(nev, m)
         # A y - theta y = q r (E^T s): the coefficients of q for every Ritz pair, and
         # ||A y - theta y|| = ||coefficients|| (q is orthonormal)
         coupling = r[:q.shape[1]] @ s[lo:m, :want]
         estimate = np.sqrt(np.einsum("ij,ij->j", coupling, coupling))
         since += 1
-        if ratio is not None and not full and since < TEST_EVERY and np.any(
-                estimate * ratio > PREDICT * tol * np.abs(lam[:want] * theta[:want])):
+        if not transform.free and ratio is not None and not full and since < TEST_EVERY and np.any(
+                estimate * ratio > PREDICT * tol * np.abs(lam[:want])):
             continue  # the true residuals, predicted from the last test, are not there yet
         since = 0
         if q.shape[1]:
-            hq = apply_h(q) - sigma * q
-            products += q.shape[1]
-            res = _norms(comm, hq @ coupling) / np.abs(theta[:want])
+            lam[:want], res, used = transform.test(
+                comm, lambda: v[:, :m] @ s[:, :want], q, coupling, theta[:want])
+            products += used
         else:  # an invariant subspace: the Ritz pairs are exact
             res = np.zeros(want)
-        # ||H y - lambda y|| theta / ||A y - theta y||, per pair: the prediction's factor
-        ratio = res * np.abs(theta[:want]) / np.maximum(estimate, np.finfo(float).tiny)
+        # ||H y - lambda y|| / ||A y - theta y||, per pair: the prediction's factor
+        ratio = res / np.maximum(estimate, np.finfo(float).tiny)
         done = res <= tol * np.abs(lam[:want])
         converged = int(np.argmin(np.append(done, False)))
         if monitor:

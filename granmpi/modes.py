@@ -147,6 +147,23 @@ CHECK_MARGIN = 1e-6     # a Ritz value below lambda_nev (1 - this) is a missed c
 # the check runs when at least a block's worth (KRYLOV_BLOCK) of the returned eigenvalues lie
 # within this relative distance of one another (a crystal's shell, or a near-degenerate one)
 CHECK_CLUSTER = 1e-3
+KRYLOV_METHODS = ("sinvert-checked", "chebyshev")  # granmpi's block Krylov-Schur (krylov.py)
+# chebyshev: block Krylov-Schur on a Chebyshev filter T_d((c - H) / e) of H (products only).
+# The cut (the filter's lower end) lies above lambda_nev: the Ritz values of H on the
+# plane waves of the lowest shells with at least CHEBYSHEV_CUT_AT nev columns are upper
+# bounds of the eigenvalues of the same rank (Cauchy interlacing), so their
+# ceil(CHEBYSHEV_CUT_AT nev)-th bounds lambda_ceil(1.6 nev), and the cut is at least
+# CHEBYSHEV_CUT_MIN times the nev-th (a crystal's plane waves are exact: a shell cut at
+# nev would otherwise put lambda_nev at the cut). The upper end bounds lambda_max:
+# the largest Ritz value of CHEBYSHEV_UPPER_STEPS Lanczos steps plus the last residual
+# norm (Zhou and Li, Linear Algebra Appl. 435, 480, 2011), times CHEBYSHEV_UPPER_SAFETY.
+# Degree d = ceil(CHEBYSHEV_DEGREE sqrt(upper / cut)): T_d(x(0)) ~ cosh(d sqrt(4 cut /
+# upper)) ~ cosh(2 CHEBYSHEV_DEGREE) whatever N, so the Krylov columns needed stay about
+# constant and the products grow as sqrt(upper / cut), about as L (measured:
+# docs/benchmarks/modes-methods-16000.md)
+CHEBYSHEV_CUT_AT, CHEBYSHEV_CUT_MIN = 1.6, 1.25
+CHEBYSHEV_UPPER_STEPS, CHEBYSHEV_UPPER_SAFETY = 20, 1.01
+CHEBYSHEV_DEGREE = 2.0
 PREFIX = "granmpi_"
 BLOCK_TOL = 1e-9        # block methods: largest ||H e - lambda e|| / lambda
 BLOCK_GUARD, BLOCK_GUARD_MIN = 0.2, 8  # block size: nev + max(8, 0.2 nev) columns
@@ -160,7 +177,7 @@ INNER_RTOL = 1e-12      # CG tolerance of the sinvert-cg solves (residuals ~ 1e-
 # block Krylov-Schur 2 restarts at both, so 3 fills of its basis, the first the whole basis
 # and the later ones half of it, as LATER_FRACTION says)
 EXPECTED_ITERATIONS = {"sinvert-block": 25, "lobpcg-amg": 60, "sinvert": 3, "sinvert-checked": 3,
-                       "sinvert-cg": 3}
+                       "sinvert-cg": 3, "chebyshev": 3}
 # a later iteration costs about this fraction of the first: the block methods precondition
 # only the columns not yet converged (N = 8000, nev 50: 0.96 s first, 0.09 s last, 8.3 s
 # over 22), Krylov-Schur's later restarts extend a kept basis (4.5 s first, 3.8 s for two)
@@ -256,6 +273,8 @@ def lowest_modes(comm, H, nev, method="auto", tol=None, max_it=None, zero_tol=1e
         modes = _dense(comm, H, nev, threshold)
     elif method == "sinvert-checked":
         modes = _krylov(comm, H, nev, tol, max_it, threshold, logger)
+    elif method == "chebyshev":
+        modes = _chebyshev(comm, H, nev, tol, max_it, threshold, positions, box, logger)
     elif method in BLOCK_METHODS:
         modes = _block(comm, H, nev, method, tol, max_it, threshold, positions, box, logger)
     else:
@@ -269,7 +288,7 @@ def lowest_modes(comm, H, nev, method="auto", tol=None, max_it=None, zero_tol=1e
                 "the missed-copy check's fall-back to sinvert-block stopped short: try "
                 "--method sinvert-block with --max-it or --tol" if "fallback" in modes.settings
                 else "raise --max-it (its block Krylov-Schur's restarts) or --tol"
-                if method == "sinvert-checked"
+                if method in KRYLOV_METHODS
                 else "raise -granmpi_eps_max_it or change -granmpi_eps_type")
         exc = ConvergenceError(
             f"{method}: only {len(modes.eigenvalues)} of {nev} eigenpairs converged to "
@@ -295,7 +314,7 @@ class _IterationEstimate:
                      if self.expected else "the limit: no measured count for this method")
         if self.bound:
             self.expected = int(limit)
-        self.unit = ("block Krylov-Schur restarts" if method == "sinvert-checked" else
+        self.unit = ("block Krylov-Schur restarts" if method in KRYLOV_METHODS else
                      "Krylov-Schur restarts" if method in SINVERT_METHODS else "iterations")
         self.estimate = None
 
@@ -303,7 +322,8 @@ class _IterationEstimate:
         self._t0 = time.perf_counter()
 
     def ready(self):
-        what = "set-up" if self.method in ("sinvert-cg", "lobpcg-amg", "lobpcg", "davidson") \
+        what = "set-up" if self.method in ("sinvert-cg", "lobpcg-amg", "lobpcg", "davidson",
+                                           "chebyshev") \
             else "factorisation"
         took = self.comm.allreduce(time.perf_counter() - self._t0, op=MPI.MAX)
         self.estimate = Estimate(self.comm, self.logger, f"modes ({self.method}, {what} "
@@ -327,7 +347,7 @@ def _dense_estimate(comm, logger, n):
 
 def default_tol(method):
     """The default relative tolerance of each method (``--tol``)."""
-    return BLOCK_TOL if method in BLOCK_METHODS + ("sinvert-checked",) else 1e-10
+    return BLOCK_TOL if method in BLOCK_METHODS + KRYLOV_METHODS else 1e-10
 
 
 # relative size of the perturbation of the plane-wave start (see _block)
@@ -431,7 +451,7 @@ def _krylov_sizes(nev, n_global):
 def _krylov(comm, H, nev, tol, max_it, threshold, logger=None):
     """sinvert-checked: granmpi's block Krylov-Schur on (H - sigma I)^-1 with a sparse
     Cholesky factor, then the missed-copy check with the same factor (``_checked``)."""
-    from .krylov import block_krylov_schur
+    from .krylov import ShiftInvert, block_krylov_schur
 
     n_global = H.getSize()[0]
     lo, hi = H.getOwnershipRange()
@@ -463,8 +483,9 @@ def _krylov(comm, H, nev, tol, max_it, threshold, logger=None):
                 cycles.append(restarts)
                 timer.iteration(restarts)
 
-        result = block_krylov_schur(comm, apply_t, apply_h, _deterministic_block(lo, hi, block),
-                                    nev, krylov_tol, sigma, basis, keep, max_restarts,
+        result = block_krylov_schur(comm, apply_t, ShiftInvert(sigma, apply_h),
+                                    _deterministic_block(lo, hi, block), nev, krylov_tol,
+                                    basis, keep, max_restarts,
                                     constraints=constraints, monitor=monitor)
         settings = dict(eps_type="granmpi-krylov-schur", st_type="sinvert",
                         factor=REDUNDANT_RECORD if redundant else "distributed",
@@ -491,6 +512,170 @@ def _krylov(comm, H, nev, tol, max_it, threshold, logger=None):
         if gathered is not None:
             gathered.destroy()
     return Modes(values, None, vectors, "sinvert-checked", settings)
+
+
+def _spectrum_upper_bound(comm, apply_h, lo, hi, constraints, steps=None):
+    """An upper bound of lambda_max(H): ``steps`` Lanczos steps (full reorthogonalisation,
+    a start that depends on the global row only), the largest Ritz value plus the last
+    residual norm (Zhou and Li 2011), times CHEBYSHEV_UPPER_SAFETY (collective)."""
+    from .lobpcg import _gram, _norms
+
+    steps = CHEBYSHEV_UPPER_STEPS if steps is None else steps
+    v = _deterministic_block(lo, hi, 1)
+    v = v - constraints @ _gram(comm, constraints, v)
+    q = v / _norms(comm, v)[0]
+    t = np.zeros((steps + 1, steps + 1))  # Q^T H Q from the Gram-Schmidt coefficients
+    for k in range(steps):
+        w = apply_h(q[:, k:k + 1])
+        for _ in range(2):  # against the translations and the whole basis, twice
+            w = w - constraints @ _gram(comm, constraints, w)
+            c = _gram(comm, q, w)
+            w = w - q @ c
+            t[:k + 1, k] += c[:, 0]
+        norm = float(_norms(comm, w)[0])
+        t[k + 1, k] = norm
+        if norm <= 1e-12 * np.abs(t[:k + 1, :k + 1]).max():  # an invariant space: exact
+            break
+        q = np.hstack([q, w / norm])
+    k += 1
+    ritz, s = np.linalg.eigh(_symmetric(t[:k, :k]))
+    # the top Ritz pair's residual: ||H y - theta y|| = beta_k |s_k|
+    return CHEBYSHEV_UPPER_SAFETY * (float(ritz[-1]) + t[k, k - 1] * abs(s[-1, -1]))
+
+
+def _plane_wave_cut(comm, apply_h, positions, box, nev, constraints, room):
+    """The filter's cut: from the Ritz values of H on the plane waves of the lowest shells
+    (upper bounds of lambda_1, lambda_2, ...: Cauchy interlacing), the
+    ceil(CHEBYSHEV_CUT_AT nev)-th, at least CHEBYSHEV_CUT_MIN times the nev-th
+    (collective). Returns (cut, the plane-wave columns used)."""
+    from .lobpcg import _gram, _svqb
+    from .planewaves import plane_wave_block
+
+    want = min(int(np.ceil(CHEBYSHEV_CUT_AT * nev)), room)
+    waves = plane_wave_block(positions, box, want)
+    if comm.allreduce(waves.shape[1], op=MPI.MIN) < want:
+        waves = waves[:, :0]
+    waves = waves - constraints @ _gram(comm, constraints, waves)
+    q, _ = _svqb(comm, waves)
+    if q.shape[1] < want:
+        raise InputError(f"chebyshev: the plane waves of the box give only {q.shape[1]} "
+                         f"independent columns, fewer than the {want} its cut needs for "
+                         f"nev {nev}: use --method sinvert-checked")
+    ritz = np.linalg.eigvalsh(_symmetric(_gram(comm, q, apply_h(q))))
+    return max(float(ritz[want - 1]), CHEBYSHEV_CUT_MIN * float(ritz[nev - 1])), q.shape[1]
+
+
+def _symmetric(a):
+    return 0.5 * (a + a.T)
+
+
+class _LazySolves:
+    """Block solves with (H - sigma I)^-1, the factor made at the first call: the check
+    and refinement of ``chebyshev`` need them only on a near-degenerate spectrum."""
+
+    def __init__(self, comm, H, sigma, logger=None):
+        self.comm, self.H, self.sigma, self.logger = comm, H, sigma, logger
+        self.redundant = comm.Get_size() > 1 and REDUNDANT_FACTOR
+        self.objects, self.apply = (), None
+        self.seconds = 0.0
+
+    def __call__(self, r):
+        if self.apply is None:
+            start = time.perf_counter()
+            ksp, shifted, gathered = _shifted_ksp(self.comm, self.H, self.sigma, self.redundant)
+            self.objects = (ksp, shifted, gathered)
+            ksp.setUp()
+            apply_t, factored = _shifted_solves(self.comm, self.H, ksp, self.redundant,
+                                                "chebyshev")
+            if not factored:
+                raise InputError("chebyshev's check needs a factorisation "
+                                 f"(-{PREFIX}st_pc_type cholesky), got {ksp.getPC().getType()}")
+            self.apply = apply_t
+            self.seconds = time.perf_counter() - start
+            if self.logger:
+                self.logger.info("modes (chebyshev): factored H - sigma I for the check in "
+                                 "%.3g s", self.seconds)
+        return self.apply(r)
+
+    def destroy(self):
+        for obj in self.objects:
+            if obj is not None:
+                obj.destroy()
+
+
+def _chebyshev(comm, H, nev, tol, max_it, threshold, positions, box, logger=None):
+    """chebyshev: granmpi's block Krylov-Schur on a Chebyshev polynomial filter of H
+    (products with H only, no factorisation), then the missed-copy check as for
+    sinvert-checked, which factors H - sigma I only if it has to run (``_checked``)."""
+    from .krylov import Chebyshev, block_krylov_schur
+
+    if positions is None or box is None:
+        raise InputError("chebyshev needs the particle positions and the box (its filter's "
+                         "cut comes from plane waves): use --method sinvert-checked")
+    n_global = H.getSize()[0]
+    lo, hi = H.getOwnershipRange()
+    constraints = _translation_columns(H)
+    block, basis, keep = _krylov_sizes(nev, n_global)
+    max_restarts = max_it if max_it else KRYLOV_MAX_RESTARTS
+    krylov_tol = float(tol) / KRYLOV_TOL_DIVISOR
+    timer = _IterationEstimate(comm, logger, "chebyshev", max_restarts) if logger else None
+    if timer:
+        timer.setup()
+    count = [0]
+    apply_products = _h_products(comm, H)
+
+    def apply_h(x):
+        count[0] += x.shape[1]
+        return apply_products(x)
+
+    upper = _spectrum_upper_bound(comm, apply_h, lo, hi, constraints)
+    cut, waves = _plane_wave_cut(comm, apply_h, positions, box, nev, constraints,
+                                 n_global - 3)
+    if not cut < upper:
+        raise InputError(f"chebyshev: the filter's cut {cut:.6g} is not below the bound "
+                         f"{upper:.6g} of the largest eigenvalue (nev {nev} too large for "
+                         f"this packing): use --method sinvert-checked or dense")
+    degree = int(np.ceil(CHEBYSHEV_DEGREE * np.sqrt(upper / cut)))
+    setup_products = count[0]
+    filt = Chebyshev(apply_h, cut, upper, degree)
+    if timer:
+        timer.ready()
+        timer.iteration(0)
+    cycles = [0]
+
+    def monitor(restarts, *_):
+        if timer and restarts > cycles[-1]:
+            cycles.append(restarts)
+            timer.iteration(restarts)
+
+    solves = _LazySolves(comm, H, _target(threshold), logger)
+    try:
+        result = block_krylov_schur(comm, filt, filt, _deterministic_block(lo, hi, block), nev,
+                                    krylov_tol, basis, keep, max_restarts,
+                                    constraints=constraints, monitor=monitor)
+        settings = dict(eps_type="granmpi-krylov-schur", st_type="chebyshev",
+                        degree=degree, cut=cut, upper=upper, plane_waves=int(waves),
+                        start="deterministic", block_size=int(block), basis=int(basis),
+                        keep=int(keep), krylov_schur_tol=krylov_tol, tol=float(tol),
+                        max_it=int(max_restarts), iterations=int(result.restarts),
+                        filter_columns=int(result.applications),
+                        setup_products=int(setup_products), options=_prefixed_options())
+        values, vectors = result.values, np.ascontiguousarray(result.vectors.T)
+        n_zero = int(np.sum(values < threshold))
+        if n_zero:
+            raise _floppy(n_zero, threshold)
+        n_conv = min(result.converged, nev)
+        values, vectors = values[:n_conv], vectors[:n_conv]
+        if n_conv and values[-1] >= cut:  # cannot happen: the cut bounds lambda_nev
+            raise ConvergenceError(f"chebyshev: lambda_{n_conv} = {values[-1]:.6g} is not "
+                                   f"below the filter's cut {cut:.6g}")
+        values, vectors = _checked(comm, H, solves, apply_h, nev, values, vectors,
+                                   constraints, tol, threshold, settings, block, logger)
+        settings.update(h_products=int(count[0]), factored=solves.apply is not None,
+                        factor_seconds=solves.seconds)
+    finally:
+        solves.destroy()
+    return Modes(values, None, vectors, "chebyshev", settings)
 
 
 def _block_size(nev, n_global):

@@ -38,7 +38,7 @@ __all__ = ["ETA", "MODELS", "OBSERVABLES", "MODE_METHODS", "HESSIANS", "HESSIAN_
 ETA = 0.158  # the paper's damping coefficients eta_s = eta_n (and eta_t here), sqrt(m k)
 MODELS = ("stokes", "normal", "mixed", "tangential")  # damping models
 OBSERVABLES = ("modes", "energy", "sv", "psi")
-MODE_METHODS = ("auto", "sinvert", "sinvert-checked", "sinvert-cg", "sinvert-block",
+MODE_METHODS = ("auto", "chebyshev", "sinvert", "sinvert-checked", "sinvert-cg", "sinvert-block",
                 "lobpcg-amg", "lobpcg", "davidson", "dense")
 # "contacts": products with H straight from the contacts (matrix-free); "assembled": PETSc aij
 HESSIANS = ("contacts", "assembled")

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from granmpi.krylov import block_krylov_schur
+from granmpi.krylov import Chebyshev, Negated, ShiftInvert, block_krylov_schur
 from granmpi.modes import _deterministic_block, _target, _zero_threshold
 from granmpi.operators import assemble_hessian, to_dense
 from granmpi.packing import make_packing
@@ -49,8 +49,8 @@ def test_lowest_pairs_against_lapack(comm, system, block, basis, keep):
     lo, hi = H.getOwnershipRange()
     ref = np.linalg.eigvalsh(dense)[3:3 + nev]
     tol = 1e-8
-    r = block_krylov_schur(comm, apply_a, apply_h, _deterministic_block(lo, hi, block), nev,
-                           tol, sigma, basis, keep, 100,
+    r = block_krylov_schur(comm, apply_a, ShiftInvert(sigma, apply_h),
+                           _deterministic_block(lo, hi, block), nev, tol, basis, keep, 100,
                            constraints=_translations(comm, H, p.n))
     assert r.converged >= nev and r.restarts >= 1
     assert np.allclose(r.values, ref, rtol=1e-9, atol=0)
@@ -78,8 +78,9 @@ def test_an_exhausted_space_ends_with_exact_pairs(comm):
         apply_a, apply_h, sigma = _operators(comm, H, dense)
         lo, hi = H.getOwnershipRange()
         nev = n - 9
-        r = block_krylov_schur(comm, apply_a, apply_h, _deterministic_block(lo, hi, 8), nev,
-                               1e-9, sigma, n, nev, 5, constraints=_translations(comm, H, p.n))
+        r = block_krylov_schur(comm, apply_a, ShiftInvert(sigma, apply_h),
+                               _deterministic_block(lo, hi, 8), nev, 1e-9, n, nev, 5,
+                               constraints=_translations(comm, H, p.n))
     finally:
         H.destroy()
     ref = np.linalg.eigvalsh(dense)[3:3 + nev]
@@ -93,5 +94,62 @@ def test_bad_sizes_are_refused(comm, system):
     apply_a, apply_h, sigma = _operators(comm, H, dense)
     lo, hi = H.getOwnershipRange()
     with pytest.raises(ValueError, match="nev <= keep"):
-        block_krylov_schur(comm, apply_a, apply_h, _deterministic_block(lo, hi, 8), 20, 1e-9,
-                           sigma, 24, 16, 10)
+        block_krylov_schur(comm, apply_a, ShiftInvert(sigma, apply_h),
+                           _deterministic_block(lo, hi, 8), 20, 1e-9, 24, 16, 10)
+
+
+def test_chebyshev_filter_is_the_polynomial_of_h(comm, system):
+    """T_d((c - H) / e) x by the three-term recurrence equals the polynomial applied to the
+    eigenvalues (numpy's Chebyshev series on LAPACK's spectrum), and the eigenvalue map
+    inverts it below the cut."""
+    from numpy.polynomial import chebyshev as C
+
+    p, H, dense = system
+    lo, hi = H.getOwnershipRange()
+    values, vectors = np.linalg.eigh(dense)
+    cut, upper, degree = values[40], values[-1] * 1.01, 9
+    filt = Chebyshev(lambda x: (dense @ gather_rows(comm, x))[lo:hi], cut, upper, degree)
+    x = _deterministic_block(0, len(dense), 3)
+    series = C.chebval((0.5 * (upper + cut) - values) / (0.5 * (upper - cut)),
+                       [0] * degree + [1])
+    ref = vectors @ (series[:, None] * (vectors.T @ x))
+    got = gather_rows(comm, filt(x[lo:hi]))
+    assert np.abs(got - ref).max() <= 1e-10 * np.abs(ref).max()
+    assert np.all(np.abs(series[40:]) <= 1 + 1e-12) and np.all(series[:40] > 1)
+    assert np.allclose(filt.eigenvalues(series[3:40]), values[3:40], rtol=1e-9, atol=0)
+    with pytest.raises(ValueError, match="cut"):
+        Chebyshev(filt.apply_h, upper, cut, 3)
+
+
+@pytest.mark.parametrize("transform", ["negated", "chebyshev"])
+def test_lowest_pairs_from_products_only_against_lapack(comm, system, transform):
+    """The same block Krylov-Schur on A = -H (plain block Lanczos) and on a Chebyshev filter
+    of H: LAPACK's nev lowest pairs with thick restarts; the residuals it stops on are
+    the dense ||H y - lambda y||, and no column of the translations enters."""
+    p, H, dense = system
+    nev, tol = 20, 1e-8
+    lo, hi = H.getOwnershipRange()
+    values = np.linalg.eigvalsh(dense)
+    ref = values[3:3 + nev]
+
+    def apply_h(x):
+        return (dense @ gather_rows(comm, x))[lo:hi]
+
+    if transform == "negated":
+        apply_a, tr = (lambda x: -apply_h(x)), Negated()
+    else:
+        apply_a = tr = Chebyshev(apply_h, values[3 + 32], values[-1] * 1.01, 6)
+    r = block_krylov_schur(comm, apply_a, tr, _deterministic_block(lo, hi, 8), nev, tol,
+                           48, 28, 500, constraints=_translations(comm, H, p.n))
+    assert r.converged >= nev and r.restarts >= 1
+    assert np.allclose(r.values, ref, rtol=1e-9, atol=0)
+    y = gather_rows(comm, r.vectors)
+    true = np.linalg.norm(dense @ y - y * r.values, axis=0)
+    assert np.all(true <= tol * r.values * 1.01)
+    assert np.all(np.abs(r.residuals - true) <= 1e-3 * true + 1e-13)
+    assert np.abs(y.T @ y - np.eye(nev)).max() < 1e-12
+    translations = np.kron(np.ones((p.n, 1)), np.eye(3)) / np.sqrt(p.n)
+    assert np.abs(translations.T @ y).max() < 1e-10
+    # the residual tests: free for -H (the decomposition's), products of the Ritz vectors
+    # with H for the filter
+    assert (r.products == 0) if transform == "negated" else (r.products >= nev)

@@ -25,14 +25,16 @@ def system():
     H.destroy()
 
 
-@pytest.mark.parametrize("method", ["sinvert", "sinvert-checked", "sinvert-cg", "sinvert-block",
-                                    "sinvert-block-pw", "lobpcg-amg-pw", "lobpcg", "davidson",
-                                    "dense"])
+@pytest.mark.parametrize("method", ["chebyshev", "sinvert", "sinvert-checked", "sinvert-cg",
+                                    "sinvert-block", "sinvert-block-pw", "lobpcg-amg-pw",
+                                    "lobpcg", "davidson", "dense"])
 def test_eigenpairs_against_lapack(comm, system, method):
-    """-pw: granmpi's block LOBPCG from plane waves; without: from its deterministic block."""
+    """-pw: granmpi's block LOBPCG from plane waves; without: from its deterministic block
+    (chebyshev always has the positions: its filter's cut comes from plane waves)."""
     p, H, dense = system
     ref = np.linalg.eigvalsh(dense)
-    start = dict(positions=p.positions, box=p.box) if method.endswith("-pw") else {}
+    start = (dict(positions=p.positions, box=p.box)
+             if method.endswith("-pw") or method == "chebyshev" else {})
     method = method.removesuffix("-pw")
     modes = lowest_modes(comm, H, NEV, method=method, **start)
     assert np.allclose(modes.eigenvalues, ref[3:3 + NEV], rtol=1e-8, atol=0)
@@ -68,7 +70,8 @@ def test_extra_zero_modes_are_refused(comm):
     p = make_packing(comm, 300, 0.66, seed=2, min_contacts=0)
     H = assemble_hessian(p)
     try:
-        for method in ("dense", "sinvert", "sinvert-checked", "sinvert-block", "lobpcg-amg"):
+        for method in ("dense", "sinvert", "sinvert-checked", "sinvert-block", "lobpcg-amg",
+                       "chebyshev"):
             with pytest.raises(FloppyError, match="zero modes"):
                 lowest_modes(comm, H, 6, method=method, positions=p.positions, box=p.box)
     finally:
@@ -175,7 +178,8 @@ def _shells(values, gap=1e-6):
 
 
 @pytest.mark.invariance
-@pytest.mark.parametrize("method", ["sinvert-block", "lobpcg-amg", "sinvert-checked"])
+@pytest.mark.parametrize("method", ["sinvert-block", "lobpcg-amg", "sinvert-checked",
+                                    "chebyshev"])
 def test_degenerate_shells_are_the_same_subspaces_on_any_rank_count(comm, method):
     """FCC: each exactly degenerate shell spans LAPACK's subspace, on this rank count and
     on one rank (basis-independent: the projector on the shell)."""
@@ -298,7 +302,7 @@ def test_near_jamming_block_methods_against_lapack(comm, phi):
     try:
         dense = to_dense(H)
         ref = np.linalg.eigvalsh(dense)
-        for method in ("sinvert-block", "lobpcg-amg", "sinvert-checked"):
+        for method in ("sinvert-block", "lobpcg-amg", "sinvert-checked", "chebyshev"):
             modes = lowest_modes(comm, H, 8, method=method, positions=p.positions, box=p.box)
             assert np.allclose(modes.eigenvalues, ref[3:11], rtol=1e-8, atol=1e-12)
             e = gather_rows(comm, modes.vectors.T)
@@ -310,7 +314,7 @@ def test_near_jamming_block_methods_against_lapack(comm, phi):
 
 
 @pytest.mark.parametrize("method", ["sinvert-block", "lobpcg-amg", "sinvert", "sinvert-checked",
-                                    "lobpcg", "dense"])
+                                    "chebyshev", "lobpcg", "dense"])
 def test_an_estimate_is_logged_early_and_changes_nothing(comm, system, method):
     """With a logger each method logs its wall-time estimate (set-up timed, then the first
     iteration times the expected count) before it finishes; the eigenpairs are bitwise
@@ -351,7 +355,7 @@ def test_an_estimate_is_logged_early_and_changes_nothing(comm, system, method):
         assert word == ("at most" if method == "lobpcg" else "about")
         count = int(re.search(r": (\d+) ", said[0]).group(1))
         assert count == {"sinvert-block": 25, "lobpcg-amg": 60, "sinvert": 3,
-                         "sinvert-checked": 3, "lobpcg": 20000}[method]
+                         "sinvert-checked": 3, "chebyshev": 3, "lobpcg": 20000}[method]
 
 
 def test_checked_krylov_schur_falls_back_when_copies_are_missed(comm, monkeypatch):
@@ -480,3 +484,46 @@ def test_missed_copy_check_against_lapack_vectors(comm, system, case):
     else:
         assert check["lowest_ritz"] >= check["bound"]
         assert check["lowest_ritz"] >= values[3 + nev] * (1 - 1e-9)
+
+
+def test_chebyshev_bounds_and_work_on_a_jammed_packing(comm, system):
+    """chebyshev's filter: its upper end bounds lambda_max and its cut bounds
+    lambda_ceil(1.6 nev) from above (LAPACK), with every returned eigenvalue below the
+    cut; on a jammed packing the missed-copy check does not run, so nothing is factored
+    and every product is counted; without positions it is refused by name."""
+    from granmpi.modes import CHEBYSHEV_CUT_AT
+
+    p, H, dense = system
+    ref = np.linalg.eigvalsh(dense)
+    modes = lowest_modes(comm, H, NEV, method="chebyshev", positions=p.positions, box=p.box)
+    st = modes.settings
+    assert st["upper"] >= ref[-1] and st["upper"] < 1.1 * ref[-1]
+    assert st["cut"] >= ref[3 + int(np.ceil(CHEBYSHEV_CUT_AT * NEV)) - 1] > modes.eigenvalues[-1]
+    assert st["degree"] == int(np.ceil(2.0 * np.sqrt(st["upper"] / st["cut"])))
+    assert st["check"]["ran"] is False and st["factored"] is False
+    assert st["h_products"] >= st["filter_columns"] * st["degree"] + st["setup_products"]
+    assert np.allclose(modes.eigenvalues, ref[3:3 + NEV], rtol=1e-8, atol=0)
+    with pytest.raises(InputError, match="positions"):
+        lowest_modes(comm, H, NEV, method="chebyshev")
+
+
+def test_chebyshev_check_factors_and_falls_back_on_a_crystal(comm):
+    """FCC, nev = 24 (one 24-fold shell): the filtered block Krylov space (8 columns) holds
+    8 copies of it, the check runs (factoring H - sigma I then), sees the miss and falls
+    back to sinvert-block, which returns LAPACK's shell."""
+    nev = 24
+    p = _fcc(comm, 4)
+    H = assemble_hessian(p)
+    try:
+        values, vectors = np.linalg.eigh(to_dense(H))
+        modes = lowest_modes(comm, H, nev, method="chebyshev", positions=p.positions,
+                             box=p.box)
+        V = gather_rows(comm, modes.vectors.T)
+    finally:
+        H.destroy()
+    ref, shell = values[3:3 + nev], vectors[:, 3:3 + nev]
+    check = modes.settings["check"]
+    assert check["ran"] and check["missed"] and check["fallback"] == "sinvert-block"
+    assert modes.settings["factored"] is True
+    assert np.allclose(modes.eigenvalues, ref, rtol=1e-9, atol=0)
+    assert np.abs(shell @ (shell.T @ V) - V).max() < 1e-6
