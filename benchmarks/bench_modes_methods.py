@@ -159,7 +159,12 @@ def run_granmpi(work, packing, nev, method, ranks, tol, extra, package=""):
     row["products"] = s.get("h_products")
     row["applications"] = s.get("pc_applications", s.get("solves"))
     row["detail"] = ", ".join(str(s[k]) for k in ("pc_type", "factor_package") if s.get(k))
-    if s.get("eps_type") == "granmpi-krylov-schur":  # sinvert-checked: its block Krylov-Schur
+    if s.get("st_type") == "chebyshev":  # chebyshev: its filter and block Krylov-Schur
+        row["detail"] = (f"Chebyshev filter of degree {s['degree']} on [{s['cut']:.4g}, "
+                         f"{s['upper']:.4g}]; block Krylov-Schur: blocks of {s['block_size']}, "
+                         f"basis {s['basis']}, {s['iterations']} restarts, "
+                         f"{s['filter_columns']} filter columns")
+    elif s.get("eps_type") == "granmpi-krylov-schur":  # sinvert-checked: its block Krylov-Schur
         row["detail"] += (f"; block Krylov-Schur: blocks of {s['block_size']}, basis "
                           f"{s['basis']}, {s['iterations']} restarts, {s['solves']} solve columns")
     check = s.get("check")

@@ -46,6 +46,8 @@ TEST_EVERY = 4
 PREDICT = 2.0
 # a new column whose norm fell below this fraction in the Gram-Schmidt lies in the basis
 DEPENDENT = 1e-12
+# rows per slab of the restart's V S_keep, done in place: no second basis-sized array
+ROW_CHUNK = 32768
 
 
 class KrylovResult:
@@ -150,12 +152,19 @@ class Chebyshev:
         return self.centre - self.half * x
 
     def test(self, comm, ritz, q, coupling, theta):
-        y = ritz()
-        hy = self.apply_h(y)
-        squares = np.stack([np.einsum("ij,ij->j", y, hy), np.einsum("ij,ij->j", y, y)])
-        comm.Allreduce(MPI.IN_PLACE, squares, op=MPI.SUM)
-        lam = squares[0] / squares[1]
-        return lam, _norms(comm, hy - y * lam), y.shape[1]
+        """``ritz(columns)``: those Ritz vectors; taken a block of q's width at a time, so
+        the test holds a few blocks beyond the basis."""
+        want, step = len(theta), max(q.shape[1], 1)
+        lam, res = np.empty(want), np.empty(want)
+        for at in range(0, want, step):
+            part = slice(at, min(at + step, want))
+            y = ritz(part)
+            hy = self.apply_h(y)
+            sums = np.stack([np.einsum("ij,ij->j", y, hy), np.einsum("ij,ij->j", y, y)])
+            comm.Allreduce(MPI.IN_PLACE, sums, op=MPI.SUM)
+            lam[part] = sums[0] / sums[1]
+            res[part] = _norms(comm, hy - y * lam[part])
+        return lam, res, want
 
 
 def block_krylov_schur(comm, apply_a, transform, start, nev, tol, max_columns, keep,
@@ -214,7 +223,7 @@ def block_krylov_schur(comm, apply_a, transform, start, nev, tol, max_columns, k
         since = 0
         if q.shape[1]:
             lam[:want], res, used = transform.test(
-                comm, lambda: v[:, :m] @ s[:, :want], q, coupling, theta[:want])
+                comm, lambda part: v[:, :m] @ s[:, part], q, coupling, theta[:want])
             products += used
         else:  # an invariant subspace: the Ritz pairs are exact
             res = np.zeros(want)
@@ -232,7 +241,9 @@ def block_krylov_schur(comm, apply_a, transform, start, nev, tol, max_columns, k
             # the Gram-Schmidt coefficients of A q against Y
             restarts += 1
             kept = min(keep, m)
-            v[:, :kept] = v[:, :m] @ s[:, :kept]
+            for rows in range(0, n_own, ROW_CHUNK):  # in place, a slab of rows at a time
+                slab = slice(rows, rows + ROW_CHUNK)
+                v[slab, :kept] = v[slab, :m] @ s[:, :kept]
             t[:] = 0.0
             t[:kept, :kept] = np.diag(theta[:kept])
             m = kept

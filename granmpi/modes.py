@@ -64,6 +64,32 @@ Methods:
   ``settings["fallback"]`` (its iterations and work). On several ranks every
   rank factors the whole matrix, as ``sinvert-block`` does, and solves a share
   of each block's columns.
+- ``chebyshev``: the same block Krylov-Schur (:mod:`granmpi.krylov`) on a
+  Chebyshev polynomial filter of H, A = T_d((c - H) / e), which stays within
+  [-1, 1] on [cut, upper] and grows as cosh(d arccosh x) below the cut: products
+  with H only (d per filtered column), no factorisation and no preconditioner,
+  so memory is the basis plus H and the work splits across ranks with the rows.
+  A plain Lanczos on H needs thousands of columns here (2000 to 5000 at N = 16000,
+  50 modes, against 175 solves for shift-and-invert) because lambda_nev /
+  lambda_max is small, and its Gram-Schmidt against a basis of 160 columns costs
+  more than the products; the filter widens the relative gaps of the lowest
+  eigenvalues (lambda_50's to lambda_51 at N = 16000: 4e-5 of the spectrum's width
+  for H, 3e-3 for a filter of degree 10 cut at lambda_80), so 200 to 500 filtered
+  columns do, at about as many products in all (measured: docs/benchmarks/modes-methods-16000.md).
+  The filter's ends: ``upper`` bounds lambda_max (the top Ritz value of
+  ``CHEBYSHEV_UPPER_STEPS`` Lanczos steps plus its residual, times
+  ``CHEBYSHEV_UPPER_SAFETY``); the cut is the ceil(1.6 nev)-th Ritz value of H
+  on the plane waves of the lowest shells (an upper bound of lambda_ceil(1.6 nev)
+  by Cauchy interlacing, so every wanted eigenvalue lies below it), at least 1.25
+  times the nev-th; degree d = ceil(2 sqrt(upper / cut)), so cosh(d arccosh x(0))
+  is about the same at any N and the products grow as sqrt(upper / cut), as the
+  box side L. It needs ``positions`` and ``box``. Blocks, basis and restarts as
+  for ``sinvert-checked``; its true residuals come from one block product of H with
+  the wanted Ritz vectors at each test (``PREDICT``-screened), and the eigenvalues
+  are their Rayleigh quotients. The missed-copy check and refinement are
+  ``sinvert-checked``'s; they need block solves, so H - sigma I is factored only
+  when the check has to run (a near-degenerate spectrum: a crystal), never on a
+  jammed packing (``settings["factored"]``).
 - ``lobpcg-amg``: the same block LOBPCG with one GAMG V-cycle on H - sigma I
   as preconditioner: memory linear in N.
 - ``sinvert``: Krylov-Schur on (H - sigma I)^-1 with a small negative target
@@ -155,8 +181,11 @@ KRYLOV_METHODS = ("sinvert-checked", "chebyshev")  # granmpi's block Krylov-Schu
 # ceil(CHEBYSHEV_CUT_AT nev)-th bounds lambda_ceil(1.6 nev), and the cut is at least
 # CHEBYSHEV_CUT_MIN times the nev-th (a crystal's plane waves are exact: a shell cut at
 # nev would otherwise put lambda_nev at the cut). The upper end bounds lambda_max:
-# the largest Ritz value of CHEBYSHEV_UPPER_STEPS Lanczos steps plus the last residual
-# norm (Zhou and Li, Linear Algebra Appl. 435, 480, 2011), times CHEBYSHEV_UPPER_SAFETY.
+# the largest Ritz value of CHEBYSHEV_UPPER_STEPS Lanczos steps plus its residual norm
+# (an eigenvalue lies within it; the top of the spectrum converges first: 7.276 to 4
+# digits in 20 steps at N = 16000), times CHEBYSHEV_UPPER_SAFETY. An eigenvalue above
+# `upper` would only come in if it beat the filter's growth below the cut, and any
+# returned eigenvalue at or above the cut is an error.
 # Degree d = ceil(CHEBYSHEV_DEGREE sqrt(upper / cut)): T_d(x(0)) ~ cosh(d sqrt(4 cut /
 # upper)) ~ cosh(2 CHEBYSHEV_DEGREE) whatever N, so the Krylov columns needed stay about
 # constant and the products grow as sqrt(upper / cut), about as L (measured:
@@ -221,19 +250,16 @@ def default_method(n_dofs, ranks=1):
     return "sinvert" if n_dofs <= SINVERT_AUTO else "sinvert-cg"
 
 
-RESIDUAL_CHUNK = 64  # columns per block product when the returned residuals are recomputed
+# columns per block product when residuals are recomputed: a product of 16 columns runs
+# near the rate of 64 and, at N = 512000 on 2 ranks, holds 3 x 98 MB instead of 3 x 393 MB
+RESIDUAL_CHUNK = 16
 
 
 def _residuals(H, values, vectors):
     """True residuals ||H e - lambda e|| of local eigenvector rows (collective): one
     block product with H per RESIDUAL_CHUNK pairs."""
     comm = H.getComm().tompi4py()
-    apply_h = _h_products(comm, H)
-    res = np.empty(len(values))
-    for at in range(0, len(values), RESIDUAL_CHUNK):  # the pairs are global: same on every rank
-        part = slice(at, at + RESIDUAL_CHUNK)
-        res[part] = _block_residuals(comm, apply_h, values[part], vectors[part])
-    return res
+    return _block_residuals(comm, _h_products(comm, H), values, vectors)
 
 
 def _zero_threshold(H, zero_tol):
@@ -516,8 +542,8 @@ def _krylov(comm, H, nev, tol, max_it, threshold, logger=None):
 
 def _spectrum_upper_bound(comm, apply_h, lo, hi, constraints, steps=None):
     """An upper bound of lambda_max(H): ``steps`` Lanczos steps (full reorthogonalisation,
-    a start that depends on the global row only), the largest Ritz value plus the last
-    residual norm (Zhou and Li 2011), times CHEBYSHEV_UPPER_SAFETY (collective)."""
+    a start that depends on the global row only), the largest Ritz value plus its
+    residual norm, times CHEBYSHEV_UPPER_SAFETY (collective)."""
     from .lobpcg import _gram, _norms
 
     steps = CHEBYSHEV_UPPER_STEPS if steps is None else steps
@@ -548,21 +574,33 @@ def _plane_wave_cut(comm, apply_h, positions, box, nev, constraints, room):
     (upper bounds of lambda_1, lambda_2, ...: Cauchy interlacing), the
     ceil(CHEBYSHEV_CUT_AT nev)-th, at least CHEBYSHEV_CUT_MIN times the nev-th
     (collective). Returns (cut, the plane-wave columns used)."""
-    from .lobpcg import _gram, _svqb
+    from .lobpcg import DROP, _gram
     from .planewaves import plane_wave_block
 
     want = min(int(np.ceil(CHEBYSHEV_CUT_AT * nev)), room)
     waves = plane_wave_block(positions, box, want)
     if comm.allreduce(waves.shape[1], op=MPI.MIN) < want:
         waves = waves[:, :0]
-    waves = waves - constraints @ _gram(comm, constraints, waves)
-    q, _ = _svqb(comm, waves)
-    if q.shape[1] < want:
-        raise InputError(f"chebyshev: the plane waves of the box give only {q.shape[1]} "
+    # Rayleigh-Ritz on the waves without the translations, H applied RESIDUAL_CHUNK
+    # columns at a time (at N = 512000 the waves alone are 0.6 GB a rank)
+    hw = np.empty((waves.shape[1], waves.shape[1]))
+    for at in range(0, waves.shape[1], RESIDUAL_CHUNK):
+        part = slice(at, at + RESIDUAL_CHUNK)
+        waves[:, part] -= constraints @ _gram(comm, constraints, waves[:, part])
+    for at in range(0, waves.shape[1], RESIDUAL_CHUNK):
+        part = slice(at, at + RESIDUAL_CHUNK)
+        hw[:, part] = _gram(comm, waves, apply_h(np.ascontiguousarray(waves[:, part])))
+    gram = _gram(comm, waves, waves)
+    scale = np.sqrt(np.maximum(np.diag(gram), np.finfo(float).tiny))
+    w, u = np.linalg.eigh(_symmetric(gram / scale[:, None] / scale[None, :]))
+    keep = w > DROP * w.max() if len(w) else w > 0
+    if int(keep.sum()) < want:
+        raise InputError(f"chebyshev: the plane waves of the box give only {int(keep.sum())} "
                          f"independent columns, fewer than the {want} its cut needs for "
                          f"nev {nev}: use --method sinvert-checked")
-    ritz = np.linalg.eigvalsh(_symmetric(_gram(comm, q, apply_h(q))))
-    return max(float(ritz[want - 1]), CHEBYSHEV_CUT_MIN * float(ritz[nev - 1])), q.shape[1]
+    to_orthonormal = u[:, keep] / np.sqrt(w[keep]) / scale[:, None]
+    ritz = np.linalg.eigvalsh(_symmetric(to_orthonormal.T @ hw @ to_orthonormal))
+    return max(float(ritz[want - 1]), CHEBYSHEV_CUT_MIN * float(ritz[nev - 1])), int(keep.sum())
 
 
 def _symmetric(a):
@@ -1044,9 +1082,14 @@ def _largest_cluster(values, rtol):
 
 
 def _block_residuals(comm, apply_h, values, vectors):
-    """True residuals ||H e - lambda e|| of the pairs (rows of ``vectors``), one block product."""
-    r = apply_h(np.ascontiguousarray(vectors.T)) - vectors.T * values
-    squares = np.einsum("ij,ij->j", r, r)
+    """True residuals ||H e - lambda e|| of the pairs (rows of ``vectors``): one block
+    product per RESIDUAL_CHUNK pairs (collective)."""
+    squares = np.empty(len(values))
+    for at in range(0, len(values), RESIDUAL_CHUNK):  # the pairs are global: same on every rank
+        part = slice(at, at + RESIDUAL_CHUNK)
+        x = np.ascontiguousarray(vectors[part].T)
+        r = apply_h(x) - x * values[part]
+        squares[part] = np.einsum("ij,ij->j", r, r)
     comm.Allreduce(MPI.IN_PLACE, squares, op=MPI.SUM)
     return np.sqrt(squares)
 
