@@ -48,6 +48,9 @@ PREDICT = 2.0
 DEPENDENT = 1e-12
 # rows per slab of the restart's V S_keep, done in place: no second basis-sized array
 ROW_CHUNK = 32768
+# Ritz vectors formed (one pass over the basis) and multiplied by H per chunk in a test of
+# the Chebyshev filter's pairs (N = 512000 on 2 ranks: 4 x 49 MB a rank)
+TEST_CHUNK = 8
 
 
 class KrylovResult:
@@ -152,9 +155,9 @@ class Chebyshev:
         return self.centre - self.half * x
 
     def test(self, comm, ritz, q, coupling, theta):
-        """``ritz(columns)``: those Ritz vectors; taken a block of q's width at a time, so
-        the test holds a few blocks beyond the basis."""
-        want, step = len(theta), max(q.shape[1], 1)
+        """``ritz(columns)``: those Ritz vectors; taken TEST_CHUNK at a time, so the test
+        holds a few times that many columns beyond the basis."""
+        want, step = len(theta), TEST_CHUNK
         lam, res = np.empty(want), np.empty(want)
         for at in range(0, want, step):
             part = slice(at, min(at + step, want))

@@ -193,6 +193,24 @@ KRYLOV_METHODS = ("sinvert-checked", "chebyshev")  # granmpi's block Krylov-Schu
 CHEBYSHEV_CUT_AT, CHEBYSHEV_CUT_MIN = 1.6, 1.25
 CHEBYSHEV_UPPER_STEPS, CHEBYSHEV_UPPER_SAFETY = 20, 1.01
 CHEBYSHEV_DEGREE = 2.0
+# blocks of 8 columns, as sinvert-checked (so its missed-copy check runs on clusters of 8):
+# blocks of 4 took fewer products (50 modes: 4296 against 5346 at N = 16000, 6288 against
+# 7962 at N = 64000; N = 512000 on 2 ranks 253 s against 343 s), but a cluster of 4 within
+# 1e-3 would then set off the check, which factors H - sigma I. A product of 4 costs per
+# column what one of 8 or 16 does (N = 16000: 0.63, 0.74, 0.75 ms; a single column 1.10 ms)
+CHEBYSHEV_BLOCK = 8
+# a smaller basis than sinvert-checked's: max(2.4 nev, nev + 56) columns, max(1.3 nev,
+# nev + 16) kept (50 modes: 120 and 66 against 160 and 80), the basis being most of the
+# memory at N = 512000 (2 ranks: 6.1 MB a column a rank); at N = 64000 on 2 ranks it
+# took 23.3 s against 20.2 s with the larger one
+CHEBYSHEV_SIZES = (2.4, 56, 1.3, 16)
+# 'auto' takes chebyshev up to nev = 3N / CHEBYSHEV_AUTO_DOFS (with the positions). One
+# rank, against sinvert-checked: N = 8000, 50 modes 2.9 against 3.3 s, 200 modes 22.9
+# against 12.7 s; N = 16000, 50 modes 6.4 against 12.0 s, 100 modes 18.7 against 17.0 s,
+# 200 modes 46.7 against 27.2 s; N = 2000, 200 modes (the demo) 6.7 against 3.4 s. The
+# factorisation grows faster with N than the filter's work, so at N = 64000 the line
+# lies further out
+CHEBYSHEV_AUTO_DOFS = 600
 PREFIX = "granmpi_"
 BLOCK_TOL = 1e-9        # block methods: largest ||H e - lambda e|| / lambda
 BLOCK_GUARD, BLOCK_GUARD_MIN = 0.2, 8  # block size: nev + max(8, 0.2 nev) columns
@@ -241,10 +259,15 @@ class Modes:
     settings: dict = field(default_factory=dict)
 
 
-def default_method(n_dofs, ranks=1):
-    """The method ``auto`` takes for ``n_dofs`` = 3N on ``ranks`` ranks."""
+def default_method(n_dofs, ranks=1, nev=None, positions=False):
+    """The method ``auto`` takes for ``n_dofs`` = 3N on ``ranks`` ranks, for ``nev`` modes
+    (``positions``: the particle positions and box are at hand): ``chebyshev`` for
+    nev <= 3N / CHEBYSHEV_AUTO_DOFS (it needs the positions; for more modes its cut
+    rises into the spectrum and the factorisation of sinvert-checked pays)."""
     if n_dofs <= DENSE_AUTO:
         return "dense"
+    if positions and nev is not None and nev <= n_dofs / CHEBYSHEV_AUTO_DOFS:
+        return "chebyshev"
     if n_dofs <= BLOCK_AUTO:
         return "sinvert-checked"
     return "sinvert" if n_dofs <= SINVERT_AUTO else "sinvert-cg"
@@ -283,7 +306,8 @@ def lowest_modes(comm, H, nev, method="auto", tol=None, max_it=None, zero_tol=1e
     if method not in METHODS:
         raise InputError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
     if method == "auto":
-        method = default_method(n_dofs, comm.Get_size())
+        method = default_method(n_dofs, comm.Get_size(), None if nev == "all" else nev,
+                                positions is not None and box is not None)
     if nev == "all":
         if method != "dense":
             raise InputError("--nev all needs the dense method")
@@ -461,13 +485,16 @@ def _block(comm, H, nev, method, tol, max_it, threshold, positions, box, logger=
                  method, settings)
 
 
-def _krylov_sizes(nev, n_global):
-    """sinvert-checked's block Krylov-Schur: (block, basis columns, columns kept at a
-    restart), within the complement of the translations."""
+def _krylov_sizes(nev, n_global, block=KRYLOV_BLOCK, sizes=None):
+    """The block Krylov-Schur's (block, basis columns, columns kept at a restart), within
+    the complement of the translations; ``sizes`` (basis factor, basis extra, keep
+    factor, keep extra): sinvert-checked's unless given."""
     room = n_global - 3
-    block = min(KRYLOV_BLOCK, room)
-    keep = max(nev + KRYLOV_KEEP_EXTRA, int(np.ceil(KRYLOV_KEEP * nev)))
-    basis = max(KRYLOV_BASIS * nev, nev + KRYLOV_BASIS_EXTRA, keep + 2 * block)
+    block = min(block, room)
+    basis_factor, basis_extra, keep_factor, keep_extra = sizes or (
+        KRYLOV_BASIS, KRYLOV_BASIS_EXTRA, KRYLOV_KEEP, KRYLOV_KEEP_EXTRA)
+    keep = max(nev + keep_extra, int(np.ceil(keep_factor * nev)))
+    basis = max(basis_factor * nev, nev + basis_extra, keep + 2 * block)
     basis = block * int(np.ceil(basis / block))
     if basis >= room:  # the whole space fits: it is exhausted before the basis is full
         return block, room + block, min(keep, room)
@@ -631,7 +658,7 @@ class _LazySolves:
             self.apply = apply_t
             self.seconds = time.perf_counter() - start
             if self.logger:
-                self.logger.info("modes (chebyshev): factored H - sigma I for the check in "
+                self.logger.info("modes check: factored H - sigma I for its block solves in "
                                  "%.3g s", self.seconds)
         return self.apply(r)
 
@@ -653,7 +680,7 @@ def _chebyshev(comm, H, nev, tol, max_it, threshold, positions, box, logger=None
     n_global = H.getSize()[0]
     lo, hi = H.getOwnershipRange()
     constraints = _translation_columns(H)
-    block, basis, keep = _krylov_sizes(nev, n_global)
+    block, basis, keep = _krylov_sizes(nev, n_global, CHEBYSHEV_BLOCK, CHEBYSHEV_SIZES)
     max_restarts = max_it if max_it else KRYLOV_MAX_RESTARTS
     krylov_tol = float(tol) / KRYLOV_TOL_DIVISOR
     timer = _IterationEstimate(comm, logger, "chebyshev", max_restarts) if logger else None
@@ -1124,7 +1151,7 @@ def _refined(comm, apply_h, apply_t, values, vectors, residuals, guard, constrai
                               solves=int(result.applications),
                               h_products=int(result.products), converged=bool(converged))
     if logger:
-        logger.info("modes (sinvert-checked): %d pairs above --tol %g refined: %d block "
+        logger.info("modes refinement: %d pairs above --tol %g refined: %d block "
                     "iterations, %d solve columns%s", above, tol, result.iterations,
                     result.applications, "" if converged else ", not converged (only the "
                     "leading pairs within --tol are kept)")

@@ -147,11 +147,13 @@ def _pair_operator(packing, prefix, normal, transverse):
     hi = lo + n_own
     nn = n[:, :, None] * n[:, None, :]
     b = -(normal(r)[:, None, None] * nn + transverse(r)[:, None, None] * (np.eye(3) - nn))
+    del nn
     diag = np.zeros((n_own, 3, 3))
     np.subtract.at(diag, p - lo, b)  # sequential, in partner order
     rows = np.concatenate([p, np.arange(lo, hi)])
     cols = np.concatenate([q, np.arange(lo, hi)])
     vals = np.concatenate([b, diag])
+    del b, diag
 
     mat = _create(packing.comm, 3 * n_own, 3 * n_own, 3, prefix)
     kind = _kind(mat, prefix)
@@ -167,8 +169,7 @@ def _pair_operator(packing, prefix, normal, transverse):
     mat.setOption(_Opt.NEW_NONZERO_ALLOCATION_ERR, True)
     if kind == "sbaij":
         mat.setOption(_Opt.IGNORE_LOWER_TRIANGULAR, True)
-    _set_csr(mat, lo * 3, 3 * n_own, (3 * rows[:, None, None] + np.arange(3)[:, None]),
-             (3 * cols[:, None, None] + np.arange(3)), vals)
+    _set_block_csr(mat, lo, n_own, rows, cols, vals)
     mat.setOption(_Opt.SYMMETRIC, True)
     mat.setOption(_Opt.SYMMETRY_ETERNAL, True)
     nullspace = translation_nullspace(mat)
@@ -176,6 +177,32 @@ def _pair_operator(packing, prefix, normal, transverse):
     mat.setNearNullSpace(nullspace)
     nullspace.destroy()  # the matrix keeps its own reference
     return mat
+
+
+def _set_block_csr(mat, lo, n_own, rows, cols, vals):
+    """Insert 3 x 3 blocks (block rows and columns ``rows``, ``cols``, unique pairs; own
+    block rows lo .. lo + n_own) as scalar CSR rows; assemble. The same CSR as
+    :func:`_set_csr` of the blocks' entries, built from the blocks' order alone: at
+    N = 512000 on 2 ranks the broadcast scalar (row, column, value) triples and their
+    sort took 1.7 GB a rank, the whole of the assembly's peak."""
+    order = np.lexsort((cols, rows))
+    rows, cols, vals = rows[order], cols[order], vals[order]
+    count = np.bincount(rows - lo, minlength=n_own)  # blocks per block row
+    start = np.cumsum(count) - count
+    j = np.arange(len(rows))
+    s, k = start[rows - lo], count[rows - lo]
+    scalar_cols = np.empty(9 * len(rows), dtype=PETSc.IntType)
+    scalar_vals = np.empty(9 * len(rows))
+    for a in range(3):  # scalar row 3 p + a holds, block after block, the blocks' row a
+        at = 9 * s + 3 * (a * k + (j - s))
+        for c in range(3):
+            scalar_cols[at + c] = 3 * cols + c
+            scalar_vals[at + c] = vals[:, a, c]
+    indptr = np.zeros(3 * n_own + 1, dtype=PETSc.IntType)
+    np.cumsum(np.repeat(3 * count, 3), out=indptr[1:])
+    mat.setOption(_Opt.NO_OFF_PROC_ENTRIES, True)  # own rows only: no assembly messages
+    mat.setValuesCSR(indptr, scalar_cols, scalar_vals)
+    mat.assemble()
 
 
 def _set_csr(mat, row0, n_rows, rows, cols, vals):

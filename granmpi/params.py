@@ -156,18 +156,21 @@ SPEC = (
           "(dense LAPACK, 3N <= 30000), for Fig. 1", ("modes",), toml="modes.nev",
           job_default=30, check=_NONNEG,
           cli=dict(help="number of eigenpairs, or 'all' with --method dense (default 20)")),
-    Param("method", str, "auto", "eigensolver; auto: dense for 3N <= 3000, up to 3N = 200000 "
-          "sinvert-checked (granmpi's block Krylov-Schur, then a check for missed copies of "
-          "degenerate eigenvalues that falls back to sinvert-block), sinvert up to 600000, then "
-          "sinvert-cg", ("modes",),
+    Param("method", str, "auto", "eigensolver; auto: dense for 3N <= 3000, then chebyshev "
+          "(granmpi's block Krylov-Schur on a Chebyshev filter of H, products only) for nev <= "
+          "3N / 600, else up to 3N = 200000 "
+          "sinvert-checked (the same block Krylov-Schur on (H - sigma I)^-1, then a check for "
+          "missed copies of degenerate eigenvalues that falls back to sinvert-block), sinvert "
+          "up to 600000, then sinvert-cg", ("modes",),
           toml="modes.method", choices=MODE_METHODS),
-    Param("tol", float, None, "relative tolerance: for sinvert-block, lobpcg-amg and "
-          "sinvert-checked the largest ||H e - lambda e|| / lambda, for the other SLEPc "
+    Param("tol", float, None, "relative tolerance: for chebyshev, sinvert-block, lobpcg-amg "
+          "and sinvert-checked the largest ||H e - lambda e|| / lambda, for the other SLEPc "
           "methods SLEPc's", ("modes",),
           toml="modes.tol", check=_UNIT,
-          shown="1e-9 for the block methods and sinvert-checked, 1e-10 for SLEPc's"),
+          shown="1e-9 for the block methods, chebyshev and sinvert-checked, 1e-10 for SLEPc's"),
     Param("max_it", int, None, "iteration limit: SLEPc's iterations, the block methods' "
-          "iterations (500), sinvert-checked's block Krylov-Schur restarts (200)", ("modes",),
+          "iterations (500), the block Krylov-Schur restarts of chebyshev and "
+          "sinvert-checked (200)", ("modes",),
           shown="the method's"),
     Param("store_vectors", bool, False, "also store the eigenvectors as /modes/eigenvectors "
           "(K, 3N)", ("modes",)),

@@ -44,17 +44,21 @@ def plane_wave_block(positions, box, count, max_norm2=64):
     solver orthonormalises the block globally).
     """
     x = np.asarray(positions, dtype=np.float64)
-    cols = []
-    for _, vectors in shells(max_norm2):
+    chosen, total = [], 0
+    for _, vectors in shells(max_norm2):  # whole shells until there are count columns
+        chosen.append(vectors)
+        total += 6 * len(vectors)
+        if total >= count:
+            break
+    # filled in place: at N = 512000 on 2 ranks 100 columns are 0.6 GB a rank, and a list
+    # of columns stacked at the end held them twice
+    out = np.zeros((3 * len(x), total))
+    column = 0
+    for vectors in chosen:
         for n in vectors:
             phase = x @ (2.0 * np.pi * n / np.asarray(box, dtype=np.float64))
             for f in (np.cos(phase), np.sin(phase)):
                 for axis in range(3):
-                    c = np.zeros((len(x), 3))
-                    c[:, axis] = f
-                    cols.append(c.ravel())
-        if len(cols) >= count:
-            break
-    if not cols:
-        return np.zeros((3 * len(x), 0))
-    return np.stack(cols, axis=1)
+                    out[axis::3, column] = f
+                    column += 1
+    return out

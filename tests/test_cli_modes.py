@@ -35,7 +35,8 @@ def _dense_spectrum(path):
     return np.linalg.eigh(H)
 
 
-@pytest.mark.parametrize("method", ["sinvert", "sinvert-checked", "sinvert-cg", "sinvert-block",
+@pytest.mark.parametrize("method", ["chebyshev", "sinvert", "sinvert-checked", "sinvert-cg",
+                                    "sinvert-block",
                                     "lobpcg-amg", "lobpcg", "dense"])
 def test_modes_adds_modes_and_elastic(comm, packing_file, method):
     code = main(["modes", packing_file, "--nev", "8", "--method", method, "--store-vectors"])
@@ -54,6 +55,11 @@ def test_modes_adds_modes_and_elastic(comm, packing_file, method):
         if method in ("sinvert-block", "lobpcg-amg"):  # the work is recorded
             assert settings["start"] == "plane waves" and settings["h_products"] >= 8
             assert settings["pc_applications"] > 0 and settings["tol"] == 1e-9
+        if method == "chebyshev":  # the filter and its work, nothing factored
+            assert settings["st_type"] == "chebyshev" and settings["degree"] >= 1
+            assert 0 < settings["cut"] < settings["upper"]
+            assert settings["h_products"] >= settings["filter_columns"] * settings["degree"]
+            assert settings["factored"] is False and settings["check"]["ran"] is False
         if method == "sinvert-checked":  # the block Krylov-Schur's work and the check's
             assert settings["solves"] > 0 and settings["block_size"] == 8
             check = settings["check"]  # 8 modes: no 8 within 1e-3 of one another

@@ -145,6 +145,12 @@ def test_automatic_method_by_size():
     for ranks in (2, 3):
         assert [default_method(n, ranks) for n in sizes] == \
             ["dense", "sinvert-checked", "sinvert-checked", "sinvert", "sinvert", "sinvert-cg"]
+    # with the positions, the Chebyshev filter for up to 3N / 600 modes, at any size
+    assert [default_method(n, 2, nev=50, positions=True) for n in sizes] == \
+        ["dense", "sinvert-checked", "chebyshev", "chebyshev", "chebyshev", "chebyshev"]
+    assert default_method(48_000, 1, nev=80, positions=True) == "chebyshev"
+    assert default_method(48_000, 1, nev=81, positions=True) == "sinvert-checked"
+    assert default_method(48_000, 1, nev=50, positions=False) == "sinvert-checked"
 
 
 def _fcc(comm, cells, spacing=0.98):
