@@ -27,11 +27,13 @@ LAMBDA_1 = {2000: 0.0523, 16000: 0.0139}
 # particle, docs/benchmarks/speed-error.md: the cost is linear in N)
 EXACT_CORE_US_PER_PARTICLE = 23.1 * 2 / 511999 * 1e6
 # wall seconds on 2 ranks for one packing (docs/benchmarks/packing.md,
-# packing-512000-scaling.md) and for its lowest modes (modes-64000.md: 100 modes by
-# MUMPS shift-and-invert at 8000 and 64000; scale-512000.md: 50 modes by
-# sinvert-cg at 512000, solve plus set-up); power laws between the points
+# packing-512000-scaling.md) and for its 50 lowest modes by the default method
+# (fifteenth session: at 8000 sinvert-checked, 4.25 s for the whole `granmpi modes`
+# process; at 64000 chebyshev, 23.5 and 22.0 s, modes-chebyshev-64000.md; at 512000
+# chebyshev, the stage with the assembly 363.1 s, modes-chebyshev-512000.md); power laws
+# between the points
 PACK_S = {8000: 7.41, 64000: 50.73, 512000: 986.2}
-MODES_S = {8000: 15.6, 64000: 419.0, 512000: 2232.0}
+MODES_S = {8000: 4.25, 64000: 22.75, 512000: 363.1}
 
 
 def lambda_1(n):

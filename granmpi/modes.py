@@ -26,6 +26,7 @@ Methods:
   solves cost: each reads the whole factor), then a missed-copy check with the
   same factor, falling back to ``sinvert-block`` (same factor again) when it
   fails; the default for 3000 < 3N <= ``BLOCK_AUTO`` on any number of ranks
+  where ``chebyshev`` is not (more than 3N / 600 modes, or no positions given)
   (N = 16000, 50 modes, 1 rank: 12.0 s, SLEPc's Krylov-Schur with CHOLMOD 14.7 s,
   with MUMPS 27.2 s).
   It stops on the true residual ``||H e - lambda e|| <= tol lambda`` (default
@@ -211,6 +212,10 @@ CHEBYSHEV_SIZES = (2.4, 56, 1.3, 16)
 # factorisation grows faster with N than the filter's work, so at N = 64000 the line
 # lies further out
 CHEBYSHEV_AUTO_DOFS = 600
+# its block Krylov-Schur stops at this fraction of --tol: the final recomputation of the
+# residuals (other BLAS blockings of the same sums) must not find a pair above --tol, or the
+# refinement would factor H - sigma I, which at N = 512000 is out of reach
+CHEBYSHEV_TOL_MARGIN = 0.9
 PREFIX = "granmpi_"
 BLOCK_TOL = 1e-9        # block methods: largest ||H e - lambda e|| / lambda
 BLOCK_GUARD, BLOCK_GUARD_MIN = 0.2, 8  # block size: nev + max(8, 0.2 nev) columns
@@ -682,7 +687,7 @@ def _chebyshev(comm, H, nev, tol, max_it, threshold, positions, box, logger=None
     constraints = _translation_columns(H)
     block, basis, keep = _krylov_sizes(nev, n_global, CHEBYSHEV_BLOCK, CHEBYSHEV_SIZES)
     max_restarts = max_it if max_it else KRYLOV_MAX_RESTARTS
-    krylov_tol = float(tol) / KRYLOV_TOL_DIVISOR
+    krylov_tol = float(tol) * CHEBYSHEV_TOL_MARGIN
     timer = _IterationEstimate(comm, logger, "chebyshev", max_restarts) if logger else None
     if timer:
         timer.setup()
