@@ -554,14 +554,7 @@ def _krylov(comm, H, nev, tol, max_it, threshold, logger=None):
                         max_it=int(max_restarts), iterations=int(result.restarts),
                         solves=int(result.applications), h_products=int(result.products),
                         options=_prefixed_options())
-        values, vectors = result.values, np.ascontiguousarray(result.vectors.T)
-        n_zero = int(np.sum(values < threshold))
-        if n_zero:
-            raise _floppy(n_zero, threshold)
-        n_conv = min(result.converged, nev)
-        values, vectors = values[:nev], vectors[:nev]
-        if n_conv < nev:  # the check needs nev pairs: keep only the converged ones
-            values, vectors = values[:n_conv], vectors[:n_conv]
+        values, vectors = _converged_pairs(result, nev, threshold)
         values, vectors = _checked(comm, H, apply_t, apply_h, nev, values, vectors,
                                    constraints, tol, threshold, settings, block, logger)
     finally:
@@ -570,6 +563,18 @@ def _krylov(comm, H, nev, tol, max_it, threshold, logger=None):
         if gathered is not None:
             gathered.destroy()
     return Modes(values, None, vectors, "sinvert-checked", settings)
+
+
+def _converged_pairs(result, nev, threshold):
+    """The block Krylov-Schur's leading converged pairs, at most nev (the check needs
+    nev of them: with fewer it is skipped), as (values, rows of vectors); extra zero
+    modes are refused."""
+    values = result.values
+    n_zero = int(np.sum(values < threshold))
+    if n_zero:
+        raise _floppy(n_zero, threshold)
+    n_conv = min(result.converged, nev)
+    return values[:n_conv], np.ascontiguousarray(result.vectors[:, :n_conv].T)
 
 
 def _spectrum_upper_bound(comm, apply_h, lo, hi, constraints, steps=None):
@@ -730,15 +735,10 @@ def _chebyshev(comm, H, nev, tol, max_it, threshold, positions, box, logger=None
                         max_it=int(max_restarts), iterations=int(result.restarts),
                         filter_columns=int(result.applications),
                         setup_products=int(setup_products), options=_prefixed_options())
-        values, vectors = result.values, np.ascontiguousarray(result.vectors.T)
-        n_zero = int(np.sum(values < threshold))
-        if n_zero:
-            raise _floppy(n_zero, threshold)
-        n_conv = min(result.converged, nev)
-        values, vectors = values[:n_conv], vectors[:n_conv]
-        if n_conv and values[-1] >= cut:  # cannot happen: the cut bounds lambda_nev
-            raise ConvergenceError(f"chebyshev: lambda_{n_conv} = {values[-1]:.6g} is not "
-                                   f"below the filter's cut {cut:.6g}")
+        values, vectors = _converged_pairs(result, nev, threshold)
+        if len(values) and values[-1] >= cut:  # cannot happen: the cut bounds lambda_nev
+            raise ConvergenceError(f"chebyshev: lambda_{len(values)} = {values[-1]:.6g} is "
+                                   f"not below the filter's cut {cut:.6g}")
         values, vectors = _checked(comm, H, solves, apply_h, nev, values, vectors,
                                    constraints, tol, threshold, settings, block, logger)
         settings.update(h_products=int(count[0]), factored=solves.apply is not None,
