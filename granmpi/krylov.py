@@ -27,6 +27,12 @@ of every Ritz pair at the cost of one block product. When the basis is full, the
 theta_keep) and the expansion goes on from Q_next: the thick restart. The
 solve ends when the ``nev`` wanted pairs have ||H y - lambda y|| <= tol lambda.
 
+The same decomposition serves other operators A with the lowest eigenvalues of H
+as its largest (the ``transform`` argument): -H, a plain block Lanczos whose
+Krylov residual is the true one, and a Chebyshev polynomial filter of H
+(:class:`Chebyshev`), whose tests multiply the wanted Ritz vectors by H and take
+their Rayleigh quotients as the eigenvalues (``chebyshev`` in :mod:`granmpi.modes`).
+
 A block of b columns finds up to b copies of an exactly degenerate eigenvalue
 from a start that has components in all of them (a crystal's shells can hold
 more; :mod:`granmpi.modes` checks for missed copies after this solver).
@@ -174,8 +180,9 @@ def block_krylov_schur(comm, apply_a, transform, start, nev, tol, max_columns, k
                        max_restarts, constraints=None, monitor=None):
     """The ``nev`` lowest eigenpairs of H, from the largest ones of A (collective).
 
-    A is (H - sigma I)^-1 (``transform`` a :class:`ShiftInvert`) or -H (a
-    :class:`Negated`); ``apply_a`` maps a block (n_own, m) to a block (n_own, m);
+    A is (H - sigma I)^-1 (``transform`` a :class:`ShiftInvert`), -H (a
+    :class:`Negated`) or a Chebyshev filter of H (a :class:`Chebyshev`, which is also
+    its ``apply_a``); ``apply_a`` maps a block (n_own, m) to a block (n_own, m);
     ``start`` (n_own, b) is the first block (its column count is the block size);
     ``constraints`` (n_own, c), orthonormal and invariant under A (the translations),
     is kept out of the space. The basis holds at most ``max_columns`` columns, and
@@ -220,8 +227,8 @@ def block_krylov_schur(comm, apply_a, transform, start, nev, tol, max_columns, k
         coupling = r[:q.shape[1]] @ s[lo:m, :want]
         estimate = np.sqrt(np.einsum("ij,ij->j", coupling, coupling))
         since += 1
-        if not transform.free and ratio is not None and not full and since < TEST_EVERY and np.any(
-                estimate * ratio > PREDICT * tol * np.abs(lam[:want])):
+        if (not transform.free and ratio is not None and not full and since < TEST_EVERY
+                and np.any(estimate * ratio > PREDICT * tol * np.abs(lam[:want]))):
             continue  # the true residuals, predicted from the last test, are not there yet
         since = 0
         if q.shape[1]:
