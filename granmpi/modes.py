@@ -739,8 +739,15 @@ def _chebyshev(comm, H, nev, tol, max_it, threshold, positions, box, logger=None
         if len(values) and values[-1] >= cut:  # cannot happen: the cut bounds lambda_nev
             raise ConvergenceError(f"chebyshev: lambda_{len(values)} = {values[-1]:.6g} is "
                                    f"not below the filter's cut {cut:.6g}")
-        values, vectors = _checked(comm, H, solves, apply_h, nev, values, vectors,
-                                   constraints, tol, threshold, settings, block, logger)
+        if len(values) < nev:
+            # stopped short (--max-it): no check and no fall-back, which would factor
+            # H - sigma I (out of reach where this method is chosen); lowest_modes raises
+            # ConvergenceError with the converged pairs
+            settings["check"] = dict(ran=False, missed=None, fallback=None,
+                                     converged=len(values))
+        else:
+            values, vectors = _checked(comm, H, solves, apply_h, nev, values, vectors,
+                                       constraints, tol, threshold, settings, block, logger)
         settings.update(h_products=int(count[0]), factored=solves.apply is not None,
                         factor_seconds=solves.seconds)
     finally:

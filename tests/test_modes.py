@@ -511,6 +511,14 @@ def test_chebyshev_bounds_and_work_on_a_jammed_packing(comm, system):
     assert np.allclose(modes.eigenvalues, ref[3:3 + NEV], rtol=1e-8, atol=0)
     with pytest.raises(InputError, match="positions"):
         lowest_modes(comm, H, NEV, method="chebyshev")
+    # stopped short by --max-it: ConvergenceError naming it, the converged pairs kept,
+    # and no fall-back (which would factor H - sigma I)
+    with pytest.raises(ConvergenceError, match="--max-it") as exc:
+        lowest_modes(comm, H, NEV, method="chebyshev", tol=1e-15, max_it=1,
+                     positions=p.positions, box=p.box)
+    short = exc.value.modes
+    assert len(short.eigenvalues) < NEV and short.settings["factored"] is False
+    assert short.settings["check"]["ran"] is False and "fallback" not in short.settings
 
 
 def test_chebyshev_check_factors_and_falls_back_on_a_crystal(comm):
