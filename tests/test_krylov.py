@@ -38,6 +38,23 @@ def _translations(comm, H, n):
     return (np.kron(np.ones((n, 1)), np.eye(3)) / np.sqrt(n))[lo:hi]
 
 
+def _assert_lapack_pairs(comm, p, dense, r, ref, tol, floor):
+    """A thick-restarted solve's pairs are LAPACK's ``ref``: eigenvalues to 1e-9, dense
+    residuals within tol, the reported residuals the dense ones above ``floor``,
+    orthonormal vectors with no translation in them. Returns the dense residuals."""
+    nev = len(ref)
+    assert r.converged >= nev and r.restarts >= 1
+    assert np.allclose(r.values, ref, rtol=1e-9, atol=0)
+    y = gather_rows(comm, r.vectors)
+    true = np.linalg.norm(dense @ y - y * r.values, axis=0)
+    assert np.all(true <= tol * r.values * 1.01)
+    assert np.all(np.abs(r.residuals - true) <= 1e-3 * true + floor)
+    assert np.abs(y.T @ y - np.eye(nev)).max() < 1e-12
+    translations = np.kron(np.ones((p.n, 1)), np.eye(3)) / np.sqrt(p.n)
+    assert np.abs(translations.T @ y).max() < 1e-10  # the translations stay out
+    return true
+
+
 @pytest.mark.parametrize("block, basis, keep", [(8, 96, 48), (4, 40, 24), (12, 60, 36)])
 def test_lowest_pairs_against_lapack(comm, system, block, basis, keep):
     """The nev lowest eigenpairs of H above the translations equal LAPACK's, with thick
@@ -52,18 +69,10 @@ def test_lowest_pairs_against_lapack(comm, system, block, basis, keep):
     r = block_krylov_schur(comm, apply_a, ShiftInvert(sigma, apply_h),
                            _deterministic_block(lo, hi, block), nev, tol, basis, keep, 100,
                            constraints=_translations(comm, H, p.n))
-    assert r.converged >= nev and r.restarts >= 1
-    assert np.allclose(r.values, ref, rtol=1e-9, atol=0)
-    y = gather_rows(comm, r.vectors)
-    true = np.linalg.norm(dense @ y - y * r.values, axis=0)
-    assert np.all(true <= tol * r.values * 1.01)
     # the decomposition's residuals are the true ones above the rounding floor of the
     # dense inverse (about 1e-11 here: what a pair converged far past tol shows)
-    assert np.all(np.abs(r.residuals - true) <= 1e-3 * true + 3e-11)
+    true = _assert_lapack_pairs(comm, p, dense, r, ref, tol, floor=3e-11)
     assert true.max() > 1e-2 * tol * r.values.max()  # some pair is above the floor
-    assert np.abs(y.T @ y - np.eye(nev)).max() < 1e-12
-    translations = np.kron(np.ones((p.n, 1)), np.eye(3)) / np.sqrt(p.n)
-    assert np.abs(translations.T @ y).max() < 1e-10  # the translations stay out
     assert r.applications % block == 0 and r.products > 0
 
 
@@ -141,15 +150,7 @@ def test_lowest_pairs_from_products_only_against_lapack(comm, system, transform)
         apply_a = tr = Chebyshev(apply_h, values[3 + 32], values[-1] * 1.01, 6)
     r = block_krylov_schur(comm, apply_a, tr, _deterministic_block(lo, hi, 8), nev, tol,
                            48, 28, 500, constraints=_translations(comm, H, p.n))
-    assert r.converged >= nev and r.restarts >= 1
-    assert np.allclose(r.values, ref, rtol=1e-9, atol=0)
-    y = gather_rows(comm, r.vectors)
-    true = np.linalg.norm(dense @ y - y * r.values, axis=0)
-    assert np.all(true <= tol * r.values * 1.01)
-    assert np.all(np.abs(r.residuals - true) <= 1e-3 * true + 1e-13)
-    assert np.abs(y.T @ y - np.eye(nev)).max() < 1e-12
-    translations = np.kron(np.ones((p.n, 1)), np.eye(3)) / np.sqrt(p.n)
-    assert np.abs(translations.T @ y).max() < 1e-10
+    _assert_lapack_pairs(comm, p, dense, r, ref, tol, floor=1e-13)
     # the residual tests: free for -H (the decomposition's), products of the Ritz vectors
     # with H for the filter
     assert (r.products == 0) if transform == "negated" else (r.products >= nev)
