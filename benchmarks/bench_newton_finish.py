@@ -76,7 +76,7 @@ class PairHessian:
     def __init__(self, forces, x, sigma, k, min_contacts=4):
         pairs = forces.pairs
         self.halo, self.n_own = forces.halo, len(x)
-        d, r = pairs.separations(forces.local_positions(x))
+        d, r = pairs.separations(forces.local_displacements(x - forces.x_built))
         c = r < sigma
         self.alive = _rigid(forces.halo, pairs.a, pairs.b, c, self.n_own, min_contacts)
         alive_l = _with_ghosts(forces.halo, self.alive)
@@ -157,7 +157,7 @@ def _without_mean(comm, v, n):
 
 def _energy(comm, forces, x, sigma, k):
     """Total harmonic energy at own positions ``x`` (pairs counted by the rank owning a)."""
-    d, r = forces.pairs.separations(forces.local_positions(x))
+    d, r = forces.pairs.separations(forces.local_displacements(x - forces.x_built))
     mine = (r < sigma) & (forces.pairs.a < len(x))
     s = sigma - r[mine]
     return 0.5 * k * float(exact_sum(comm, s * s)[0])
@@ -220,7 +220,7 @@ def newton(comm, forces, x, ftol, n, sigma=1.0, k=1.0, params=NewtonParameters()
     for FIRE to continue from.
     """
     x = x.copy()
-    f = forces(x)
+    f = forces(x - forces.x_built)
     products = 0
     radius = params.radius * np.sqrt(n)
     energy = _energy(comm, forces, x, sigma, k)
@@ -246,7 +246,7 @@ def newton(comm, forces, x, ftol, n, sigma=1.0, k=1.0, params=NewtonParameters()
         rebuilt = forces.needs_rebuild(float((moved * moved).sum(axis=1).max(initial=0.0)))
         if rebuilt:
             trial = forces.rebuild(trial)
-        f_trial = forces(trial)
+        f_trial = forces(trial - forces.x_built)
         e_trial = _energy(comm, forces, trial, sigma, k)
         if fine:
             merit, m_trial = _dot(comm, f_rigid, f_rigid), _dot(

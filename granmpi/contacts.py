@@ -8,7 +8,10 @@ indices of both. The work per step:
 
 - separations ``d = x_a - x_b + shift``, where the periodic image shift is
   fixed at build time, so positions need not be re-wrapped until the next
-  build;
+  build. After :meth:`PairList.anchor` the list takes displacements ``u`` from
+  the build positions instead, ``d = d_built + (u_a - u_b)``: the same work, but
+  ``u`` resolves moves far below the spacing of doubles at the box's scale
+  (FIRE's end game, :class:`~granmpi.minimize.LocalForces`);
 - ``Dt`` (own particles x pairs), the own rows of the signed incidence matrix
   transposed, sums the pair forces onto particles.
 
@@ -38,6 +41,22 @@ class PairList:
         self._Dt = None
         self._scratch = None  # the three-pass force form's, made on first use (() for none)
         self.gid_a, self.gid_b = gid[self.a], gid[self.b]
+        self.anchored = False
+
+    def anchor(self, x):
+        """Take displacements from ``x`` (the build positions) from now on.
+
+        The per-pair image shifts become the separations at ``x`` in place (no
+        memory added; the same values as :meth:`separations` of ``x``), so
+        :meth:`separations` and :meth:`forces` of ``u`` are those at ``x + u``,
+        with ``u``'s rounding instead of that of positions of the box's size.
+        """
+        if self.anchored:
+            raise RuntimeError("the pair list is anchored already")
+        xt = np.ascontiguousarray(np.asarray(x, dtype=np.float64).T)
+        for c in range(3):
+            self._shift_t[c] += xt[c].take(self.a) - xt[c].take(self.b)
+        self.anchored = True
 
     @property
     def Dt(self):

@@ -772,44 +772,43 @@ def scaled_int_sum(terms, scale, absmax=None):
 
 
 @compiled
-def _fire_move_jit(x, v, f, c, mix, keep, beta, dt, x_built):
+def _fire_move_jit(u, v, f, c, mix, keep, beta, dt):
     # the update in loops without branches (they vectorise), the maximum apart
-    n = x.shape[0]
+    n = u.shape[0]
     if mix:
         for i in range(n):
             for q in range(3):
                 w = v[i, q] + c * f[i, q]
                 w = w * keep
                 v[i, q] = w + beta * f[i, q]
-                x[i, q] = x[i, q] + dt * v[i, q]
+                u[i, q] = u[i, q] + dt * v[i, q]
     else:
         for i in range(n):
             for q in range(3):
                 v[i, q] = v[i, q] + c * f[i, q]
-                x[i, q] = x[i, q] + dt * v[i, q]
+                u[i, q] = u[i, q] + dt * v[i, q]
     worst = 0.0
     for i in range(n):
-        d0, d1, d2 = x[i, 0] - x_built[i, 0], x[i, 1] - x_built[i, 1], x[i, 2] - x_built[i, 2]
-        worst = max(worst, (d0 * d0 + d1 * d1) + d2 * d2)
+        worst = max(worst, (u[i, 0] * u[i, 0] + u[i, 1] * u[i, 1]) + u[i, 2] * u[i, 2])
     return worst
 
 
-def fire_move(x, v, f, c, mix, keep, beta, dt, x_built):
-    """FIRE velocity and position update in place; returns max |x - x_built|^2.
+def fire_move(u, v, f, c, mix, keep, beta, dt):
+    """FIRE velocity and displacement update in place; returns max |u|^2.
 
-    ``v += c f``; if ``mix``: ``v = keep v + beta f``; then ``x += dt v``.
+    ``v += c f``; if ``mix``: ``v = keep v + beta f``; then ``u += dt v``. ``u`` is
+    the displacement since the pair list was built (:class:`~granmpi.minimize.LocalForces`).
     """
-    if JIT and len(x):
-        return _fire_move_jit(x, v, f, float(c), bool(mix), float(keep), float(beta), float(dt), x_built)
+    if JIT and len(u):
+        return _fire_move_jit(u, v, f, float(c), bool(mix), float(keep), float(beta), float(dt))
     v += c * f
     if mix:
         v *= keep
         v += beta * f
-    x += dt * v
-    if not len(x):
+    u += dt * v
+    if not len(u):
         return 0.0
-    d = x - x_built
-    return float(np.max(d[:, 0] ** 2 + d[:, 1] ** 2 + d[:, 2] ** 2))
+    return float(np.max(u[:, 0] ** 2 + u[:, 1] ** 2 + u[:, 2] ** 2))
 
 
 # ------------------------------------------------- matrix-free contact Hessian

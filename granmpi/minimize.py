@@ -65,6 +65,14 @@ class FireResult:
 class LocalForces:
     """Forces on a rank's particles, with ghosts and a Verlet list kept current.
 
+    Positions are held as the build positions ``x_built`` (wrapped, fixed until
+    the next rebuild) plus a displacement ``u``: :meth:`__call__` takes ``u`` and the
+    pair list is anchored at the build (:meth:`~granmpi.contacts.PairList.anchor`).
+    In a box of side 71 sigma (N = 512000 at phi = 0.74) doubles are 1.4e-14 sigma
+    apart, and rounding every position to them alone leaves forces of up to about
+    6e-14 k sigma, the size of the default force tolerance; ``u`` (below the skin)
+    is resolved to about 1e-17 sigma, so FIRE's last steps are not lost to it.
+
     The skin adapts between ``skin`` and ``max_skin``: while particles move
     fast (early in a minimisation from random positions) rebuilds would come
     every few steps, so the skin grows; when rebuilds become rare it shrinks
@@ -85,7 +93,10 @@ class LocalForces:
         self.rebuild(x)
 
     def rebuild(self, x):
-        """Wrap positions, find ghosts, build the pair list; returns wrapped x."""
+        """Wrap positions, find ghosts, build the pair list; returns wrapped x.
+
+        ``x`` is rounded to doubles here: the new ``x_built``, from which ``u`` is 0.
+        """
         if self.rebuilds:
             if self.steps_since < self.GROW_BELOW:
                 self.skin = min(self.skin * self.FACTOR, self.max_skin)
@@ -97,17 +108,22 @@ class LocalForces:
         ghost_gid = self.halo.exchange(self.gid)
         xl = np.concatenate([x, self.halo.exchange(x)])
         self.pairs = PairList(xl, np.concatenate([self.gid, ghost_gid]), len(x), self.box, cutoff)
-        self.x_local = xl
-        self.x_built = x.copy()
+        self.pairs.anchor(xl)
+        self.u_local = np.zeros_like(xl)
+        self.x_built = x
         self.rebuilds += 1
         self.steps_since = 0
         return x
 
-    def local_positions(self, x):
-        """Own plus ghost positions for the current pair list."""
-        self.x_local[: len(x)] = x
-        self.halo.exchange(x, out=self.x_local[len(x):])
-        return self.x_local
+    def local_displacements(self, u):
+        """Own plus ghost displacements from the build, for the current pair list."""
+        self.u_local[: len(u)] = u
+        self.halo.exchange(u, out=self.u_local[len(u):])
+        return self.u_local
+
+    def positions(self, u):
+        """The positions ``x_built + u`` (unwrapped)."""
+        return self.x_built + u
 
     def needs_rebuild(self, local_max2):
         """Whether some particle moved more than half the skin since the build.
@@ -117,8 +133,9 @@ class LocalForces:
         self.steps_since += 1
         return global_max(self.comm, [local_max2])[0] > (0.5 * self.skin) ** 2
 
-    def __call__(self, x):
-        return self.pairs.forces(self.local_positions(x), self.sigma, self.k)
+    def __call__(self, u):
+        """Forces on the own particles at ``x_built + u``."""
+        return self.pairs.forces(self.local_displacements(u), self.sigma, self.k)
 
 
 def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=1_000_000,
@@ -134,9 +151,10 @@ def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=1_000_000
     trajectory is the same with or without it).
     """
     forces = LocalForces(comm, gid, x, box, sigma, k, params.skin)
-    x = forces.x_built.copy()
-    v = np.zeros_like(x)
-    f = forces(x)
+    u = np.zeros_like(forces.x_built)
+    v = np.zeros_like(u)
+    f = forces(u)
+    fresh = True  # u is 0: the forces are those of positions stored as doubles
     dt, alpha, n_pos = params.dt_start * np.sqrt(mass / k), params.alpha_start, 0
     dt_max, dt_min = params.dt_max * np.sqrt(mass / k), params.dt_min * np.sqrt(mass / k)
     start = time.perf_counter()
@@ -149,11 +167,20 @@ def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=1_000_000
                             f"ftol 1e-13{other}; a later one costs about {LATER_FRACTION:g} "
                             "of these")
     fmax = np.inf
-    terms_buffer = np.empty((len(x), 3))
+    terms_buffer = np.empty((len(u), 3))
     for it in range(max_iter + 1):
         terms, local_max = kernels.fire_terms_max(f, v, terms_buffer)
         (p, vnorm2, fnorm2), gmax = exact_sum(comm, terms, return_max=True, local_max=local_max)
         fmax = np.sqrt(gmax[2])
+        if fmax < ftol and not fresh:
+            # converged at x_built + u: check the positions as they will be stored
+            # (rounded to doubles and wrapped), and go on from there if they are not
+            forces.rebuild(forces.positions(u))
+            u[:] = 0.0
+            f, fresh = forces(u), True
+            terms, local_max = kernels.fire_terms_max(f, v, terms_buffer)
+            (p, vnorm2, fnorm2), gmax = exact_sum(comm, terms, return_max=True, local_max=local_max)
+            fmax = np.sqrt(gmax[2])
         if fmax < ftol:
             break
         if estimate and it == TIMED[0]:
@@ -176,17 +203,18 @@ def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=1_000_000
             n_pos = 0
             dt = max(dt * params.f_dec, dt_min)
             alpha = params.alpha_start
-            x -= 0.5 * dt * v
+            u -= 0.5 * dt * v
             v[:] = 0.0
             vnorm2, p = 0.0, 0.0
         # |v + dt F/m|^2 from the reduced sums, so no further reduction is needed
         c = dt / mass
         vnew2 = max(vnorm2 + 2.0 * c * p + c * c * fnorm2, 0.0)
         beta = alpha * np.sqrt(vnew2 / fnorm2) if fnorm2 > 0 else 0.0
-        moved2 = kernels.fire_move(x, v, f, c, fnorm2 > 0, 1.0 - alpha, beta, dt, forces.x_built)
+        moved2 = kernels.fire_move(u, v, f, c, fnorm2 > 0, 1.0 - alpha, beta, dt)
         if forces.needs_rebuild(moved2):
-            x = forces.rebuild(x)
-        f = forces(x)
+            forces.rebuild(forces.positions(u))
+            u[:] = 0.0
+        f, fresh = forces(u), False
     seconds = time.perf_counter() - start
-    return FireResult(wrap(x, box), it, float(fmax), forces.rebuilds, seconds)
+    return FireResult(forces.x_built.copy(), it, float(fmax), forces.rebuilds, seconds)
 

@@ -109,8 +109,7 @@ def test_fire_step_kernels_equal_numpy_bitwise(monkeypatch):
     rng = np.random.default_rng(11)
     f, v = rng.standard_normal((2, 1000, 3))
     f[3] = 0.0
-    x0 = rng.random((1000, 3)) * 10.0
-    built = x0 + rng.uniform(-0.1, 0.1, x0.shape)
+    u0 = rng.uniform(-0.1, 0.1, (1000, 3))
     terms = rng.standard_normal((1000, 3)) * 1e-3
     scale = np.ldexp(1.0, np.array([50, 52, 47]))
     results = []
@@ -119,17 +118,20 @@ def test_fire_step_kernels_equal_numpy_bitwise(monkeypatch):
         out = {"terms": kernels.fire_terms(f, v), "absmax": kernels.column_absmax(terms),
                "sum": kernels.scaled_int_sum(terms, scale)}
         for mix in (True, False):
-            x, vv = x0.copy(), v.copy()
-            out[f"moved{mix}"] = kernels.fire_move(x, vv, f, 0.07, mix, 0.9, 0.013, 0.11, built)
-            out[f"x{mix}"], out[f"v{mix}"] = x, vv
+            u, vv = u0.copy(), v.copy()
+            out[f"moved{mix}"] = kernels.fire_move(u, vv, f, 0.07, mix, 0.9, 0.013, 0.11)
+            out[f"u{mix}"], out[f"v{mix}"] = u, vv
         results.append(out)
     for key in results[0]:
         assert np.array_equal(results[0][key], results[1][key]), key
     # and against the formulas written out
     assert np.array_equal(results[0]["absmax"], np.abs(terms).max(axis=0))
     assert np.array_equal(results[0]["sum"], np.rint(terms * scale).astype(np.int64).sum(axis=0))
-    d = results[0]["xTrue"] - built
+    d = results[0]["uTrue"]
     assert results[0]["movedTrue"] == np.max((d * d).sum(axis=1))
+    w = (v + 0.07 * f) * 0.9 + 0.013 * f
+    assert np.array_equal(results[0]["vTrue"], w)
+    assert np.array_equal(results[0]["uTrue"], u0 + 0.11 * w)
 
 
 @jit
