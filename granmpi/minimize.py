@@ -31,6 +31,7 @@ TIMED = (100, 300)  # the iterations whose mean cost the estimate uses (past the
 # the later iterations rebuild the pair list less often: the whole minimisation's mean cost
 # per iteration was 0.57, 0.57 and 0.54 of that of iterations TIMED at N = 2000, 8000, 16000
 LATER_FRACTION = 0.55
+RECHECK_AFTER = 10
 
 
 def expected_iterations(n):
@@ -155,6 +156,7 @@ def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=1_000_000
     v = np.zeros_like(u)
     f = forces(u)
     fresh = True  # u is 0: the forces are those of positions stored as doubles
+    next_check = 0  # the first iteration at which converged forces at u != 0 are checked
     dt, alpha, n_pos = params.dt_start * np.sqrt(mass / k), params.alpha_start, 0
     dt_max, dt_min = params.dt_max * np.sqrt(mass / k), params.dt_min * np.sqrt(mass / k)
     start = time.perf_counter()
@@ -172,16 +174,18 @@ def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=1_000_000
         terms, local_max = kernels.fire_terms_max(f, v, terms_buffer)
         (p, vnorm2, fnorm2), gmax = exact_sum(comm, terms, return_max=True, local_max=local_max)
         fmax = np.sqrt(gmax[2])
-        if fmax < ftol and not fresh:
+        if fmax < ftol and not fresh and (it >= next_check or it == max_iter):
             # converged at x_built + u: check the positions as they will be stored
-            # (rounded to doubles and wrapped), and go on from there if they are not
+            # (rounded to doubles and wrapped), and go on from there if they are not;
+            # the next check waits RECHECK_AFTER steps (a rebuild costs several)
+            next_check = it + RECHECK_AFTER
             forces.rebuild(forces.positions(u))
             u[:] = 0.0
             f, fresh = forces(u), True
             terms, local_max = kernels.fire_terms_max(f, v, terms_buffer)
             (p, vnorm2, fnorm2), gmax = exact_sum(comm, terms, return_max=True, local_max=local_max)
             fmax = np.sqrt(gmax[2])
-        if fmax < ftol:
+        if fmax < ftol and fresh:
             break
         if estimate and it == TIMED[0]:
             estimate.start()
