@@ -31,6 +31,8 @@ TIMED = (100, 300)  # the iterations whose mean cost the estimate uses (past the
 # the later iterations rebuild the pair list less often: the whole minimisation's mean cost
 # per iteration was 0.57, 0.57 and 0.54 of that of iterations TIMED at N = 2000, 8000, 16000
 LATER_FRACTION = 0.55
+# steps after a failed check of converged forces at the stored positions before the next
+# (each check is a rebuild, which costs several steps)
 RECHECK_AFTER = 10
 
 
@@ -215,10 +217,11 @@ def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=1_000_000
         vnew2 = max(vnorm2 + 2.0 * c * p + c * c * fnorm2, 0.0)
         beta = alpha * np.sqrt(vnew2 / fnorm2) if fnorm2 > 0 else 0.0
         moved2 = kernels.fire_move(u, v, f, c, fnorm2 > 0, 1.0 - alpha, beta, dt)
-        if forces.needs_rebuild(moved2):
+        rebuilt = forces.needs_rebuild(moved2)
+        if rebuilt:
             forces.rebuild(forces.positions(u))
             u[:] = 0.0
-        f, fresh = forces(u), False
+        f, fresh = forces(u), rebuilt
     seconds = time.perf_counter() - start
     return FireResult(forces.x_built.copy(), it, float(fmax), forces.rebuilds, seconds)
 
