@@ -128,6 +128,16 @@ class LocalForces:
         """The positions ``x_built + u`` (unwrapped)."""
         return self.x_built + u
 
+    def rebuild_at(self, u):
+        """Rebuild at ``x_built + u`` (rounded to doubles, wrapped) and set ``u`` to 0."""
+        self.rebuild(self.positions(u))
+        u[:] = 0.0
+
+    @property
+    def unmoved(self):
+        """No step since the build: ``u`` is 0, the positions are doubles as stored."""
+        return self.steps_since == 0
+
     def needs_rebuild(self, local_max2):
         """Whether some particle moved more than half the skin since the build.
 
@@ -157,7 +167,6 @@ def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=1_000_000
     u = np.zeros_like(forces.x_built)
     v = np.zeros_like(u)
     f = forces(u)
-    fresh = True  # u is 0: the forces are those of positions stored as doubles
     next_check = 0  # the first iteration at which converged forces at u != 0 are checked
     dt, alpha, n_pos = params.dt_start * np.sqrt(mass / k), params.alpha_start, 0
     dt_max, dt_min = params.dt_max * np.sqrt(mass / k), params.dt_min * np.sqrt(mass / k)
@@ -170,24 +179,26 @@ def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=1_000_000
                             f"an estimate: {ITERATIONS_PER_CUBE_ROOT:g} N^(1/3), measured at "
                             f"ftol 1e-13{other}; a later one costs about {LATER_FRACTION:g} "
                             "of these")
-    fmax = np.inf
     terms_buffer = np.empty((len(u), 3))
-    for it in range(max_iter + 1):
+
+    def reduced(f):
+        """F.v, |v|^2, |F|^2 and the largest |F| (exact, rank-independent)."""
         terms, local_max = kernels.fire_terms_max(f, v, terms_buffer)
-        (p, vnorm2, fnorm2), gmax = exact_sum(comm, terms, return_max=True, local_max=local_max)
-        fmax = np.sqrt(gmax[2])
-        if fmax < ftol and not fresh and (it >= next_check or it == max_iter):
+        sums, gmax = exact_sum(comm, terms, return_max=True, local_max=local_max)
+        return (*sums, np.sqrt(gmax[2]))
+
+    fmax = np.inf
+    for it in range(max_iter + 1):
+        p, vnorm2, fnorm2, fmax = reduced(f)
+        if fmax < ftol and not forces.unmoved and (it >= next_check or it == max_iter):
             # converged at x_built + u: check the positions as they will be stored
             # (rounded to doubles and wrapped), and go on from there if they are not;
             # the next check waits RECHECK_AFTER steps (a rebuild costs several)
             next_check = it + RECHECK_AFTER
-            forces.rebuild(forces.positions(u))
-            u[:] = 0.0
-            f, fresh = forces(u), True
-            terms, local_max = kernels.fire_terms_max(f, v, terms_buffer)
-            (p, vnorm2, fnorm2), gmax = exact_sum(comm, terms, return_max=True, local_max=local_max)
-            fmax = np.sqrt(gmax[2])
-        if fmax < ftol and fresh:
+            forces.rebuild_at(u)
+            f = forces(u)
+            p, vnorm2, fnorm2, fmax = reduced(f)
+        if fmax < ftol and forces.unmoved:
             break
         if estimate and it == TIMED[0]:
             estimate.start()
@@ -217,11 +228,9 @@ def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=1_000_000
         vnew2 = max(vnorm2 + 2.0 * c * p + c * c * fnorm2, 0.0)
         beta = alpha * np.sqrt(vnew2 / fnorm2) if fnorm2 > 0 else 0.0
         moved2 = kernels.fire_move(u, v, f, c, fnorm2 > 0, 1.0 - alpha, beta, dt)
-        rebuilt = forces.needs_rebuild(moved2)
-        if rebuilt:
-            forces.rebuild(forces.positions(u))
-            u[:] = 0.0
-        f, fresh = forces(u), rebuilt
+        if forces.needs_rebuild(moved2):
+            forces.rebuild_at(u)
+        f = forces(u)
     seconds = time.perf_counter() - start
     return FireResult(forces.x_built.copy(), it, float(fmax), forces.rebuilds, seconds)
 
