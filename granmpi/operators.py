@@ -352,6 +352,39 @@ def compatibility_matrix(packing, prefix="granmpi_compatibility_"):
     return mat
 
 
+def damping_factor(packing, eta_n, eta_t=0.0, prefix="granmpi_damping_factor_"):
+    """C with ``C^T C`` the contact dashpots (M r x 3N, r = 1 or 3 rows a contact; collective).
+
+    Row (c, 0) is ``sqrt(eta_n) n^T (e_i - e_j)``; with ``eta_t > 0`` rows (c, 1)
+    and (c, 2) are ``sqrt(eta_t) t^T (e_i - e_j)`` for two unit tangents t
+    orthogonal to n and to each other, so ``C^T C = sum_c (e_i - e_j)(e_i -
+    e_j)^T (eta_n n n^T + eta_t (I - n n^T))``: the normal (``eta_n A^T A``) or
+    tangential model's Gamma. ``C^T z`` for standard normal z has covariance
+    ``C^T C``. Rows of the contacts owned here, in the order of A's.
+    """
+    i, j, n, _ = contact_geometry(packing)
+    lo, n_own = packing.offset, len(packing.positions)
+    comm, m = packing.comm, len(i)
+    r = 3 if eta_t > 0 else 1
+    dirs = [math.sqrt(eta_n) * n]
+    if r == 3:
+        axis = np.eye(3)[np.argmin(np.abs(n), axis=1)]  # the axis least along n
+        t1 = np.cross(n, axis)
+        t1 /= np.linalg.norm(t1, axis=1)[:, None]
+        dirs += [math.sqrt(eta_t) * t1, math.sqrt(eta_t) * np.cross(n, t1)]
+    vals = np.stack([np.concatenate([d, -d], axis=1) for d in dirs], axis=1).reshape(r * m, 6)
+    row0 = r * (comm.exscan(m) or 0)
+    mat = _create(comm, r * m, 3 * n_own, (1, 3), prefix)
+    _kind(mat, prefix, allowed=("aij",))
+    far = 3 * np.repeat((j < lo) | (j >= lo + n_own), r).astype(np.int64)
+    mat.setPreallocationNNZ(((6 - far).astype(PETSc.IntType), far.astype(PETSc.IntType)))
+    mat.setOption(_Opt.NEW_NONZERO_ALLOCATION_ERR, True)
+    cols = np.concatenate([3 * i[:, None] + np.arange(3), 3 * j[:, None] + np.arange(3)], axis=1)
+    _set_csr(mat, row0, r * m, (row0 + np.arange(r * m))[:, None], np.repeat(cols, r, axis=0),
+             vals)
+    return mat
+
+
 def contact_laplacian(packing, prefix="granmpi_laplacian_"):
     """The contact-graph Laplacian L with 3 x 3 identity blocks (3N x 3N, collective).
 

@@ -186,11 +186,14 @@ def _mean_free(comm, a, n_total):
     rows -= np.array(comm.allreduce(rows.sum(axis=0))) / n_total
 
 
-def inverse_sqrt(K, rhs, out, rtol=1e-10, max_it=None):
+def inverse_sqrt(K, rhs, out, rtol=1e-10, max_it=None, constraints=None):
     """out = K^(-1/2) rhs on the complement of the translations, by Lanczos (collective).
 
     ``K`` symmetric, positive definite on that complement; ``rhs`` is made
-    mean-free first. Full reorthogonalisation (twice, classical Gram-Schmidt)
+    mean-free first. ``constraints`` (this rank's rows, 3 n_own x c,
+    orthonormal, orthogonal to the translations): eigenvectors of K whose
+    span is left out too (rhs projected off it, every Lanczos vector kept
+    orthogonal to it), so out is K^(-1/2) on what remains. Full reorthogonalisation (twice, classical Gram-Schmidt)
     against the Lanczos vectors and the translations; stops when two
     approximations five iterations apart differ by less than ``rtol`` of the
     result. Returns the number of iterations; ConvergenceError after
@@ -200,8 +203,16 @@ def inverse_sqrt(K, rhs, out, rtol=1e-10, max_it=None):
     n_total = K.getSize()[0] // 3
     max_it = max_it or K.getSize()[0]
     dot = lambda x, y: comm.allreduce(float(x @ y))
+    def deflate(x):
+        _mean_free(comm, x, n_total)
+        if constraints is not None:
+            local = constraints.T @ x
+            coef = np.empty_like(local)
+            comm.Allreduce(local, coef)
+            x -= constraints @ coef
+
     b = rhs.getArray(readonly=True).copy()
-    _mean_free(comm, b, n_total)
+    deflate(b)
     beta0 = math.sqrt(dot(b, b))
     if beta0 == 0.0:
         out.set(0.0)
@@ -222,7 +233,7 @@ def inverse_sqrt(K, rhs, out, rtol=1e-10, max_it=None):
                 coef = np.empty_like(local)
                 comm.Allreduce(local, coef)
                 w -= coef @ q
-                _mean_free(comm, w, n_total)
+                deflate(w)
             beta = math.sqrt(dot(w, w))
             done = beta <= 1e-14 * abs(alphas[0]) or it == max_it
             if it % 5 == 0 or done:

@@ -1,0 +1,281 @@
+"""The steady state of the stressed linearisation under contact damping, without time steps.
+
+``m u'' + Gamma u' + K u = F^R`` with ``<F^R(t) F^R(s)> = 2 B delta(t - s)``,
+K the stressed Hessian (prestress kept: the small-B limit of eq. 1) and Gamma
+the normal, tangential or mixed damping. None of these Gamma commutes with K,
+so the stationary covariance does not split into K's modes: it solves a
+Lyapunov equation of order 6N. Densely (``granmpi.exact.dense_lyapunov``)
+that is O(N^3) and stops near N = 2000; this module reaches any N.
+
+**Reduced Lyapunov.** V (3N x n, orthonormal) holds the lowest n eigenvectors
+of K (eigenvalues kappa), the soft band where the prestress cancels most of H
+and where the modes' damping couples them most. The modal amplitudes
+``(a_u, a_v) = (V^T u, V^T v)`` are given the exact stationary covariance S
+(2n x 2n) of ``m a'' + g a' + kappa a = V^T F^R`` with the full damping block
+``g = V^T Gamma V`` (a dense Lyapunov solve of order 2n). The complement of V
+carries the velocity covariance that the commuting models have,
+
+    (B/m) Q (Q^T Gamma Q)^-1 Q^T = (B/m) (Gamma^+ - G Sg^-1 G^T),
+    G = Gamma^+ V,  Sg = V^T G,
+
+(the block-inverse identity, so Q is never formed): a sample is
+``y - G Sg^-1 V^T y`` with ``y = sqrt(B/m) Gamma^+ C^T z`` for the factor
+``Gamma = C^T C`` (:func:`granmpi.operators.damping_factor`), one CG solve. The
+complement's displacements are ``sqrt(m) K_Q^(-1/2)`` of an independent such
+draw (Lanczos on the complement of V and the translations), computed only
+when an observable reads u (``energy``, ``contacts``).
+
+What it leaves out: the damping couplings ``V^T Gamma Q`` between the two
+parts and the non-commutation of K and Gamma inside the complement. Both
+shrink as n grows. **The error estimate** is the largest relative change of
+the expected values (K_l of the requested vectors, S_v of the lowest shell)
+between the reduced solution on the first n / 2 modes and on all n; measured
+against the dense solution (``docs/stressed.md``) it bounds the error at n.
+The estimate and n are recorded with the results.
+
+Random numbers: the reduced block's from (seed, 8 * sample + 4, mode index),
+the complement's from (seed, 8 * sample + stream, global contact or particle
+index), so samples do not depend on the rank count.
+"""
+
+import math
+
+import numpy as np
+
+from .errors import ConvergenceError, InputError
+from .noise import normal_forces
+from .operators import Destroyable, cg_solver, damping_factor
+from .sampling import inverse_sqrt
+
+__all__ = ["ReducedSampler", "reduced_lyapunov", "PREFIX"]
+
+PREFIX = "granmpi_reduced_"
+# a requested vector with less than this fraction of its norm outside V has no
+# complement term (it would be the difference of two nearly equal numbers)
+IN_V = 1e-8
+SIGN_SEED = 0x5EED  # the key of the vector that fixes the modes' signs
+
+
+def reduced_lyapunov(kappa, g, mass, B):
+    """Stationary covariance S (2n x 2n) of (a, a') with ``m a'' + g a' + diag(kappa) a = f``,
+    ``<f f^T> = 2 B I delta``: the solution of ``A S + S A^T + D = 0`` (LAPACK, on every rank)."""
+    import scipy.linalg
+
+    n = len(kappa)
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [-np.diag(kappa) / mass, -g / mass]])
+    D = np.zeros((2 * n, 2 * n))
+    D[n:, n:] = 2.0 * B / mass**2 * np.eye(n)
+    S = scipy.linalg.solve_continuous_lyapunov(A, -D)
+    return 0.5 * (S + S.T)
+
+
+def _cholesky(S):
+    return np.linalg.cholesky(S + 1e-14 * np.abs(S).max() * np.eye(len(S)))
+
+
+class _Reduced:
+    """The reduced solution on the first ``n`` columns: S, its factor, Sg^-1 (every rank)."""
+
+    def __init__(self, kappa, g, sg, mass, B):
+        self.n = len(kappa)
+        self.S = reduced_lyapunov(kappa, g, mass, B)
+        self.L = _cholesky(self.S)
+        self.sg_inv = np.linalg.inv(sg)
+
+
+class ReducedSampler(Destroyable):
+    """Independent steady-state (u, v) of the stressed K with non-commuting damping (collective).
+
+    ``K`` the stressed Hessian, ``damping`` a Damping built on it (normal,
+    tangential or mixed) with dashpots ``eta_n`` (and ``eta_t``), ``kappa`` (n,) and ``vectors`` (n x 3 n_own, this rank's
+    columns, as :class:`granmpi.modes.Modes` holds them) the lowest eigenpairs of K, orthonormal and orthogonal to the
+    translations. ``need_u``: also fill u on the complement (a Lanczos solve
+    per sample); otherwise u holds only the reduced block ``V a_u``.
+    ``sample(index)`` fills ``self.u`` and ``self.v``; :meth:`quadratic`
+    gives exact expected quadratic forms of v and the estimate of their error.
+    """
+
+    OWNED = ("_ksp", "_gamma", "C", "u", "v", "_x", "_y", "_z")
+
+    def __init__(self, packing, K, damping, kappa, vectors, B, seed, eta_n, eta_t=0.0,
+                 rtol=1e-10, need_u=True):
+        if not K.getAttr("granmpi_stressed"):
+            raise InputError("the reduced Lyapunov sampler is for the stressed Hessian K")
+        if damping.model == "stokes":
+            raise InputError("Stokes drag commutes with K: use granmpi.sampling.ExactSampler")
+        kappa = np.asarray(kappa, dtype=np.float64)
+        if len(kappa) < 2:
+            raise InputError(f"the reduced Lyapunov sampler needs at least 2 modes of K, got "
+                             f"{len(kappa)}")
+        self._check_modes(packing, kappa)
+        self.comm, self.packing, self.K, self.damping = packing.comm, packing, K, damping
+        self.B, self.seed, self.rtol, self.need_u = float(B), int(seed), rtol, bool(need_u)
+        self.mass = packing.attrs["mass"]
+        self.model = damping.model
+        self.V = np.ascontiguousarray(np.asarray(vectors, dtype=np.float64).T)
+        self._fix_signs()
+        self.kappa = kappa
+        self.u, self.v = K.createVecs()
+        self._x, self._y = K.createVecs()
+        self.C = damping_factor(packing, eta_n, eta_t if damping.model == "tangential" else 0.0)
+        self._z = self.C.createVecLeft()
+        self.rows_per_contact = self.C.getSize()[0] // max(packing.n_contacts, 1)
+        self._gamma = self._ksp = None
+        self.iterations = []
+        self._gamma = self._gamma_matrix()
+        self._ksp = cg_solver(self._gamma, PREFIX + "damping_", rtol)
+        self._gid = np.arange(packing.offset, packing.offset + len(packing.positions),
+                              dtype=np.int64)
+        lo, hi = self.C.getOwnershipRange()
+        self._cid = np.arange(lo // self.rows_per_contact, hi // self.rows_per_contact,
+                              dtype=np.int64)
+        n = len(kappa)
+        # G = Gamma^+ V (n solves), g = V^T Gamma V, Sg = V^T G
+        self.G = np.empty_like(self.V)
+        gv = np.empty_like(self.V)
+        for col in range(n):
+            self._x.setArray(self.V[:, col])
+            self._gamma.mult(self._x, self._y)
+            gv[:, col] = self._y.getArray(readonly=True)
+            self._solve(self._x, self._y)
+            self.G[:, col] = self._y.getArray(readonly=True)
+        g = self._gram(self.V, gv)
+        sg = self._gram(self.V, self.G)
+        del gv
+        self.g = 0.5 * (g + g.T)
+        sg = 0.5 * (sg + sg.T)
+        self.full = _Reduced(kappa, self.g, sg, self.mass, self.B)
+        h = n // 2
+        self.half = _Reduced(kappa[:h], self.g[:h, :h], sg[:h, :h], self.mass, self.B)
+
+    # -- set-up
+
+    @staticmethod
+    def _check_modes(packing, kappa):
+        if kappa[0] <= 0:
+            raise InputError(
+                f"the stressed Hessian K has an eigenvalue {kappa[0]:.3e} <= 0 beyond the "
+                f"translations: the packing is not at a minimum (its largest force is "
+                f"{packing.attrs.get('max_force', float('nan')):.3e} k sigma); minimise it "
+                "again (granmpi pack --from ... --relax) or use the unstressed H")
+        if np.any(np.diff(kappa) < -1e-12 * abs(kappa[-1])):
+            raise InputError("the modes of K must be in ascending order")
+
+    def _fix_signs(self):
+        """Each column's sign set by a fixed random vector keyed by particle: the reduced
+        block's samples then do not depend on the eigensolver's sign choice (or rank count)."""
+        gid = np.arange(self.packing.offset, self.packing.offset + len(self.packing.positions))
+        ref = normal_forces(SIGN_SEED, 0, gid).ravel()
+        self.V *= np.where(self._dots(self.V, ref) < 0, -1.0, 1.0)
+
+    def _gamma_matrix(self):
+        d = self.damping
+        if d.matrix is None:
+            raise InputError(f"the {d.model} damping on K needs its assembled dashpot matrix "
+                             "(granmpi.operators.damping_operator with the stressed K)")
+        if not d.scale:
+            return d.matrix
+        gamma = d.matrix.duplicate(copy=True)
+        gamma.shift(d.scale)
+        return gamma
+
+    def _gram(self, a, b):
+        local = a.T @ b
+        out = np.empty_like(local)
+        self.comm.Allreduce(local, out)
+        return out
+
+    def _dots(self, a, x):
+        local = a.T @ x
+        out = np.empty_like(local)
+        self.comm.Allreduce(local, out)
+        return out
+
+    def _solve(self, rhs, out):
+        out.set(0.0)
+        self._ksp.solve(rhs, out)
+        reason = self._ksp.getConvergedReason()
+        if reason <= 0:
+            raise ConvergenceError(
+                f"the CG solve with Gamma did not converge (reason {reason}, "
+                f"{self._ksp.getIterationNumber()} iterations, rtol {self.rtol:g}); tune it "
+                f"with -{PREFIX}damping_pc_type or a looser tolerance")
+        self.iterations.append(self._ksp.getIterationNumber())
+
+    # -- sampling
+
+    def _complement_draw(self, index, stream, out):
+        """out = a velocity on the complement of V with covariance (B/m) Q (Q^T Gamma Q)^-1 Q^T."""
+        z = normal_forces(self.seed, 8 * index + stream, self._cid)[:, :self.rows_per_contact]
+        self._z.setArray(np.ascontiguousarray(z).ravel())
+        self.C.multTranspose(self._z, self._x)
+        if self.damping.scale:  # mixed: Gamma = eta_s I + dashpots, C = [sqrt(eta_s) I; ...]
+            zp = normal_forces(self.seed, 8 * index + stream + 1, self._gid).ravel()
+            self._x.setArray(self._x.getArray(readonly=True) + math.sqrt(self.damping.scale) * zp)
+        self._solve(self._x, out)
+        y = out.getArray(readonly=True) * math.sqrt(self.B / self.mass)
+        y = y - self.G @ (self.full.sg_inv @ self._dots(self.V, y))
+        out.setArray(y)
+
+    def sample(self, index):
+        """Fill u and v with steady-state sample ``index`` (collective)."""
+        n, red = len(self.kappa), self.full
+        z = normal_forces(self.seed, 8 * index + 4, np.arange(-(-2 * n // 3))).ravel()[:2 * n]
+        a = red.L @ z
+        self._complement_draw(index, 0, self.v)
+        self.v.setArray(self.v.getArray(readonly=True) + self.V @ a[n:])
+        u_v = self.V @ a[:n]
+        if self.need_u:
+            self._complement_draw(index, 2, self._y)
+            self.iterations.append(inverse_sqrt(self.K, self._y, self.u, self.rtol,
+                                                constraints=self.V))
+            self.u.setArray(math.sqrt(self.mass) * self.u.getArray(readonly=True) + u_v)
+        else:
+            self.u.setArray(u_v)
+
+    # -- expected values
+
+    def quadratic(self, columns):
+        """Expected ``w^T v v^T w`` for each column w of ``columns`` (this rank's rows).
+
+        Returns (values at n, values at n / 2) on every rank; one CG solve for
+        each column that is not inside the span of V.
+        """
+        w = np.array(columns, dtype=np.float64, copy=True)
+        if w.ndim == 1:
+            w = w[:, None]
+        if self.damping.scale == 0.0:  # translations are undamped: v carries none
+            rows = w.reshape(-1, 3, w.shape[1])
+            rows -= self.comm.allreduce(rows.sum(axis=0)) / self.packing.n
+        t = self._dots(self.V, w)
+        norms = np.sqrt(self._dots_diag(w))
+        outside = np.sqrt(np.maximum(norms**2 - (t * t).sum(axis=0), 0.0))
+        gw = self._dots(self.G, w)
+        scale = self.B / self.mass
+        h = self.half.n
+        full, half = np.empty(w.shape[1]), np.empty(w.shape[1])
+        for c in range(w.shape[1]):
+            tc, gc = t[:, c], gw[:, c]
+            sv_full = self.full.S[self.full.n:, self.full.n:]
+            sv_half = self.half.S[h:, h:]
+            if outside[c] <= IN_V * norms[c]:
+                wgw = gc @ self.full.sg_inv @ gc  # w in span V: w^T Gamma^+ w = this
+            else:
+                self._x.setArray(w[:, c])
+                self._solve(self._x, self._y)
+                wgw = self.comm.allreduce(float(w[:, c] @ self._y.getArray(readonly=True)))
+            full[c] = tc @ sv_full @ tc + scale * (wgw - gc @ self.full.sg_inv @ gc)
+            half[c] = (tc[:h] @ sv_half @ tc[:h]
+                       + scale * (wgw - gc[:h] @ self.half.sg_inv @ gc[:h]))
+        return full, half
+
+    def _dots_diag(self, w):
+        return np.array(self.comm.allreduce((w * w).sum(axis=0)))
+
+
+def relative_change(full, half):
+    """Largest |full - half| / |full| (0 for none)."""
+    full, half = np.asarray(full, dtype=np.float64), np.asarray(half, dtype=np.float64)
+    if not full.size:
+        return 0.0
+    return float(np.max(np.abs(full - half) / np.abs(full)))

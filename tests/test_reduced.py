@@ -1,0 +1,219 @@
+"""The reduced Lyapunov sampler of the stressed K against dense references.
+
+References, written here in numpy and LAPACK on gathered matrices: the
+stationary covariance of (u, v) from scipy's dense Lyapunov solve in K's
+eigenbasis (every mode, the damping's full matrix), and the reduced
+approximation written out with an explicit basis Q of the complement of
+V, ``(B/m) Q (Q^T Gamma Q)^-1 Q^T``, where the sampler uses the
+block-inverse identity and CG. Assertions are on gathered values.
+"""
+
+import numpy as np
+import pytest
+import scipy.linalg
+from mpi4py import MPI
+
+from granmpi.errors import InputError
+from granmpi.modes import lowest_modes
+from granmpi.operators import (assemble_hessian, damping_factor, damping_operator, destroying,
+                               to_dense)
+from granmpi.packing import make_packing
+from granmpi.reduced import ReducedSampler, reduced_lyapunov, relative_change
+
+from conftest import gather_rows
+
+COMM = MPI.COMM_WORLD
+N, SEED, B, ETA_N, ETA_T, ETA_S = 64, 3, 1e-4, 0.158, 0.1, 0.05
+
+
+@pytest.fixture(scope="module")
+def packing():
+    return make_packing(COMM, N, 0.74, seed=SEED)
+
+
+@pytest.fixture(scope="module")
+def K(packing):
+    mat = assemble_hessian(packing, stressed=True)
+    yield mat
+    mat.destroy()
+
+
+def _gamma_dense(model, K, packing):
+    with damping_operator(model, K, packing, eta_s=ETA_S, eta_n=ETA_N, eta_t=ETA_T) as d:
+        g = to_dense(d.matrix)
+        return g + d.scale * np.eye(len(g))
+
+
+def _dense_truth(Kd, Gd):
+    """Velocity covariance (3N x 3N) on the complement of the translations, every mode."""
+    kap, E = np.linalg.eigh(Kd)
+    kap, E = kap[3:], E[:, 3:]
+    S = reduced_lyapunov(kap, E.T @ Gd @ E, 1.0, B)
+    r = len(kap)
+    return E @ S[r:, r:] @ E.T
+
+
+def _reduced_reference(Kd, Gd, n, damped_translations):
+    """The reduced approximation with an explicit complement basis Q."""
+    kap, E = np.linalg.eigh(Kd)
+    V = E[:, 3:3 + n]
+    S = reduced_lyapunov(kap[3:3 + n], V.T @ Gd @ V, 1.0, B)
+    Q = E[:, 3 + n:] if not damped_translations else np.hstack([E[:, :3], E[:, 3 + n:]])
+    return V @ S[n:, n:] @ V.T + B * Q @ np.linalg.inv(Q.T @ Gd @ Q) @ Q.T
+
+
+def _sampler(packing, K, model, n, need_u=False, comm=COMM):
+    modes = lowest_modes(comm, K, n, method="dense")
+    damping = damping_operator(model, K, packing, eta_s=ETA_S, eta_n=ETA_N, eta_t=ETA_T)
+    s = ReducedSampler(packing, K, damping, modes.eigenvalues, modes.vectors, B, seed=7,
+                       eta_n=ETA_N, eta_t=ETA_T, rtol=1e-12, need_u=need_u)
+    return s, damping, modes
+
+
+def _columns(packing, modes, count):
+    """The first modes and a plane wave of the lowest shell, as this rank's columns."""
+    x = packing.positions
+    wave = np.zeros((len(x), 3))
+    wave[:, 1] = np.cos(2 * np.pi * x[:, 0] / packing.box[0])
+    return np.hstack([modes.vectors[:count].T, wave.reshape(-1, 1)])
+
+
+def _gathered(cols):
+    return gather_rows(COMM, cols.reshape(-1, 3, cols.shape[1])).reshape(-1, cols.shape[1])
+
+
+@pytest.mark.parametrize("model", ["normal", "tangential"])
+def test_damping_factor_squares_to_the_dashpots(packing, K, model):
+    with destroying(damping_factor(packing, ETA_N, ETA_T if model == "tangential" else 0.0)) as C:
+        Cd = to_dense(C)
+    Gd = _gamma_dense(model, K, packing)
+    assert Cd.shape[0] == packing.n_contacts * (3 if model == "tangential" else 1)
+    assert np.abs(Cd.T @ Cd - Gd).max() < 1e-14
+
+
+@pytest.mark.parametrize("model", ["normal", "tangential"])
+def test_every_mode_reproduces_the_dense_lyapunov_solution(packing, K, model):
+    """With n = 3N - 3 nothing is left out: the sampler's quadratic forms are exact."""
+    Kd, Gd = to_dense(K), _gamma_dense(model, K, packing)
+    truth = _dense_truth(Kd, Gd)
+    s, damping, modes = _sampler(packing, K, model, 3 * N - 3)
+    with destroying(s, damping):
+        cols = _columns(packing, modes, 5)
+        full, _ = s.quadratic(cols)
+    w = _gathered(cols)
+    rows = w.reshape(-1, 3, w.shape[1])
+    rows -= rows.mean(axis=0)
+    expected = np.einsum("ac,ab,bc->c", w, truth, w)
+    np.testing.assert_allclose(full, expected, rtol=1e-8)
+
+
+@pytest.mark.parametrize("model,damped", [("normal", False), ("tangential", False),
+                                          ("mixed", True)])
+def test_few_modes_match_the_explicit_complement(packing, K, model, damped):
+    """n = 12: the block-inverse complement equals (B/m) Q (Q^T Gamma Q)^-1 Q^T."""
+    Kd, Gd = to_dense(K), _gamma_dense(model, K, packing)
+    ref = _reduced_reference(Kd, Gd, 12, damped)
+    s, damping, modes = _sampler(packing, K, model, 12)
+    with destroying(s, damping):
+        cols = _columns(packing, modes, 4)
+        full, half = s.quadratic(cols)
+    w = _gathered(cols)
+    if not damped:
+        rows = w.reshape(-1, 3, w.shape[1])
+        rows -= rows.mean(axis=0)
+    np.testing.assert_allclose(full, np.einsum("ac,ab,bc->c", w, ref, w), rtol=1e-8)
+    ref_half = _reduced_reference(Kd, Gd, 6, damped)
+    np.testing.assert_allclose(half, np.einsum("ac,ab,bc->c", w, ref_half, w), rtol=1e-8)
+
+
+def test_estimate_bounds_the_error_against_the_dense_solution(packing, K):
+    """The change from n/2 to n is at least the true error at n (normal model)."""
+    Kd, Gd = to_dense(K), _gamma_dense("normal", K, packing)
+    truth = _dense_truth(Kd, Gd)
+    for n in (16, 32, 64):
+        s, damping, modes = _sampler(packing, K, "normal", n)
+        with destroying(s, damping):
+            cols = _columns(packing, modes, n // 4)
+            full, half = s.quadratic(cols)
+        w = _gathered(cols)
+        rows = w.reshape(-1, 3, w.shape[1])
+        rows -= rows.mean(axis=0)
+        exact = np.einsum("ac,ab,bc->c", w, truth, w)
+        error = np.max(np.abs(full / exact - 1))
+        assert error <= relative_change(full, half), (n, error, relative_change(full, half))
+
+
+@pytest.mark.parametrize("model", ["normal", "mixed"])
+def test_samples_have_the_reduced_covariance(packing, K, model):
+    """Sample means of (e . v)^2 against the quadratic forms, within 5 standard errors."""
+    s, damping, modes = _sampler(packing, K, model, 24)
+    count = 1500
+    with destroying(s, damping):
+        cols = _columns(packing, modes, 6)
+        full, _ = s.quadratic(cols)
+        if model == "normal":
+            rows = cols.reshape(-1, 3, cols.shape[1])
+            rows -= COMM.allreduce(rows.sum(axis=0)) / N
+        proj = np.empty((count, cols.shape[1]))
+        for i in range(count):
+            s.sample(i)
+            proj[i] = COMM.allreduce(cols.T @ s.v.getArray(readonly=True))
+    sq = proj**2
+    err = sq.std(axis=0) / np.sqrt(count)
+    assert np.all(np.abs(sq.mean(axis=0) - full) < 5 * err), (sq.mean(axis=0), full, err)
+
+
+def test_displacements_carry_the_reduced_block_and_the_complement(packing, K):
+    """u: V^T u has the reduced S_uu; the complement part is orthogonal to V."""
+    s, damping, modes = _sampler(packing, K, "normal", 20, need_u=True)
+    count = 800
+    with destroying(s, damping):
+        V = s.V
+        a = np.empty((count, 20))
+        leak = 0.0
+        for i in range(count):
+            s.sample(i)
+            u = s.u.getArray(readonly=True)
+            a[i] = COMM.allreduce(V.T @ u)
+            rest = u - V @ a[i]
+            leak = max(leak, abs(COMM.allreduce(float(rest.sum()))))
+            assert COMM.allreduce(float(rest @ rest)) > 0
+        S_uu = s.full.S[:20, :20]
+    var = (a**2).mean(axis=0)
+    err = (a**2).std(axis=0) / np.sqrt(count)
+    assert np.all(np.abs(var - np.diag(S_uu)) < 5 * err)
+    assert leak < 1e-10
+
+
+@pytest.mark.invariance
+def test_samples_do_not_depend_on_the_rank_count(packing, K):
+    """Sample 3 on this communicator against the same packing on one rank (every rank)."""
+    s, damping, modes = _sampler(packing, K, "tangential", 16, need_u=True)
+    with destroying(s, damping):
+        s.sample(3)
+        world = [gather_rows(COMM, vec.getArray(readonly=True).copy()) for vec in (s.u, s.v)]
+    alone = make_packing(MPI.COMM_SELF, N, 0.74, seed=SEED)
+    K1 = assemble_hessian(alone, stressed=True)
+    s1, d1, _ = _sampler(alone, K1, "tangential", 16, need_u=True, comm=MPI.COMM_SELF)
+    with destroying(s1, d1, K1):
+        s1.sample(3)
+        serial = [vec.getArray(readonly=True).copy() for vec in (s1.u, s1.v)]
+    for a, b in zip(world, serial):
+        assert np.allclose(a, b, rtol=1e-7, atol=1e-8 * np.abs(b).max())
+
+
+def test_a_negative_eigenvalue_is_refused_naming_the_largest_force(packing, K):
+    modes = lowest_modes(COMM, K, 4, method="dense")
+    with damping_operator("normal", K, packing, eta_n=ETA_N) as damping:
+        kappa = modes.eigenvalues.copy()
+        kappa[0] = -1e-3
+        with pytest.raises(InputError, match="largest force"):
+            ReducedSampler(packing, K, damping, kappa, modes.vectors, B, 1, eta_n=ETA_N)
+
+
+def test_the_unstressed_hessian_is_refused(packing):
+    H = assemble_hessian(packing)
+    with destroying(H), damping_operator("normal", H, packing, eta_n=ETA_N) as damping:
+        with pytest.raises(InputError, match="stressed"):
+            ReducedSampler(packing, H, damping, np.ones(4), np.zeros((4, 3 * len(packing.positions))),
+                           B, 1, eta_n=ETA_N)
