@@ -22,8 +22,10 @@ carries the velocity covariance that the commuting models have,
 ``y - G Sg^-1 V^T y`` with ``y = sqrt(B/m) Gamma^+ C^T z`` for the factor
 ``Gamma = C^T C`` (:func:`granmpi.operators.damping_factor`), one CG solve. The
 complement's displacements are ``sqrt(m) K_Q^(-1/2)`` of an independent such
-draw (Lanczos on the complement of V and the translations), computed only
-when an observable reads u (``energy``, ``contacts``).
+draw, computed only when an observable reads u (``energy``, ``contacts``):
+a Chebyshev series of x^(-1/2) on [kappa_n, ||K||_inf], which holds the
+complement's spectrum (products with K only, the iterate projected off V and
+the translations every ``DEFLATE_EVERY`` products, where the series grows).
 
 What it leaves out: the damping couplings ``V^T Gamma Q`` between the two
 parts and the non-commutation of K and Gamma inside the complement. Both
@@ -41,11 +43,12 @@ index), so samples do not depend on the rank count.
 import math
 
 import numpy as np
+from petsc4py import PETSc
 
 from .errors import ConvergenceError, InputError
 from .noise import normal_forces
 from .operators import Destroyable, cg_solver, damping_factor
-from .sampling import inverse_sqrt
+from .sampling import _mean_free
 
 __all__ = ["ReducedSampler", "reduced_lyapunov", "PREFIX"]
 
@@ -54,6 +57,8 @@ PREFIX = "granmpi_reduced_"
 # complement term (it would be the difference of two nearly equal numbers)
 IN_V = 1e-8
 SIGN_SEED = 0x5EED  # the key of the vector that fixes the modes' signs
+DEFLATE_EVERY = 8   # Chebyshev products between projections off V and the translations
+SERIES_TOL = 1e-8   # largest relative error of the series for x^(-1/2) on its interval
 
 
 def reduced_lyapunov(kappa, g, mass, B):
@@ -95,7 +100,7 @@ class ReducedSampler(Destroyable):
     gives exact expected quadratic forms of v and the estimate of their error.
     """
 
-    OWNED = ("_ksp", "_gamma", "C", "u", "v", "_x", "_y", "_z")
+    OWNED = ("_ksp", "_gamma_copy", "C", "u", "v", "_x", "_y", "_z", "_z_k")
 
     def __init__(self, packing, K, damping, kappa, vectors, B, seed, eta_n, eta_t=0.0,
                  rtol=1e-10, need_u=True):
@@ -117,10 +122,12 @@ class ReducedSampler(Destroyable):
         self.kappa = kappa
         self.u, self.v = K.createVecs()
         self._x, self._y = K.createVecs()
+        self._z_k = K.createVecLeft()
+        self._coef = None
         self.C = damping_factor(packing, eta_n, eta_t if damping.model == "tangential" else 0.0)
         self._z = self.C.createVecLeft()
         self.rows_per_contact = self.C.getSize()[0] // max(packing.n_contacts, 1)
-        self._gamma = self._ksp = None
+        self._gamma_copy = self._ksp = None
         self.iterations = []
         self._gamma = self._gamma_matrix()
         self._ksp = cg_solver(self._gamma, PREFIX + "damping_", rtol)
@@ -175,9 +182,9 @@ class ReducedSampler(Destroyable):
                              "(granmpi.operators.damping_operator with the stressed K)")
         if not d.scale:
             return d.matrix
-        gamma = d.matrix.duplicate(copy=True)
-        gamma.shift(d.scale)
-        return gamma
+        self._gamma_copy = d.matrix.duplicate(copy=True)  # ours to destroy
+        self._gamma_copy.shift(d.scale)
+        return self._gamma_copy
 
     def _gram(self, a, b):
         local = a.T @ b
@@ -227,11 +234,44 @@ class ReducedSampler(Destroyable):
         u_v = self.V @ a[:n]
         if self.need_u:
             self._complement_draw(index, 2, self._y)
-            self.iterations.append(inverse_sqrt(self.K, self._y, self.u, self.rtol,
-                                                constraints=self.V))
-            self.u.setArray(math.sqrt(self.mass) * self.u.getArray(readonly=True) + u_v)
+            y = self._y.getArray(readonly=True).copy()
+            self.u.setArray(math.sqrt(self.mass) * self._series(y) + u_v)
         else:
             self.u.setArray(u_v)
+
+    def _deflate(self, x):
+        """x less its translations and its part in span V (in place)."""
+        _mean_free(self.comm, x, self.packing.n)
+        x -= self.V @ self._dots(self.V, x)
+        return x
+
+    def _series(self, y):
+        """K^(-1/2) y on the complement of V and the translations (products with K)."""
+        if self._coef is None:
+            lower = float(self.kappa[-1])
+            upper = self.K.norm(PETSc.NormType.INFINITY)  # bounds the spectrum (Gershgorin)
+            self._coef, self._ends = chebyshev_inverse_sqrt(lower, upper, SERIES_TOL), (lower,
+                                                                                        upper)
+        lower, upper = self._ends
+        mid, half = 0.5 * (upper + lower), 0.5 * (upper - lower)
+        x_in, y_out = self._x, self._z_k
+
+        def scaled(t):  # (K - mid) t / half
+            x_in.setArray(t)
+            self.K.mult(x_in, y_out)
+            return (y_out.getArray(readonly=True) - mid * t) / half
+
+        prev = self._deflate(y)
+        cur = scaled(prev)
+        out = self._coef[0] * prev + self._coef[1] * cur
+        for k in range(2, len(self._coef)):
+            prev, cur = cur, 2.0 * scaled(cur) - prev
+            if k % DEFLATE_EVERY == 0:
+                self._deflate(cur)
+                self._deflate(prev)
+            out += self._coef[k] * cur
+        self.iterations.append(len(self._coef) - 1)
+        return self._deflate(out)
 
     # -- expected values
 
@@ -271,6 +311,25 @@ class ReducedSampler(Destroyable):
 
     def _dots_diag(self, w):
         return np.array(self.comm.allreduce((w * w).sum(axis=0)))
+
+
+def chebyshev_inverse_sqrt(lower, upper, tol):
+    """Chebyshev coefficients of x^(-1/2) on [lower, upper], the lowest degree whose largest
+    relative error on a fine grid of the interval is below ``tol``."""
+    if not 0 < lower < upper:
+        raise InputError(f"the interval of K^(-1/2) must satisfy 0 < {lower:g} < {upper:g}")
+    cheb = np.polynomial.chebyshev
+    f = lambda t: (0.5 * (upper + lower) + 0.5 * (upper - lower) * t) ** -0.5
+    grid = np.cos(np.linspace(0.0, np.pi, 4001))
+    degree = 8
+    while True:
+        coef = cheb.chebinterpolate(f, degree)
+        if np.max(np.abs(cheb.chebval(grid, coef) / f(grid) - 1)) < tol:
+            return coef
+        if degree > 100_000:
+            raise ConvergenceError(f"x^(-1/2) on [{lower:g}, {upper:g}] needs a Chebyshev "
+                                   "series of more than 100000 terms")
+        degree = int(degree * 1.25) + 1
 
 
 def relative_change(full, half):

@@ -185,6 +185,22 @@ def test_displacements_carry_the_reduced_block_and_the_complement(packing, K):
     assert leak < 1e-10
 
 
+def test_the_series_is_the_inverse_square_root_on_the_complement(packing, K):
+    """sqrt(m) K_Q^(-1/2) y against LAPACK's K on the complement of 20 modes."""
+    s, damping, modes = _sampler(packing, K, "normal", 20, need_u=True)
+    Kd = to_dense(K)
+    kap, E = np.linalg.eigh(Kd)
+    Q = E[:, 23:]
+    with destroying(s, damping):
+        rng = np.random.default_rng(5)
+        y_all = rng.standard_normal(3 * N)
+        lo = 3 * packing.offset
+        y = y_all[lo:lo + 3 * len(packing.positions)].copy()
+        out = gather_rows(COMM, s._series(y).reshape(-1, 3)).ravel()
+    expected = Q @ ((Q.T @ y_all) / np.sqrt(kap[23:]))
+    assert np.abs(out - expected).max() < 1e-7 * np.abs(expected).max()
+
+
 @pytest.mark.invariance
 def test_samples_do_not_depend_on_the_rank_count(packing, K):
     """Sample 3 on this communicator against the same packing on one rank (every rank)."""
