@@ -1,8 +1,9 @@
 # make demo   -- set up (if needed) and run the built-in default job
 # make test   -- set up (if needed) and run the whole suite on 1, 2 and 3 ranks
-# make test-fast -- the suite without the tests marked slow, serially (development; 76 s idle)
-# make docs   -- regenerate the table of job keys in docs/jobs.md from granmpi/params.py
-# make mini-campaign -- the paper's protocol at N = 1000..64000 here (~30 min), figures
+# make test-fast -- the suite without the tests marked slow, serially (development; about 2 min)
+# make docs   -- regenerate docs/options.md, the tables of docs/jobs.md and docs/campaign-cost.md,
+#                jobs/campaign-*.sh from the code (scripts/gen_docs.py)
+# make mini-campaign -- the paper's protocol at N = 1000..64000 on one machine, figures
 PY      := .venv/bin/python
 export OMPI_ALLOW_RUN_AS_ROOT := 1
 export OMPI_ALLOW_RUN_AS_ROOT_CONFIRM := 1
@@ -44,7 +45,7 @@ mini-campaign: setup
 	bash jobs/mini/campaign.sh out/mini
 
 docs:
-	$(PY) -m granmpi.params docs/jobs.md
+	$(PY) scripts/gen_docs.py
 
 bench: setup
 	$(PY) benchmarks/bench_packing.py

@@ -37,6 +37,7 @@ from .exact import ExactConfig
 from .md import MDConfig
 from .modes import ModesConfig
 from .packing import PackConfig
+from .cost import campaign_core_hours, md_samples, sample_core_seconds
 from .params import (EXIT_INTERRUPTED, NOISE_SEED_OFFSET, checkpoint_path,
                      defaults_toml, job_defaults, job_toml, parse_job_tables,
                      petsc_options_json, suggest)
@@ -108,11 +109,19 @@ def output_path(job, folder="."):
     return os.path.join(folder, name)
 
 
+def md_models(job):
+    """The md models this job's seed runs: none when ``[md] seeds`` leaves the seed out."""
+    md = job["md"]
+    if md["seeds"] >= 0 and job["job"]["seed"] >= md["seeds"]:
+        return []
+    return list(md["models"])
+
+
 def _needs(job):
     """What the observables and models require: (modes, vectors, elastic)."""
     obs = job["observe"]["quantities"]
     vectors = "modes" in obs
-    equil_auto = job["md"]["equil"] == -1 and any(m != "stokes" for m in job["md"]["models"])
+    equil_auto = job["md"]["equil"] == -1 and any(m != "stokes" for m in md_models(job))
     return vectors or equil_auto, vectors, "sv" in obs
 
 
@@ -208,7 +217,7 @@ def _stages(comm, job, logger, resume, force, folder, command):
         stages.modes(comm, path, config, logger, force=True, command=command)
     md_config, exact_config = _configs(job)
     md = job["md"]
-    for model, dynamics in ((m, d) for d in md["dynamics"] for m in md["models"]):
+    for model, dynamics in ((m, d) for d in md["dynamics"] for m in md_models(job)):
         kind = "md" if dynamics == "linear" else "nonlinear"
         if resume and done(f"results/{model}/{kind}"):
             continue
@@ -234,33 +243,43 @@ def _stages(comm, job, logger, resume, force, folder, command):
 # ---------------------------------------------------------------- campaigns
 
 SCHEDULERS = ("slurm", "pbs", "mpirun")
-# Per-particle costs from this project's benchmarks on one core (docs/benchmarks/):
-# one product with H is 0.17 us a particle (11 ms at N = 64000); a DPD-VV step
-# costs about 1.05 of them (stokes) to 1.95 (normal); an exact sample 82 us a
-# particle (5.2 s at N = 64000, two CG solves); a packing about 5 ms a particle.
-_US_PRODUCT, _US_SAMPLE, _US_PACK = 0.17, 82.0, 5000.0
-_PRODUCTS = dict(stokes=1.05, normal=1.95, mixed=1.95, tangential=3.5)  # docs/benchmarks/md.md
 
 
-def estimate_hours(job, ranks):
-    """Rough wall hours of one sample on ``ranks`` ranks (perfect scaling assumed)."""
-    n = job["packing"]["n"]
-    us = _US_PACK * n
-    md = job["md"]
-    steps = md["steps"] + (md["equil"] if md["equil"] > 0 else 5 * md["steps"])
-    us += sum(_PRODUCTS[m] * _US_PRODUCT * n * steps for m in md["models"])
-    us += len(job["exact"]["models"]) * job["exact"]["samples"] * _US_SAMPLE * n
-    return us * 1e-6 / 3600.0 / max(ranks, 1)
+def estimate_hours(job, ranks, with_md=True):
+    """Wall hours of one sample on ``ranks`` ranks (granmpi.cost; perfect scaling assumed)."""
+    return sum(sample_core_seconds(job, with_md).values()) / 3600.0 / max(ranks, 1)
+
+
+def _cost_lines(job, samples, first, ranks, hours):
+    """The ``Cost:`` lines of a campaign script's header."""
+    runs_md = md_samples(job, samples, first)
+    total = sum(campaign_core_hours(job, samples, first).values())
+    lines = [f"about {estimate_hours(job, ranks, False):.2g} h per sample on {ranks} ranks"]
+    if runs_md:
+        which = "every seed" if runs_md == samples else f"{runs_md} of the seeds"
+        lines[0] += (f" without md, {estimate_hours(job, ranks, True):.2g} h with md "
+                     f"({which});")
+    lines.append(f"{total:.3g} core-hours in all (granmpi/cost.py: measured costs, perfect "
+                 "scaling assumed;")
+    lines.append(f"docs/campaign-cost.md); {hours:g} h requested.")
+    return "\n#           ".join(lines)
 
 
 _HEADER = """#!/bin/bash
 # granmpi campaign: {samples} samples of {job_name}, seeds {first}..{last}, {ranks} ranks each.
 #
 # Launch:   {launch}
-# Cost:     about {estimate:.2g} h per sample on {ranks} ranks (estimate from
-#           docs/benchmarks: products with H, exact samples, packing; equilibration
-#           taken as 5 x the production when automatic); {hours:g} h requested.
+# Cost:     {cost}
 #           Each sample writes its own file ({output}); a re-run resumes.
+# Needs:    granmpi's environment: GRANMPI_VENV (default: .venv of the folder this is
+#           submitted from) is activated if it exists; otherwise load the modules that
+#           provide granmpi before submitting.
+"""
+
+_ENV = """VENV=${{GRANMPI_VENV:-.venv}}
+if [ -f "$VENV/bin/activate" ]; then . "$VENV/bin/activate"; fi
+command -v {granmpi} >/dev/null || {{ echo "{granmpi} not found: set GRANMPI_VENV or load its modules" >&2; exit 2; }}
+export OMP_NUM_THREADS=1
 """
 
 _BODY = {
@@ -271,8 +290,8 @@ _BODY = {
 #SBATCH --signal=USR1@300
 #SBATCH --output=granmpi-%A_%a.log
 set -uo pipefail
-export OMP_NUM_THREADS=1
-SEED=$(( {first} + SLURM_ARRAY_TASK_ID ))
+cd "${{SLURM_SUBMIT_DIR:-.}}"
+{env}SEED=$(( {first} + SLURM_ARRAY_TASK_ID ))
 srun {granmpi} run {job} --seed "$SEED" --resume
 status=$?
 # status {interrupted}: a stage was stopped by the time-limit signal after writing its checkpoint
@@ -286,13 +305,11 @@ exit "$status"
 #PBS -j oe
 set -uo pipefail
 cd "$PBS_O_WORKDIR"
-export OMP_NUM_THREADS=1
-SEED=$(( {first} + PBS_ARRAY_INDEX ))
+{env}SEED=$(( {first} + PBS_ARRAY_INDEX ))
 mpirun -n {ranks} {granmpi} run {job} --seed "$SEED" --resume
 """,
     "mpirun": """set -uo pipefail
-export OMP_NUM_THREADS=1
-status=0
+{env}status=0
 for ((i = 0; i <= {last_index}; i++)); do
   SEED=$(( {first} + i ))
   mpirun --oversubscribe -n {ranks} {granmpi} run {job} --seed "$SEED" --resume || status=1
@@ -315,9 +332,10 @@ def render(job_path, job, scheduler, samples, ranks, hours, out, first_seed=0,
     minutes = int(math.ceil(hours * 60))
     fields = dict(samples=samples, job_name=os.path.basename(job_path), first=first_seed,
                   last=first_seed + samples - 1, last_index=samples - 1, ranks=ranks,
-                  estimate=estimate_hours(job, ranks), hours=hours,
+                  cost=_cost_lines(job, samples, first_seed, ranks, hours),
                   output=job["job"]["output"].format(n=job["packing"]["n"], seed="SEED"),
                   launch=_LAUNCH[scheduler].format(out=out),
                   hhmmss=f"{minutes // 60:02d}:{minutes % 60:02d}:00", job=job_path,
                   granmpi=granmpi, interrupted=EXIT_INTERRUPTED)
+    fields["env"] = _ENV.format(**fields)
     return _HEADER.format(**fields) + _BODY[scheduler].format(**fields)

@@ -194,6 +194,9 @@ SPEC = (
     Param("steps", int, 100_000, "production steps", ("md",), toml="md.steps", check=_POS),
     Param("equil", int, -1, "equilibration steps; -1: five relaxation times", ("md",),
           toml="md.equil", check=(lambda v: v >= -1, "-1 or more")),
+    Param("md_seeds", int, -1, "run the md models only for job seeds below this (DPD-VV as a "
+          "check on a subset of a campaign's packings); -1: for every seed", toml="md.seeds",
+          check=(lambda v: v >= -1, "-1 or more")),
     Param("models", list, ["stokes", "normal"], "damping models to sample exactly (empty: "
           "none)", toml="exact.models", choices=MODELS),
     Param("samples", int, 100, "independent samples", ("sample",), toml="exact.samples",
