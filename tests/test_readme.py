@@ -63,3 +63,15 @@ def test_readme_quickstart_runs_as_written(tmp_path):
     assert (tmp_path / "md.png").stat().st_size > 0
     assert (tmp_path / "figures" / "fig3_collapse.png").exists()
     assert not list(tmp_path.glob("p2000.h5.grp-*"))  # folded by granmpi consolidate
+
+
+@pytest.mark.serial_only
+def test_api_example_runs(tmp_path):
+    text = open(os.path.join(ROOT, "docs", "api.md")).read()
+    code = re.findall(r"^```python\n(.*?)^```$", text, flags=re.M | re.S)[0]
+    (tmp_path / "example.py").write_text(code)
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    run = subprocess.run([os.path.join(ROOT, ".venv", "bin", "python"), "example.py"],
+                         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "normal exact" in run.stdout and "K_l / theory" in run.stdout
