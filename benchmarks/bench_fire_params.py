@@ -4,7 +4,7 @@
     .venv/bin/python benchmarks/bench_fire_params.py -n 8000 --seeds 1 2 3 4 5 \\
         --json docs/benchmarks/fire-params.jsonl
 
-Issue 19's second lever: FIRE's own parameters, measured over seeds, not one.
+Second lever: FIRE's own parameters, measured over seeds, not one.
 From ``granmpi pack``'s random start (phi = 0.74), each parameter set of
 ``SETS`` (granmpi's defaults, LAMMPS's FIRE 2.0 defaults, and one change at a
 time) minimises to ``--ftol``; the iteration count is exact (the trajectory

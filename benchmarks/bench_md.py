@@ -5,8 +5,8 @@ Three subcommands (from the repository root; full commands for the recorded
 results in ``docs/benchmarks/md.md``)::
 
     # N = 512000 stand-in: the 64000 packing tiled 2 x 2 x 2 (once; 15 s)
-    .venv/bin/python benchmarks/bench_md.py tile /tmp/bench/w/g_64000_1.h5 \\
-        -o /tmp/bench/w/tiled_512000.npy        # prints the granmpi pack command to run
+    .venv/bin/python benchmarks/bench_md.py tile g_64000_1.h5 \\
+        -o tiled_512000.npy        # prints the granmpi pack command to run
 
     # measurements: one JSON line per invocation, appended to --json
     mpirun -n 1 .venv/bin/python benchmarks/bench_md.py run P.h5 --json md.jsonl

@@ -6,7 +6,7 @@
     .venv/bin/python benchmarks/bench_minimizers.py -n 2000 --seeds 1 \\
         --methods fire pfire:1.0:0.1 pfire:0.5:0.1 pfire:2.0:0.1 pfire:1.0:1.0
 
-Issue 19 asks whether another minimiser needs far fewer force evaluations than
+The question here: whether another minimiser needs far fewer force evaluations than
 FIRE on these packings (phi = 0.74 from uniformly random positions). This
 counts them; it does not time them (the other methods here run on numpy and
 scipy in one process, and their cost per evaluation is not granmpi's):

@@ -4,7 +4,7 @@
     .venv/bin/python benchmarks/bench_newton_finish.py -n 8000 --seeds 1 2 3 \
         --switch 1e-4 1e-5 1e-6 --json docs/benchmarks/newton-finish.jsonl
 
-Issue 19's first lever: FIRE converges linearly near the minimum, so finish
+First lever: FIRE converges linearly near the minimum, so finish
 with Newton's method once the contact network has settled. For each seed,
 from the random start of ``granmpi pack`` (phi = 0.74), this runs FIRE alone
 to 1e-13 k sigma, then for each ``--switch`` force FIRE to it and a

@@ -13,7 +13,7 @@ For each round and each rank count, runs back to back on the same packing
 - ``lmp`` under ``mpirun -n P``, two systems read from the same positions:
   ``table``: NVE (``fix nve``, no thermostat) with the harmonic pair
   E = (1 - r)^2 / 2 tabulated (this LAMMPS, 29 Sep 2021, predates
-  ``pair_style harmonic/cut``), the issue's comparison; and ``gran/hooke``:
+  ``pair_style harmonic/cut``), the comparison; and ``gran/hooke``:
   eq. 1's normal model without noise (``pair_style gran/hooke 1 0 2*eta 0 0 0``,
   ``fix nve/sphere``; LAMMPS damps with m_eff gamma_n, m_eff = m / 2), the
   same contact force and normal dashpot granmpi's nonlinear normal step

@@ -66,10 +66,10 @@ N = 16000 packing and its modes when they are not in the work directory;
 under 2 GB)::
 
     export OMP_NUM_THREADS=1
-    .venv/bin/python benchmarks/bench_speed_error.py --work /tmp/speed-error \
+    .venv/bin/python benchmarks/bench_speed_error.py --work speed-error \
         --sizes 2000 16000 --ranks 2
     # the table and figure again from the saved JSON, without running anything:
-    .venv/bin/python benchmarks/bench_speed_error.py report /tmp/speed-error/speed-error.json
+    .venv/bin/python benchmarks/bench_speed_error.py report speed-error/speed-error.json
 
 ``measure`` (run by the above under ``mpirun``) can be used alone:
 ``mpirun -n 2 .venv/bin/python benchmarks/bench_speed_error.py measure P.h5 --json out.json``.
@@ -748,7 +748,7 @@ def _markdown(record, res):
     rb = res[big]
     fac = rb["dpdvv"][str(PAPER_DT)]["wall"] / rb["exact"]["wall"]
     goal = "met" if fac >= 100 else "NOT met"
-    L.append(f"Goal of the issue: the exact sampler reaches 5 % relative statistical error on "
+    L.append(f"Goal: the exact sampler reaches 5 % relative statistical error on "
              f"K_l of the ten lowest modes and on S_v at the lowest q shell at least 100 times "
              f"faster than DPD-VV at the paper's dt = {PAPER_DT} for N = {big}: **{goal}**, "
              f"factor {fac:.3g} (measured per-step and per-sample costs times exactly counted "
@@ -1158,7 +1158,7 @@ def main(argv=None):
         with open(args.json) as f:
             return report(json.load(f), args.out, args.figure)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--work", default="/tmp/speed-error", help="work directory (kept, reused)")
+    p.add_argument("--work", default="speed-error", help="work directory (kept, reused)")
     p.add_argument("--sizes", type=int, nargs="+", default=[2000, 16000])
     p.add_argument("--ranks", type=int, default=2)
     p.add_argument("--seed", type=int, default=1, help="packing seed")

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The linearity scan of docs/linearity.md (issue 16): nonlinear eq. 1 against the
+# The linearity scan of docs/linearity.md nonlinear eq. 1 against the
 # unstressed and the stressed linearisation, same noise, B = 1e-8 .. 1e-3.
 #
 #   bash jobs/linearity/scan.sh OUT STREAM      # STREAM: n2000 | n16000 | n16000b | stokes | n16000c | dtcheck
