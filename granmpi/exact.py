@@ -45,17 +45,18 @@ import numpy as np
 
 from .errors import ConvergenceError, InputError
 from .io import (check_checkpoint, check_group_free, check_same_config, h5_open,
-                 read_modes_for, read_packing, write_group)
+                 read_modes_for, read_modes_hessian, read_packing, write_group)
 from .log import Progress
 from .noise import normal_forces
 from .observables import OBSERVABLES, Observers
 from .params import (EXIT_INTERRUPTED, EXPECTED_SV, EXPECTED_SV_DEFAULT, HESSIAN_MODELS,
-                     checkpoint_path as _checkpoint_path, config)
+                     STRESSED_METHODS, checkpoint_path as _checkpoint_path, config)
 from .operators import (DAMPING_MODELS, assemble_hessian, cg_solver, damping_operator,
                         require_rigid, to_dense)
 from .runs import Estimate, Run, read_data
+from .reduced import ReducedSampler, relative_change
 from .sampling import COMMUTING_MODELS, ExactSampler
-from .theory import kinetic_energy, sv_stokes
+from .theory import kinetic_energy, kinetic_energy_felt, sv_stokes
 
 __all__ = ["ExactConfig", "ExactRun", "run_exact", "expected_sv", "dense_lyapunov",
            "DENSE_LYAPUNOV_N", "EXIT_INTERRUPTED", "EXPECTED_SV", "EXPECTED_SV_DEFAULT"]
@@ -63,6 +64,9 @@ __all__ = ["ExactConfig", "ExactRun", "run_exact", "expected_sv", "dense_lyapuno
 # particles: a dense Lyapunov solve of order 2 (3N - 3), O(N^3) time, 2 x 288 N^2 bytes;
 # N = 2000 takes about half an hour and 2.3 GB on one core
 DENSE_LYAPUNOV_N = 2000
+# particles up to which --stressed-method auto takes the dense Lyapunov solve (N = 500: a
+# minute on one core); the reduced method above
+DENSE_STRESSED_AUTO = 500
 
 
 @config
@@ -98,10 +102,16 @@ class ExactConfig:
         if self.hessian_model not in HESSIAN_MODELS:
             raise InputError(f"--hessian-model must be one of {', '.join(HESSIAN_MODELS)}, got "
                              f"{self.hessian_model!r}")
-        if self.hessian_model == "stressed" and self.model != "stokes":
-            raise InputError(f"exact sampling with the stressed Hessian needs a damping that "
-                             f"commutes with it: only stokes does, not {self.model!r}; use "
-                             "granmpi md --hessian-model stressed")
+        if self.stressed_method not in STRESSED_METHODS:
+            raise InputError(f"--stressed-method must be one of {', '.join(STRESSED_METHODS)}, "
+                             f"got {self.stressed_method!r}")
+        if not 0 < self.reduced_tol < 1:
+            raise InputError(f"--reduced-tol must lie in (0, 1), got {self.reduced_tol!r}")
+        if self.reduced_modes != 0 and self.reduced_modes < 4:
+            raise InputError(f"--reduced-modes must be 0 or at least 4, got {self.reduced_modes}")
+        if self.reduced_max_modes < 4:
+            raise InputError(f"--reduced-max-modes must be at least 4, got "
+                             f"{self.reduced_max_modes}")
         if not 0 <= self.seed < 2**64:
             raise InputError("--seed must lie in [0, 2**64)")
         return self
@@ -117,6 +127,15 @@ def checkpoint_path(path, model):
 def _phases(positions, box, n_vec):
     arg = 2.0 * np.pi * (positions / np.asarray(box)) @ np.asarray(n_vec, dtype=np.float64)
     return np.cos(arg), np.sin(arg)
+
+
+def _wave_columns(positions, box, n_vec):
+    """The 6 real plane waves e_a cos(q.R), e_a sin(q.R) of one wave vector (3 n_own x 6)."""
+    out = np.zeros((3 * len(positions), 6))
+    for p, part in enumerate(_phases(positions, box, n_vec)):
+        for a in range(3):
+            out[a::3, 3 * p + a] = part
+    return out
 
 
 def expected_sv(packing, H, damping, B, waves, groups, rtol=1e-10, logger=None):
@@ -215,19 +234,29 @@ class _DenseSampler:
         self.Q, self.S = dense_lyapunov(h, g, m, B)
         self.L = np.linalg.cholesky(self.S + 1e-14 * np.abs(self.S).max() * np.eye(len(self.S)))
         self.seed, self.r = seed, len(self.Q[0])
+        # Stokes drag damps the translations: each is a mode of damping eta_s, so every
+        # particle shares the velocity of covariance B / (m eta_s N) I along it
+        self.v_translation = B / (m * damping.scale * packing.n) if damping.scale else 0.0
         self.u, self.v = H.createVecs()
         lo, hi = H.getOwnershipRange()
         self.rows = slice(lo, hi)
         self.iterations = []
 
     def sample(self, index):
-        z = normal_forces(self.seed, index, np.arange(-(-2 * self.r // 3)))
-        x = self.L @ z.ravel()[:2 * self.r]
+        z = normal_forces(self.seed, index, np.arange(-(-2 * self.r // 3) + 1)).ravel()
+        x = self.L @ z[:2 * self.r]
+        v = self.Q @ x[self.r:]
+        if self.v_translation:  # one velocity per axis, the same for every particle
+            v += np.tile(math.sqrt(self.v_translation) * z[-3:], len(v) // 3)
         self.u.setArray((self.Q @ x[:self.r])[self.rows])
-        self.v.setArray((self.Q @ x[self.r:])[self.rows])
+        self.v.setArray(v[self.rows])
 
     def sigma_vv(self):
-        return self.Q @ self.S[self.r:, self.r:] @ self.Q.T
+        out = self.Q @ self.S[self.r:, self.r:] @ self.Q.T
+        if self.v_translation:
+            n = len(out) // 3
+            out += self.v_translation * np.kron(np.ones((n, n)), np.eye(3))
+        return out
 
     def destroy(self):
         for vec in (self.u, self.v):
@@ -235,6 +264,9 @@ class _DenseSampler:
 
 
 # ---------------------------------------------------------------- the run
+
+METHOD_NAMES = {"commuting": "exact sampler (CG)", "dense": "dense Lyapunov",
+                "reduced": "reduced Lyapunov"}
 
 class ExactRun(Run):
     """One exact-sampling run on one file (collective).
@@ -262,6 +294,34 @@ class ExactRun(Run):
         self.resume = resume
         self.eigenvalues, self.vectors = read_modes_for(comm, path, self.packing,
                                                         config.observe)
+        stored = read_modes_hessian(comm, path)
+        if "modes" in config.observe and stored != config.hessian_model:
+            raise InputError(
+                f"{path} stores modes of the {stored} Hessian, and K_l of a "
+                f"{config.hessian_model} run must be projected on the modes of its own: run "
+                f"'granmpi modes {path} --hessian-model {config.hessian_model} --store-vectors "
+                "--force', or leave 'modes' out of --observe")
+        self.method = self._method()
+        if self.method == "dense" and self.packing.n > DENSE_LYAPUNOV_N:
+            raise InputError(
+                f"the dense Lyapunov solve is limited to N <= {DENSE_LYAPUNOV_N} particles "
+                f"(this packing has {self.packing.n}); use --stressed-method reduced"
+                if config.hessian_model == "stressed" else
+                f"the {config.model} model has no exact sampler beyond the dense Lyapunov "
+                f"solve, limited to N <= {DENSE_LYAPUNOV_N} particles (this packing has "
+                f"{self.packing.n}); use granmpi md")
+        self.reduced = {}
+
+    def _method(self):
+        """'commuting', 'dense' or 'reduced': how this run's steady state is found."""
+        c = self.config
+        if c.model == "stokes" or (c.model in COMMUTING_MODELS and c.hessian_model != "stressed"):
+            return "commuting"
+        if c.hessian_model != "stressed":
+            return "dense"  # tangential damping with H
+        if c.stressed_method == "auto":
+            return "dense" if self.packing.n <= DENSE_STRESSED_AUTO else "reduced"
+        return c.stressed_method
 
     def prepare(self):
         c, p = self.config, self.packing
@@ -269,18 +329,74 @@ class ExactRun(Run):
         self.H = assemble_hessian(p, stressed=stressed)
         self.damping = damping_operator(c.model, self.H, p, eta_s=c.eta_s, eta_n=c.eta_n,
                                         eta_t=c.eta_t)
-        if c.model in COMMUTING_MODELS:
-            self.sampler = ExactSampler(p, self.H, self.damping, c.B, c.seed, c.rtol)
-        else:
-            self.sampler = _DenseSampler(self.comm, p, self.H, self.damping, c.B, c.seed)
         self.obs = Observers(self.comm, p, self.vectors, c.observe, c.q_max, c.sv_shells,
                              c.sv_per_bin, (1, 1, 1), potential=self.H if stressed else None,
                              extra=self.extra_observables)
+        if self.method == "commuting":
+            self.sampler = ExactSampler(p, self.H, self.damping, c.B, c.seed, c.rtol)
+        elif self.method == "dense":
+            self.sampler = _DenseSampler(self.comm, p, self.H, self.damping, c.B, c.seed)
+        else:
+            self.sampler = self._reduced_sampler()
         self.next, self.wall, self.total = 0, 0.0, c.samples
         self.logger.info("sample: %s model, N = %d, %d samples, B = %g, seed %d", c.model, p.n,
                          c.samples, c.B, c.seed)
         if self.resume:
             self._restore()
+
+    def _reduced_sampler(self):
+        """The reduced Lyapunov sampler on the fewest K modes (doubling) that meet reduced_tol."""
+        from .modes import lowest_modes
+
+        c, p = self.config, self.packing
+        n_dofs = 3 * p.n
+        need_u = bool({"energy", "contacts"} & set(c.observe))
+        stored = 0 if self.vectors is None else len(self.vectors)
+        n = min(c.reduced_modes or max(64, 2 * stored), n_dofs - 3)
+        columns = self._check_columns()
+        while True:
+            if stored >= n:
+                kappa, vectors = self.eigenvalues[:n], self.vectors[:n]
+            else:
+                found = lowest_modes(self.comm, self.H, n, positions=p.positions, box=p.box,
+                                     logger=self.logger)
+                kappa, vectors = found.eigenvalues, found.vectors
+            sampler = ReducedSampler(p, self.H, self.damping, kappa, vectors, c.B, c.seed,
+                                     eta_n=c.eta_n, eta_t=c.eta_t, rtol=c.rtol, need_u=need_u)
+            full, half = sampler.quadratic(columns)
+            full, half = self._checked_values(full), self._checked_values(half)
+            estimate = relative_change(full, half)
+            self.logger.info("sample: reduced Lyapunov on %d modes of K (kappa_n = %.4e): "
+                             "estimated error %.2e (K_l %.2e, S_v(q_1) %.2e; --reduced-tol %g)",
+                             n, kappa[-1], estimate, relative_change(full[:-1], half[:-1]),
+                             relative_change(full[-1:], half[-1:]), c.reduced_tol)
+            if estimate <= c.reduced_tol or n >= n_dofs - 3:
+                break
+            sampler.destroy()
+            if n >= c.reduced_max_modes:
+                raise ConvergenceError(
+                    f"--reduced-tol {c.reduced_tol:g} cannot be met with at most "
+                    f"--reduced-max-modes {c.reduced_max_modes} modes of K: the estimate is "
+                    f"{estimate:.3e} at n = {n}; raise --reduced-max-modes or --reduced-tol")
+            n = min(2 * n, c.reduced_max_modes, n_dofs - 3)
+        self.reduced = dict(reduced_n=n, reduced_kappa_n=float(kappa[-1]),
+                            reduced_error_estimate=estimate, reduced_tol=c.reduced_tol)
+        return sampler
+
+    def _check_columns(self):
+        """The vectors whose expected values the error estimate follows: the stored modes and
+        the plane waves of the lowest shell (this rank's rows, one column each)."""
+        p = self.packing
+        modes = [] if self.vectors is None else [np.asarray(self.vectors).T]
+        self._n_check_modes = 0 if self.vectors is None else len(self.vectors)
+        lowest = np.eye(3, dtype=np.int64)  # |n|^2 = 1
+        waves = [_wave_columns(p.positions, p.box, nv) for nv in lowest]
+        return np.hstack(modes + waves)
+
+    def _checked_values(self, values):
+        """(stored modes' values..., the lowest shell's summed S_v)."""
+        m = self._n_check_modes
+        return np.concatenate([values[:m], [values[m:].sum()]])
 
     # -- the loop (granmpi.runs.Run.loop)
 
@@ -316,6 +432,8 @@ class ExactRun(Run):
         if obs.modes is not None:
             data["mode_eigenvalues"] = self.eigenvalues
             data["kinetic_energy_expected"] = self._expected_kinetic()
+            if c.hessian_model == "stressed":
+                data.update(self._theory_lines())
         if obs.sv is not None and c.expected_sv != "none":
             data["sv_expected"] = self._expected_sv()
         if c.snapshot:
@@ -328,13 +446,38 @@ class ExactRun(Run):
                      seconds_per_sample=self.wall / c.samples, n_ranks=self.comm.Get_size(),
                      cg_iterations_mean=float(its.mean()) if len(its) else 0.0,
                      cg_iterations_max=int(its.max()) if len(its) else 0,
-                     method="dense Lyapunov" if c.model not in COMMUTING_MODELS
-                     else "exact sampler (CG)", command=self.command or "")
+                     method=METHOD_NAMES[self.method], command=self.command or "")
+        for key, value in self.reduced.items():
+            (data if isinstance(value, np.ndarray) else attrs)[key] = value
         Observers.warn_if_open(self.logger, attrs, 1e-3, c.B)
         attrs["warnings"] = self.warnings.text()
         write_group(self.comm, self.path, self.group, data=data, attrs=attrs, rows=rows)
         self.remove_checkpoint()
         return dict(data=data, attrs=attrs)
+
+    def _theory_lines(self):
+        """The stored modes of K: the damping each feels, e^T Gamma e, and the two laws.
+
+        ``kinetic_energy_felt`` is B / (2 e^T Gamma e), the per-mode law with the damping the
+        mode feels; ``kinetic_energy_naive`` the paper's law evaluated with K's eigenvalues
+        (B k / (2 eta_n kappa) for normal damping; nan for tangential, which has none).
+        """
+        c, p = self.config, self.packing
+        felt = np.empty(len(self.eigenvalues))
+        x, y = self.H.createVecs()
+        try:
+            for l, e in enumerate(self.vectors):
+                x.setArray(e)
+                self.damping.mult(None, x, y)
+                felt[l] = x.dot(y)
+        finally:
+            x.destroy()
+            y.destroy()
+        naive = (kinetic_energy(c.model, self.eigenvalues, c.B, c.eta_s, c.eta_n,
+                                p.attrs["spring_constant"]) if c.model in COMMUTING_MODELS
+                 else np.full(len(felt), np.nan))
+        return dict(mode_damping_felt=felt, kinetic_energy_felt=kinetic_energy_felt(felt, c.B),
+                    kinetic_energy_naive=naive)
 
     def _snapshot(self):
         """Rows of the last sample's velocity and instantaneous Psi_i (collective)."""
@@ -351,19 +494,34 @@ class ExactRun(Run):
 
     def _expected_kinetic(self):
         c, p = self.config, self.packing
-        if c.model in COMMUTING_MODELS:
+        if self.method == "commuting":
             return kinetic_energy(c.model, self.eigenvalues, c.B, c.eta_s, c.eta_n,
                                   p.attrs["spring_constant"])
+        if self.method == "reduced":
+            full, half = self.sampler.quadratic(np.asarray(self.vectors).T)
+            self.reduced["kinetic_energy_expected_change"] = 0.5 * p.attrs["mass"] * np.abs(
+                full - half)
+            return 0.5 * p.attrs["mass"] * full
         s_vv = self.sampler.sigma_vv()  # dense, on every rank (small N)
         full = np.concatenate(self.comm.allgather(self.vectors), axis=1)
         return 0.5 * p.attrs["mass"] * np.einsum("la,ab,lb->l", full, s_vv, full)
 
     def _expected_sv(self):
         c, p, w = self.config, self.packing, self.obs.waves
-        if c.model in COMMUTING_MODELS:
-            groups = dict(all=range(len(w.q)), shells=np.flatnonzero(w.exact),
-                          lowest=np.flatnonzero(w.exact)[:1])[c.expected_sv]
+        groups = dict(all=range(len(w.q)), shells=np.flatnonzero(w.exact),
+                      lowest=np.flatnonzero(w.exact)[:1])[c.expected_sv]
+        if self.method == "commuting":
             return expected_sv(p, self.H, self.damping, c.B, w, groups, c.rtol, self.logger)
+        if self.method == "reduced":
+            out, change = np.full(len(w.q), np.nan), np.full(len(w.q), np.nan)
+            for g in groups:
+                acc = np.zeros(2)
+                for nv in w.n[w.group == g]:
+                    full, half = self.sampler.quadratic(_wave_columns(p.positions, p.box, nv))
+                    acc += full.sum(), half.sum()
+                out[g], change[g] = acc / (p.n * w.counts[g])
+            self.reduced["sv_expected_change"] = np.abs(out - change)
+            return out
         s_vv = self.sampler.sigma_vv()
         x = np.concatenate(self.comm.allgather(p.positions))
         out = np.empty(len(w.q))

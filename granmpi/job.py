@@ -74,17 +74,21 @@ def _consistent(job):
         raise InputError("[packing] box applies only to a .npy import")
     if p["from"].endswith(".npy") and not p["box"]:
         raise InputError("[packing] from = a .npy file needs [packing] box")
-    if "tangential" in job["exact"]["models"]:
+    if "tangential" in job["exact"]["models"] and job["exact"]["hessian_model"] != "stressed":
         from .exact import DENSE_LYAPUNOV_N
 
         if not p["from"] and p["n"] > DENSE_LYAPUNOV_N:
             raise InputError(f"[exact] models has tangential, whose exact path is a dense "
                              f"Lyapunov solve limited to N <= {DENSE_LYAPUNOV_N}; [packing] "
                              f"n = {p['n']}: run tangential with [md] instead")
-    if job["exact"]["hessian_model"] == "stressed" and set(job["exact"]["models"]) - {"stokes"}:
-        raise InputError("[exact] hessian_model = stressed samples only the stokes model "
-                         "exactly (its damping commutes with the stressed Hessian); [exact] "
-                         f"models = {job['exact']['models']}")
+    ex = job["exact"]
+    if (ex["hessian_model"] == "stressed" and ex["stressed_method"] == "dense"
+            and set(ex["models"]) - {"stokes"} and not p["from"]):
+        from .exact import DENSE_LYAPUNOV_N
+
+        if p["n"] > DENSE_LYAPUNOV_N:
+            raise InputError(f"[exact] stressed_method = dense is limited to N <= "
+                             f"{DENSE_LYAPUNOV_N}; [packing] n = {p['n']}: use 'reduced'")
     if job["modes"]["method"] == "dense" and not p["from"] and 3 * p["n"] > DENSE_LIMIT:
         raise InputError(f"[modes] method = dense is limited to 3N <= {DENSE_LIMIT}")
     if job["modes"]["nev"] == 0 and not p["from"] and 3 * p["n"] > DENSE_LIMIT:
@@ -168,6 +172,9 @@ def _configs(job):
                      petsc_options=petsc_options_json(md["petsc_options"]))
     exact_config = dict(common, samples=ex["samples"], expected_sv=ex["expected_sv"],
                         snapshot=ex["snapshot"], hessian_model=ex["hessian_model"],
+                        stressed_method=ex["stressed_method"], reduced_tol=ex["reduced_tol"],
+                        reduced_modes=ex["reduced_modes"],
+                        reduced_max_modes=ex["reduced_max_modes"],
                         petsc_options=petsc_options_json(ex["petsc_options"]))
     return md_config, exact_config
 

@@ -322,18 +322,35 @@ def lowest_modes(comm, H, nev, method="auto", tol=None, max_it=None, zero_tol=1e
     threshold = _zero_threshold(H, zero_tol)
     if tol is None:
         tol = default_tol(method)
-    if method == "dense":
-        if logger:
-            _dense_estimate(comm, logger, n_dofs)
-        modes = _dense(comm, H, nev, threshold)
-    elif method == "sinvert-checked":
-        modes = _krylov(comm, H, nev, tol, max_it, threshold, logger)
-    elif method == "chebyshev":
-        modes = _chebyshev(comm, H, nev, tol, max_it, threshold, positions, box, logger)
-    elif method in BLOCK_METHODS:
-        modes = _block(comm, H, nev, method, tol, max_it, threshold, positions, box, logger)
-    else:
-        modes = _slepc(comm, H, nev, method, tol, max_it, threshold, logger)
+    try:
+        if method == "dense":
+            if logger:
+                _dense_estimate(comm, logger, n_dofs)
+            modes = _dense(comm, H, nev, threshold)
+        elif method == "sinvert-checked":
+            modes = _krylov(comm, H, nev, tol, max_it, threshold, logger)
+        elif method == "chebyshev":
+            modes = _chebyshev(comm, H, nev, tol, max_it, threshold, positions, box, logger)
+        elif method in BLOCK_METHODS:
+            modes = _block(comm, H, nev, method, tol, max_it, threshold, positions, box, logger)
+        else:
+            modes = _slepc(comm, H, nev, method, tol, max_it, threshold, logger)
+    except FloppyError as exc:
+        if not H.getAttr("granmpi_stressed"):
+            raise
+        force = H.getAttr("granmpi_max_force")
+        raise FloppyError(
+            f"{exc}. With the stressed K a negative eigenvalue counts as one too: K is "
+            "positive semi-definite only at a true minimum, and this packing's largest force "
+            f"is {force if force is not None else float('nan'):.3e} k sigma; minimise it again "
+            "(granmpi pack --from ... --relax) or use the unstressed H") from None
+    if H.getAttr("granmpi_stressed") and len(modes.eigenvalues) and modes.eigenvalues[0] < 0:
+        force = H.getAttr("granmpi_max_force")
+        raise FloppyError(
+            f"the stressed K has a negative eigenvalue {modes.eigenvalues[0]:.3e}: the packing "
+            f"is not at a minimum (its largest force is "
+            f"{force if force is not None else float('nan'):.3e} k sigma); minimise it again "
+            "(granmpi pack --from ... --relax) or use the unstressed H")
     modes.residuals = _residuals(H, modes.eigenvalues, modes.vectors)
     modes.settings.update(zero_threshold=threshold, n_requested=int(nev))
     if not keep_vectors:

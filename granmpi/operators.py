@@ -229,6 +229,7 @@ def assemble_hessian(packing, stressed=False, prefix="granmpi_hessian_"):
     if not stressed and mat.getType() != PETSc.Mat.Type.MPIBAIJ:  # 3.18 MPIBAIJ refuses MAT_SPD
         mat.setOption(_Opt.SPD, True)
     mat.setAttr("granmpi_stressed", bool(stressed))
+    mat.setAttr("granmpi_max_force", packing.attrs.get("max_force"))  # named if K is not PSD
     return mat
 
 

@@ -44,6 +44,7 @@ MODE_METHODS = ("auto", "chebyshev", "sinvert", "sinvert-checked", "sinvert-cg",
 HESSIANS = ("contacts", "assembled")
 # the paper's unstressed H (d phi/dr = 0), or the full Hessian with the prestress term
 HESSIAN_MODELS = ("unstressed", "stressed")
+STRESSED_METHODS = ("auto", "dense", "reduced")  # granmpi sample --stressed-method
 DYNAMICS = ("linear", "nonlinear")  # m u'' + Gamma u' + H u = F^R, or eq. 1 itself
 EXPECTED_SV = ("all", "shells", "lowest", "none")
 EXPECTED_SV_DEFAULT = "lowest"  # 6 CG solves per wave vector: every group is opt-in
@@ -257,9 +258,23 @@ SPEC = (
           "Psi_i (`velocity_snapshot`, `psi_snapshot`: the paper's Fig. 2)", ("sample",),
           toml="exact.snapshot"),
     Param("hessian_model", str, "unstressed", "the paper's unstressed H, or the stressed K "
-          "with the prestress term (the exact small-B limit of eq. 1; only `stokes` is "
-          "sampled exactly with it)", ("sample",), toml="exact.hessian_model",
+          "with the prestress term (the exact small-B limit of eq. 1: Stokes drag exactly, "
+          "the other models by --stressed-method)", ("sample",), toml="exact.hessian_model",
           choices=HESSIAN_MODELS),
+    Param("stressed_method", str, "auto", "steady state of K with normal, tangential or "
+          "mixed damping: `dense` (the Lyapunov equation of order 6N, N <= 2000), `reduced` "
+          "(an exact Lyapunov equation on the lowest n modes of K, the commuting covariance on "
+          "the rest; n from --reduced-tol), auto: dense for N <= 500", ("sample",),
+          toml="exact.stressed_method", choices=STRESSED_METHODS),
+    Param("reduced_tol", float, 0.01, "reduced method: bound on the relative change of the "
+          "expected K_l and lowest-shell S_v from n/2 to n modes of K (the error estimate); n "
+          "doubles until it holds", ("sample",), toml="exact.reduced_tol", check=_UNIT),
+    Param("reduced_modes", int, 0, "reduced method: the first n (0: twice the stored modes, "
+          "at least 64)", ("sample",), toml="exact.reduced_modes",
+          check=(lambda v: v == 0 or v >= 4, "0 or at least 4")),
+    Param("reduced_max_modes", int, 2048, "reduced method: the largest n tried before the "
+          "tolerance is declared out of reach", ("sample",), toml="exact.reduced_max_modes",
+          check=(lambda v: v >= 4, "at least 4")),
     Param("petsc_options", dict, {}, "PETSc options of each md run (names without the dash, "
           "starting granmpi_), recorded in its results", ("md",), flag=None,
           toml="md.petsc_options"),

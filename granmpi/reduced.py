@@ -55,7 +55,7 @@ __all__ = ["ReducedSampler", "reduced_lyapunov", "PREFIX"]
 PREFIX = "granmpi_reduced_"
 # a requested vector with less than this fraction of its norm outside V has no
 # complement term (it would be the difference of two nearly equal numbers)
-IN_V = 1e-8
+IN_V = 1e-6
 SIGN_SEED = 0x5EED  # the key of the vector that fixes the modes' signs
 DEFLATE_EVERY = 8   # Chebyshev products between projections off V and the translations
 SERIES_TOL = 1e-8   # largest relative error of the series for x^(-1/2) on its interval

@@ -29,7 +29,8 @@ import numpy as np
 from .errors import InputError
 from .params import ETA
 
-__all__ = ["mode_damping", "kinetic_energy", "relaxation_time", "sv_stokes", "sv_low_q",
+__all__ = ["mode_damping", "kinetic_energy", "kinetic_energy_felt", "relaxation_time",
+           "sv_stokes", "sv_low_q",
            "dpdvv_step_matrices", "dpdvv_covariance", "dpdvv_kinetic_energy"]
 
 
@@ -48,6 +49,16 @@ def mode_damping(model, eigenvalues, eta_s=ETA, eta_n=ETA, spring_constant=1.0):
 def kinetic_energy(model, eigenvalues, B=1e-4, eta_s=ETA, eta_n=ETA, spring_constant=1.0):
     """The stationary K_l = B / (2 gamma_l) of each mode (continuous time)."""
     return B / (2.0 * mode_damping(model, eigenvalues, eta_s, eta_n, spring_constant))
+
+
+def kinetic_energy_felt(gammas, B=1e-4):
+    """K_l = B / (2 gamma_l) with gamma_l = e_l^T Gamma e_l, the damping mode l feels.
+
+    Exact when Gamma commutes with the operator of the dynamics (gamma_l is then its
+    eigenvalue); for the stressed K under contact damping it is the law of isolated modes
+    (couplings e_l^T Gamma e_m neglected), which the exact steady state tests.
+    """
+    return B / (2.0 * np.asarray(gammas, dtype=np.float64))
 
 
 def relaxation_time(eigenvalues, gammas, mass=1.0):

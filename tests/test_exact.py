@@ -282,15 +282,8 @@ def test_stressed_stokes_sampling_has_the_equipartition_of_K(base, folder):
 
 
 @pytest.mark.parametrize("model", ["normal", "mixed", "tangential"])
-def test_stressed_exact_sampling_refuses_non_commuting_damping(model):
-    with pytest.raises(InputError, match="only stokes"):
-        ExactConfig(model=model, hessian_model="stressed").check()
-
-
-def test_job_refuses_stressed_exact_sampling_of_normal_damping():
-    from granmpi.job import parse_job
-
-    with pytest.raises(InputError, match="hessian_model = stressed"):
-        parse_job(dict(exact=dict(models=["stokes", "normal"], hessian_model="stressed")))
-    job = parse_job(dict(exact=dict(models=["stokes"], hessian_model="stressed")))
-    assert job["exact"]["hessian_model"] == "stressed"
+def test_stressed_exact_sampling_takes_every_damping_model(model):
+    """(tests/test_exact_stressed.py checks the values.)"""
+    assert ExactConfig(model=model, hessian_model="stressed").check().stressed_method == "auto"
+    with pytest.raises(InputError, match="stressed-method"):
+        ExactConfig(model=model, hessian_model="stressed", stressed_method="sparse").check()
