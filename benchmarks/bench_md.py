@@ -71,6 +71,19 @@ import time
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def shown(arg):
+    """A command-line argument as the results show it: a path under the
+    repository relative to its root, any other absolute path by its name only
+    (no machine's paths in the records)."""
+    if not os.path.isabs(arg):
+        return arg
+    if arg.startswith(ROOT + os.sep):
+        return os.path.relpath(arg, ROOT)
+    return os.path.basename(arg)
+
+
 ETA, B, DT, MASS, SEED = 0.158, 1e-4, 0.005, 1.0, 2024
 MODELS = ("stokes", "normal")
 TARGET_SECONDS = 0.02  # each timed batch lasts at least this long
@@ -540,7 +553,7 @@ def cmd_run(args):
     comm.Allreduce(local, worst, op=MPI.MAX)
     # the local noise time alone (no barrier spread): median over rounds, max over ranks
     result = dict(
-        packing=os.path.abspath(args.packing), label=args.label, n=int(packing.n), ranks=size,
+        packing=shown(os.path.abspath(args.packing)), label=args.label, n=int(packing.n), ranks=size,
         n_own_max=comm.allreduce(len(gid), op=MPI.MAX),
         date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         host=platform.node(), cpus=os.cpu_count(), load_before=load_before,

@@ -34,6 +34,7 @@ import argparse
 import datetime
 import json
 import os
+import shlex
 import re
 import shutil
 import subprocess
@@ -44,6 +45,19 @@ import time
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def shown(arg):
+    """A command-line argument as the results show it: a path under the
+    repository relative to its root, any other absolute path by its name only
+    (no machine's paths in the records)."""
+    if not os.path.isabs(arg):
+        return arg
+    if arg.startswith(ROOT + os.sep):
+        return os.path.relpath(arg, ROOT)
+    return os.path.basename(arg)
+
+
 ENV = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
            OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", H5PY_ALWAYS_USE_MPI="1")
 EVENTS = ("MatMult", "MatMatMultNum", "MatSolve", "MatMatSolve", "PCApply", "KSPSolve",
@@ -256,7 +270,8 @@ def main():
         "Reproduce with:",
         "",
         "```sh",
-        " ".join([".venv/bin/python", "benchmarks/bench_modes_methods.py"] + sys.argv[1:]),
+        shlex.join([".venv/bin/python", "benchmarks/bench_modes_methods.py"]
+                   + [shown(a) for a in sys.argv[1:]]),
         "```",
         "",
         f"- date: {datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds')}; "

@@ -83,6 +83,37 @@ def child_env() -> dict:
     return env
 
 
+def shown(path) -> str:
+    """A path as the results file shows it: repository-relative, WORK for the
+    work directory, a bare command name for an executable found on PATH, so
+    that no machine's absolute paths are written."""
+    text = str(path)
+    work = SHOWN.get("workdir")
+    if work and (text == work or text.startswith(work + os.sep)):
+        return "WORK" + text[len(work):]
+    if not os.path.isabs(text):
+        return text
+    absolute = os.path.abspath(text)  # not resolved: .venv/bin/python is a link
+    if absolute.startswith(str(REPO) + os.sep):
+        return os.path.relpath(absolute, REPO)
+    name = os.path.basename(text)
+    found = shutil.which(name)
+    if found and os.path.realpath(found) == os.path.realpath(text):
+        return name
+    if Path(text).resolve() == Path(sys.executable).resolve():
+        return "python"
+    return text
+
+
+def shown_command(cmd: list[str]) -> str:
+    """shlex.join of cmd with every argument through shown()."""
+    return shlex.join(shown(a) if os.path.isabs(a) else a for a in cmd)
+
+
+# the work directory, once chosen (for shown())
+SHOWN: dict = {}
+
+
 def mpirun_prefix(args, nranks: int, rss_file: Path | None) -> list[str]:
     cmd = [args.mpirun, "--oversubscribe", "-n", str(nranks)]
     if rss_file is not None:
@@ -230,7 +261,7 @@ def run_granmpi(args, workdir: Path, n: int, p: int) -> dict:
     res = run_timed(cmd, REPO, workdir / f"{tag}.stdout", stderr_path,
                     args.timeout)
     row = {"code": "granmpi", "n": n, "p": p,
-           "cmd": f"cd {shlex.quote(str(REPO))} && {shlex.join(cmd)}",
+           "cmd": shown_command(cmd),
            "wall": res["wall"], "load": res["load"], "status": "ok",
            "detail": ""}
     row["rss_mib"], row["rss_ranks"] = (read_rss_mib(rss_file)
@@ -383,7 +414,7 @@ def run_lammps(args, workdir: Path, n: int, p: int) -> dict:
     log(f"LAMMPS  N={n} P={p}: (cd {workdir} && {shlex.join(cmd)})")
     res = run_timed(cmd, workdir, stdout_path, stderr_path, args.timeout)
     row = {"code": "LAMMPS", "n": n, "p": p,
-           "cmd": f"cd {shlex.quote(str(workdir))} && {shlex.join(cmd)}",
+           "cmd": f"cd WORK && {shown_command(cmd)}",
            "wall": res["wall"], "load": res["load"], "status": "ok",
            "detail": ""}
     row["rss_mib"], row["rss_ranks"] = (read_rss_mib(rss_file)
@@ -460,8 +491,8 @@ def reproduce_command(args) -> str:
     try:
         out = Path(args.out).resolve().relative_to(REPO)
     except ValueError:
-        out = Path(args.out).resolve()
-    parts = [args.python, "benchmarks/bench_packing.py",
+        out = Path(args.out).name
+    parts = [shown(args.python), "benchmarks/bench_packing.py",
              "--sizes", *map(str, args.sizes),
              "--ranks", *map(str, args.ranks),
              "--phi", repr(args.phi), "--seed", str(args.seed),
@@ -479,7 +510,7 @@ def reproduce_command(args) -> str:
             parts += ["--" + opt.replace("_", "-"), str(getattr(args, opt))]
     if not args.rss:
         parts.append("--no-rss")
-    return f"cd {shlex.quote(str(REPO))} && {shlex.join(parts)}"
+    return shlex.join(parts)
 
 
 def markdown_report(args, rows, meta) -> str:
@@ -488,9 +519,9 @@ def markdown_report(args, rows, meta) -> str:
     md += [f"- date: {meta['date']}",
            f"- `nproc --all`: {meta['nproc']} ({meta['cpu']})",
            f"- host: {meta['host']}, {meta['os']}",
-           f"- LAMMPS: `{args.lmp}`, {meta['lammps_version']}",
+           f"- LAMMPS: `{shown(args.lmp)}`, {meta['lammps_version']}",
            f"- MPI: {meta['mpi_version']}",
-           f"- Python for granmpi: `{args.python}`",
+           f"- Python for granmpi: `{shown(args.python)}`",
            f"- problem: N harmonic spheres of diameter 1, phi = {args.phi}, "
            f"periodic cube, seed {args.seed}, "
            f"force tolerance {args.ftol:g}",
@@ -560,7 +591,7 @@ def markdown_report(args, rows, meta) -> str:
            "1-minute load average before / after each run in brackets (a "
            "load well above P means something else competed for the "
            "CPUs). Work directory: "
-           + (f"`{meta['workdir']}` (kept)." if meta["workdir_kept"]
+           + ("`WORK` (kept)." if meta["workdir_kept"]
               else "a temporary directory, removed after the run."), ""]
     for r in rows:
         md += [f"- {r['code']} N={r['n']} P={r['p']} [load {r['load']}]: "
@@ -666,6 +697,7 @@ def main(argv=None) -> int:
     workdir = Path(tempfile.mkdtemp(prefix="bench_packing_") if temporary
                    else args.workdir).resolve()
     workdir.mkdir(parents=True, exist_ok=True)
+    SHOWN["workdir"] = str(workdir)
     log(f"work directory: {workdir}")
 
     meta = {

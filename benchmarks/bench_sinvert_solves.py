@@ -29,6 +29,20 @@ import time
 
 import numpy as np
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def shown(arg):
+    """A command-line argument as the results show it: a path under the
+    repository relative to its root, any other absolute path by its name only
+    (no machine's paths in the records)."""
+    if not os.path.isabs(arg):
+        return arg
+    if arg.startswith(ROOT + os.sep):
+        return os.path.relpath(arg, ROOT)
+    return os.path.basename(arg)
+
+
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -87,7 +101,7 @@ def main():
         r.axpy(-1.0, b)
         res.append(r.norm() / b.norm())
     rss = comm.allreduce(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, op=MPI.MAX)
-    result = dict(packing=os.path.abspath(args.packing), n=packing.n, ranks=comm.Get_size(),
+    result = dict(packing=shown(os.path.abspath(args.packing)), n=packing.n, ranks=comm.Get_size(),
                   assemble_s=t_assemble, setup_s=t_setup, solve_s_median=float(np.median(times)),
                   solve_s=times, cg_iterations=its, max_relative_residual=max(res),
                   inner_rtol=modes.INNER_RTOL, shift=shift, peak_rss_kib_max_rank=rss,

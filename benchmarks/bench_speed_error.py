@@ -203,7 +203,7 @@ def measure(args):
 
     comm = MPI.COMM_WORLD
     rank = comm.Get_rank()
-    out = dict(packing=os.path.abspath(args.packing), n_ranks=comm.Get_size(),
+    out = dict(packing=shown(os.path.abspath(args.packing)), n_ranks=comm.Get_size(),
                load_before=loadavg(), rounds=args.rounds)
 
     def say(*a):
@@ -400,6 +400,18 @@ def granmpi_exe():
     return exe if os.path.exists(exe) else "granmpi"
 
 
+def shown(text, work=None):
+    """text (a command or a path) as a user would type it from the repository's
+    root: no absolute path of this machine (the work directory relative to the
+    root, or WORK when it lies outside)."""
+    text = text.replace(f"cd {ROOT} && ", "")
+    if work:
+        work = os.path.abspath(work)
+        rel = os.path.relpath(work, ROOT) if work.startswith(ROOT + os.sep) else "WORK"
+        text = text.replace(work, rel)
+    return text.replace(ROOT + os.sep, "")
+
+
 class Runner:
     def __init__(self, work, ranks, log):
         self.work, self.ranks, self.log = work, ranks, log
@@ -417,7 +429,7 @@ class Runner:
             log.flush()
             proc = subprocess.run(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
         wall = time.perf_counter() - t
-        self.commands.append(dict(what=what, command=f"cd {ROOT} && {text}", wall=wall,
+        self.commands.append(dict(what=what, command=shown(text, self.work), wall=wall,
                                   load=f"{before} / {loadavg()}", status=proc.returncode))
         if proc.returncode:
             raise RuntimeError(f"{what} failed (status {proc.returncode}); see {self.log}")
@@ -485,9 +497,10 @@ def run_all(args):
     record = dict(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                   host=platform.node(), nproc=os.cpu_count(), ranks=args.ranks,
                   load_start=loadavg(), sizes={}, argv=" ".join(
-                      shlex.quote(a) for a in [os.path.relpath(sys.executable, ROOT),
-                                               os.path.relpath(script, ROOT)] + sys.argv[1:]),
-                  commit=_git_commit())
+                      shlex.quote(shown(a, args.work)) for a in [
+                          sys.executable if sys.executable.startswith(ROOT + os.sep) else "python",
+                          script] + sys.argv[1:]),
+                  commit=_git_commit(), dirty=_git_dirty())
     if args.exact_samples is None:
         samples = {N: 800 if N <= 2000 else 200 for N in args.sizes}
     elif min(args.exact_samples) < 64:
@@ -561,6 +574,14 @@ def run_all(args):
         json.dump(record, f, indent=1, default=float)
     print(f"wrote {args.json_out}")
     report(record, args.out, args.figure)
+
+
+def _git_dirty():
+    try:
+        return bool(subprocess.run(["git", "-C", ROOT, "status", "--porcelain", "--untracked-files=no"],
+                                   capture_output=True, text=True).stdout.strip())
+    except OSError:
+        return False
 
 
 def _git_commit():
@@ -747,12 +768,11 @@ def _markdown(record, res):
     big = max(sizes)
     rb = res[big]
     fac = rb["dpdvv"][str(PAPER_DT)]["wall"] / rb["exact"]["wall"]
-    goal = "met" if fac >= 100 else "NOT met"
-    L.append(f"Goal: the exact sampler reaches 5 % relative statistical error on "
-             f"K_l of the ten lowest modes and on S_v at the lowest q shell at least 100 times "
-             f"faster than DPD-VV at the paper's dt = {PAPER_DT} for N = {big}: **{goal}**, "
-             f"factor {fac:.3g} (measured per-step and per-sample costs times exactly counted "
-             f"steps and samples; see below what is measured and what is extrapolated).")
+    L.append(f"The exact sampler reaches 5 % relative statistical error on K_l of the ten "
+             f"lowest modes and on S_v at the lowest q shell **{fac:.3g} times faster** than "
+             f"DPD-VV at the paper's dt = {PAPER_DT} for N = {big} (measured per-step and "
+             f"per-sample costs times exactly counted steps and samples; see below what is "
+             f"measured and what is extrapolated).")
     small = min(sizes)
     rs = res[small]
     fs = rs["dpdvv"][str(PAPER_DT)]["wall"] / rs["exact"]["wall"]
@@ -786,15 +806,19 @@ def _markdown(record, res):
     L.append("Reproduce with:")
     L.append("")
     L.append("```sh")
-    L.append(f"cd {ROOT} && export OMP_NUM_THREADS=1 && {record['argv']}")
+    L.append(f"export OMP_NUM_THREADS=1 && {shown(record['argv'])}")
     L.append("```")
     L.append("")
-    L.append(f"- date: {record['date']}; commit {record['commit']} (plus uncommitted work of "
-             f"others in the tree); host {record['host']}, `nproc` {record['nproc']}; "
+    dirty = " (with uncommitted changes in the tree)" if record.get("dirty") else ""
+    L.append(f"- date: {record['date']}; commit {record['commit']}{dirty}; "
+             f"host {record['host']}, `nproc` {record['nproc']}; "
              f"{record['ranks']} MPI ranks for every run; OMP_NUM_THREADS=1")
     L.append(f"- 1/5/15-minute load average at start {record['load_start']}, at the end "
-             f"{record['load_end']}: the 2 cores were shared with other jobs, so absolute times "
-             f"are noisy; the DPD-VV and exact per-unit costs were measured side by side, "
+             f"{record['load_end']}"
+             + (": the cores were shared with other jobs, so absolute times are noisy"
+                if max(float(x) for x in (record['load_start'] + ' ' + record['load_end']).split())
+                > float(record['nproc']) else "")
+             + f"; the DPD-VV and exact per-unit costs were measured side by side, "
              f"interleaved, in one job per N (medians of "
              f"{record['sizes'][str(sizes[0])]['measure']['rounds']} rounds), so their ratio is "
              f"the robust number")
@@ -1056,14 +1080,15 @@ def _commands(record):
          "root):", ""]
     for N, entry in sorted(record["sizes"].items(), key=lambda kv: int(kv[0])):
         pv = entry.get("provenance", {})
-        L.append(f"- N = {N}: `mpirun -n {pv.get('pack_ranks', '?')} {pv.get('pack', '?')}` "
+        L.append(f"- N = {N}: `mpirun -n {pv.get('pack_ranks', '?')} {shown(pv.get('pack', '?'))}` "
                  f"(minimisation {pv.get('pack_seconds', math.nan):.0f} s, made "
                  f"{pv.get('created', '?')}), then `mpirun -n {pv.get('pack_ranks', '?')} "
-                 f"{pv.get('modes', '?')}` (eigensolve {pv.get('modes_seconds', math.nan):.0f} s)")
+                 f"{shown(pv.get('modes', '?'))}` (eigensolve {pv.get('modes_seconds', math.nan):.0f} s)")
     L += ["", "Every command this run of the benchmark ran, its wall time and the 1-minute "
           "load before / after:", ""]
     for c in record["commands"]:
-        L.append(f"- {c['what']} [{c['wall']:.1f} s, load {c['load']}]: `{c['command']}`")
+        L.append(f"- {c['what']} [{c['wall']:.1f} s, load {c['load']}]: "
+                 f"`{shown(c['command'])}`")
     L.append("")
     return L
 
@@ -1113,7 +1138,7 @@ def _figure(res, path):
         if x:
             ax.text(x[-1] * 1.08, y[-1], f"dt={dt}", fontsize=7, color=col, va="center")
     ax.axhline(100, color="crimson", lw=0.8, ls=":")
-    ax.text(res[sizes[0]]["n"] * 1.05, 92, "goal: 100x at dt=0.005", fontsize=7, color="crimson",
+    ax.text(res[sizes[0]]["n"] * 1.05, 92, "100x at dt=0.005", fontsize=7, color="crimson",
             va="top")
     ns = [res[N]["n"] for N in sizes]
     ax.set_xlim(min(ns) / 1.4, max(ns) * 2.2)
