@@ -611,6 +611,8 @@ def _fmt(x, digits=2):
 
 def cmd_report(args):
     runs = [json.loads(line) for line in open(args.jsonl) if line.strip()]
+    if args.last:
+        runs = runs[-args.last:]
     def when(r):
         return datetime.datetime.fromisoformat(r["date"]).timestamp()
 
@@ -710,12 +712,12 @@ def cmd_report(args):
            "Medians over the interleaved rounds, ms per call, the largest over the ranks. "
            "Speed-up: serial scipy step (on 2 ranks: from the 1-rank run of the same N nearest "
            "in time) / granmpi step.",
-           ""] + lines + ["", "Goals, as measured:", ""] + verdicts + [
+           ""] + lines + [
            "", "### The matrix-free contact Hessian (`granmpi md`'s default)", "",
            "`operators.contact_hessian`: products straight from each particle's contacts "
            "(a PETSc 'python' Mat), the same rounds as above. 'stokes/normal step': "
            "`Integrator.step` with it; speed-up: the serial scipy step (CSR) / this step.", ""
-           ] + contact + ["", "Goals, as measured with the contact H:", ""] + cverdicts + [
+           ] + contact + [
            "", "### A step, operation by operation", "",
            "The integrator's own methods called in the order of `Integrator.step` on a twin "
            "integrator (checked bitwise against `Integrator.step`), a clock between them and "
@@ -796,6 +798,8 @@ def main():
     p.add_argument("jsonl")
     p.add_argument("--out", help="write the results file (after --head)")
     p.add_argument("--head", help="text to put before the generated tables")
+    p.add_argument("--last", type=int, default=0,
+                   help="only the last LAST runs of the file (default: all)")
     p.set_defaults(func=cmd_report)
     args = ap.parse_args()
     return args.func(args)
