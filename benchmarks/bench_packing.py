@@ -141,7 +141,7 @@ def run_timed(cmd: list[str], cwd: Path, stdout_path: Path,
             rc = proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
             timed_out = True
-            # the child runs in its own session: stop exactly that group
+            # the child leads its own process group (start_new_session): stop exactly that group
             for sig in (signal.SIGTERM, signal.SIGKILL):
                 try:
                     os.killpg(proc.pid, sig)
