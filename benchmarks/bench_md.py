@@ -71,6 +71,19 @@ import time
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def shown(arg):
+    """A command-line argument as the results show it: a path under the
+    repository relative to its root, any other absolute path by its name only
+    (no machine's paths in the records)."""
+    if not os.path.isabs(arg):
+        return arg
+    if arg.startswith(ROOT + os.sep):
+        return os.path.relpath(arg, ROOT)
+    return os.path.basename(arg)
+
+
 ETA, B, DT, MASS, SEED = 0.158, 1e-4, 0.005, 1.0, 2024
 MODELS = ("stokes", "normal")
 TARGET_SECONDS = 0.02  # each timed batch lasts at least this long
@@ -540,7 +553,7 @@ def cmd_run(args):
     comm.Allreduce(local, worst, op=MPI.MAX)
     # the local noise time alone (no barrier spread): median over rounds, max over ranks
     result = dict(
-        packing=os.path.abspath(args.packing), label=args.label, n=int(packing.n), ranks=size,
+        packing=shown(os.path.abspath(args.packing)), label=args.label, n=int(packing.n), ranks=size,
         n_own_max=comm.allreduce(len(gid), op=MPI.MAX),
         date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         host=platform.node(), cpus=os.cpu_count(), load_before=load_before,
@@ -598,6 +611,8 @@ def _fmt(x, digits=2):
 
 def cmd_report(args):
     runs = [json.loads(line) for line in open(args.jsonl) if line.strip()]
+    if args.last:
+        runs = runs[-args.last:]
     def when(r):
         return datetime.datetime.fromisoformat(r["date"]).timestamp()
 
@@ -697,12 +712,12 @@ def cmd_report(args):
            "Medians over the interleaved rounds, ms per call, the largest over the ranks. "
            "Speed-up: serial scipy step (on 2 ranks: from the 1-rank run of the same N nearest "
            "in time) / granmpi step.",
-           ""] + lines + ["", "Goals, as measured:", ""] + verdicts + [
+           ""] + lines + [
            "", "### The matrix-free contact Hessian (`granmpi md`'s default)", "",
            "`operators.contact_hessian`: products straight from each particle's contacts "
            "(a PETSc 'python' Mat), the same rounds as above. 'stokes/normal step': "
            "`Integrator.step` with it; speed-up: the serial scipy step (CSR) / this step.", ""
-           ] + contact + ["", "Goals, as measured with the contact H:", ""] + cverdicts + [
+           ] + contact + [
            "", "### A step, operation by operation", "",
            "The integrator's own methods called in the order of `Integrator.step` on a twin "
            "integrator (checked bitwise against `Integrator.step`), a clock between them and "
@@ -783,6 +798,8 @@ def main():
     p.add_argument("jsonl")
     p.add_argument("--out", help="write the results file (after --head)")
     p.add_argument("--head", help="text to put before the generated tables")
+    p.add_argument("--last", type=int, default=0,
+                   help="only the last LAST runs of the file (default: all)")
     p.set_defaults(func=cmd_report)
     args = ap.parse_args()
     return args.func(args)
