@@ -67,13 +67,16 @@ ANCHOR_CHILD = r"""
 import sys, time, json
 import numpy as np, h5py, scipy.sparse as sp, scipy.sparse.linalg as sla
 path, nev, which, tol_abs = sys.argv[1], int(sys.argv[2]), sys.argv[3], float(sys.argv[4])
+stressed = sys.argv[5] == "stressed"
 t0 = time.perf_counter()
 with h5py.File(path, "r") as f:
     x, box, c = f["packing/positions"][...], f["packing/box"][...], f["packing/contacts"][...]
     k = float(f["packing"].attrs["spring_constant"])
+    sigma = float(f["packing"].attrs["diameter"])
 d = x[c[:, 0]] - x[c[:, 1]]
 d -= box * np.rint(d / box)
-n = d / np.linalg.norm(d, axis=1)[:, None]
+r = np.linalg.norm(d, axis=1)
+n = d / r[:, None]
 N, M = len(x), len(c)
 rows = np.repeat(np.arange(M), 3)
 A = sp.csr_matrix((np.concatenate([n.ravel(), -n.ravel()]),
@@ -82,6 +85,16 @@ A = sp.csr_matrix((np.concatenate([n.ravel(), -n.ravel()]),
                                     (3 * c[:, 1, None] + np.arange(3)).ravel()]))),
                   shape=(M, 3 * N))
 H = (k * (A.T @ A)).tocsr()
+if stressed:  # K = A^T diag(k + t) A - L_t (x) I, t = k (sigma - r) / r: the prestress term
+    t = k * (sigma - r) / r
+    inc = sp.csr_matrix((np.concatenate([t, -t]), (np.concatenate([np.arange(M)] * 2),
+                                                   np.concatenate([c[:, 0], c[:, 1]]))),
+                        shape=(M, N))
+    sign = sp.csr_matrix((np.concatenate([np.ones(M), -np.ones(M)]),
+                          (np.concatenate([np.arange(M)] * 2), np.concatenate([c[:, 0], c[:, 1]]))),
+                         shape=(M, N))
+    L_t = (sign.T @ inc).tocsr()  # sum_c t_c (e_i - e_j)(e_i - e_j)^T
+    H = (A.T @ sp.diags(k + t) @ A - sp.kron(L_t, sp.eye(3))).tocsr()
 T = np.kron(np.ones((N, 1)), np.eye(3)) / np.sqrt(N)
 import pyamg
 ml = pyamg.smoothed_aggregation_solver(H, B=T, symmetry="symmetric")
@@ -106,7 +119,7 @@ if which == "scipy-lobpcg-pyamg":
     iters = None
 else:
     import primme
-    anorm = 2.0 * H.diagonal().max()  # Gershgorin: ||H|| <= 2 max diag for this H
+    anorm = abs(H).sum(axis=1).max()  # Gershgorin: ||H|| <= the largest absolute row sum
     w, v, stats = primme.eigsh(Hop, nev, which="SA", OPinv=Mop, tol=tol_abs / anorm, lock=T,
                                aNorm=anorm, return_stats=True, maxMatvecs=10**6)
     iters = int(stats.get("numOuterIterations", -1))
@@ -138,7 +151,8 @@ def log_counts(path):
     return counts
 
 
-def run_granmpi(work, packing, nev, method, ranks, tol, extra, package=""):
+def run_granmpi(work, packing, nev, method, ranks, tol, extra, package="",
+                hessian="unstressed"):
     tag = f"{method}-{ranks}{'-' + package if package else ''}"
     if package:  # the factorisation package of the shift-and-invert methods
         extra = extra + ["-granmpi_st_pc_factor_mat_solver_type", package]
@@ -148,7 +162,8 @@ def run_granmpi(work, packing, nev, method, ranks, tol, extra, package=""):
     py = os.path.join(ROOT, ".venv", "bin", "python")
     cmd = ["mpirun", "--oversubscribe", "-n", str(ranks), "/usr/bin/time", "-a", "-o", rss,
            "-f", "MAXRSS %M", py, "-m", "granmpi", "modes", copy, "--nev", str(nev),
-           "--method", method, "--no-elastic", "--force", "-log_view", f":{log}"]
+           "--method", method, "--no-elastic", "--force", "--hessian-model", hessian,
+           "-log_view", f":{log}"]
     if tol:
         cmd += ["--tol", repr(tol)]
     cmd += extra
@@ -189,14 +204,14 @@ def run_granmpi(work, packing, nev, method, ranks, tol, extra, package=""):
     return row
 
 
-def run_anchor(work, packing, nev, which, tol_abs, timeout):
+def run_anchor(work, packing, nev, which, tol_abs, timeout, hessian="unstressed"):
     child = os.path.join(work, "anchor_child.py")
     with open(child, "w") as f:
         f.write(ANCHOR_CHILD)
     rss = os.path.join(work, f"{which}.rss")
     py = os.path.join(ROOT, ".venv", "bin", "python")
     cmd = ["/usr/bin/time", "-a", "-o", rss, "-f", "MAXRSS %M", py, child, packing, str(nev),
-           which, repr(tol_abs)]
+           which, repr(tol_abs), hessian]
     print("[bench]", " ".join(cmd), flush=True)
     start = time.perf_counter()
     try:
@@ -232,6 +247,8 @@ def main():
                     "the factorisation of the shift-and-invert methods, e.g. mumps)")
     ap.add_argument("--anchors", nargs="*", default=["scipy-lobpcg-pyamg", "primme"])
     ap.add_argument("--tol", type=float, default=None, help="granmpi --tol (method default)")
+    ap.add_argument("--hessian-model", default="unstressed", choices=("unstressed", "stressed"),
+                    help="the paper's H or the stressed K (prestress kept), for every solver")
     ap.add_argument("--anchor-tol", type=float, default=1e-9,
                     help="the anchors stop at ||r|| <= this * lambda_1")
     ap.add_argument("--anchor-timeout", type=float, default=3600)
@@ -250,20 +267,21 @@ def main():
     for spec in args.runs:
         method, ranks, *package = spec.split(":")
         rows.append(run_granmpi(work, args.packing, args.nev, method, int(ranks), args.tol, [],
-                                package[0] if package else ""))
+                                package[0] if package else "", args.hessian_model))
     lam1 = next((r["values"][0] for r in rows if r.get("ok")), None)
     for which in args.anchors:
         if lam1 is None:
             break
         rows.append(run_anchor(work, args.packing, args.nev, which, args.anchor_tol * lam1,
-                               args.anchor_timeout))
+                               args.anchor_timeout, args.hessian_model))
     load_after = open("/proc/loadavg").read().split()[:3]
     ref_name = args.reference or args.runs[0]
     ref = next(r for r in rows if f"{r['name'].removeprefix('granmpi ')}:{r['ranks']}" == ref_name
                or r["name"] == ref_name)
     base_values = next((r["values"] for r in rows if r.get("ok")), None)
     lines = [
-        f"# Lowest {args.nev} modes at N = {n}: every method side by side",
+        f"# Lowest {args.nev} modes of {'K (stressed)' if args.hessian_model == 'stressed' else 'H'}"
+        f" at N = {n}: every method side by side",
         "",
         args.note,
         "",

@@ -31,9 +31,12 @@ What it leaves out: the damping couplings ``V^T Gamma Q`` between the two
 parts and the non-commutation of K and Gamma inside the complement. Both
 shrink as n grows. **The error estimate** is the largest relative change of
 the expected values (K_l of the requested vectors, S_v of the lowest shell)
-between the reduced solution on the first n / 2 modes and on all n; measured
-against the dense solution (``docs/stressed.md``) it bounds the error at n.
-The estimate and n are recorded with the results.
+between the reduced solution on the first n / 2 modes and on all n; against
+the dense solution (``docs/stressed.md``) it was above the largest relative
+error at n in every case measured. The estimate and n are recorded with the
+results. Psi, a local quantity, lives mostly in the complement: its error
+converges more slowly in n and is not part of the estimate (measured in
+``docs/stressed.md``).
 
 Random numbers: the reduced block's from (seed, 8 * sample + 4, mode index),
 the complement's from (seed, 8 * sample + stream, global contact or particle

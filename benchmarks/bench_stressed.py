@@ -1,0 +1,165 @@
+#!/usr/bin/env python3
+"""The stressed K under normal damping against the paper's H: cost of a sample and of a path.
+
+    # one exact sample: the unstressed normal sampler (CG with H) against the reduced
+    # Lyapunov sampler of K (n modes of K given; with and without the displacements),
+    # interleaved rounds in one process; K's modes timed separately
+    mpirun -n 2 .venv/bin/python benchmarks/bench_stressed.py sample p16000.h5 --modes 128 \\
+        --rounds 5 --out docs/benchmarks/stressed-sample-16000.json
+
+    # the whole path per packing: granmpi modes + granmpi sample, unstressed and stressed,
+    # one after the other on copies of the packing (wall time of each command)
+    .venv/bin/python benchmarks/bench_stressed.py path p64000.h5 --ranks 2 --nev 50 \\
+        --samples 100 --out docs/benchmarks/stressed-path-64000.json
+
+Inputs: ``granmpi pack -n 16000 --seed 1 -o p16000.h5`` (and 64000). Every record
+is one JSON line appended to ``--out``: the git revision, the load average
+before and after, the times.
+"""
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _revision():
+    try:
+        return subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"],
+                              capture_output=True, text=True).stdout.strip()
+    except OSError:
+        return "unknown"
+
+
+def _load():
+    with open("/proc/loadavg") as f:
+        return f.read().split()[:3]
+
+
+def _append(path, record):
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def sample_cost(args):
+    import numpy as np
+    from mpi4py import MPI
+
+    from granmpi.io import read_packing
+    from granmpi.modes import lowest_modes
+    from granmpi.operators import assemble_hessian, damping_operator, destroying
+    from granmpi.reduced import ReducedSampler
+    from granmpi.sampling import ExactSampler
+
+    comm = MPI.COMM_WORLD
+    load_before = _load()
+    p = read_packing(comm, args.packing)
+    H, K = assemble_hessian(p), assemble_hessian(p, stressed=True)
+    t = time.perf_counter()
+    modes = lowest_modes(comm, K, args.modes, positions=p.positions, box=p.box)
+    t_modes = time.perf_counter() - t
+    with destroying(H, K), damping_operator("normal", H, p) as d_h, \
+            damping_operator("normal", K, p) as d_k:
+        plain = ExactSampler(p, H, d_h, 1e-4, 1)
+        t = time.perf_counter()
+        reduced = {need_u: ReducedSampler(p, K, d_k, modes.eigenvalues, modes.vectors, 1e-4, 1,
+                                          eta_n=0.158, need_u=need_u)
+                   for need_u in (False, True)}
+        t_setup = (time.perf_counter() - t) / 2
+        times = dict(unstressed=[], stressed_v=[], stressed_uv=[])
+        samplers = dict(unstressed=plain, stressed_v=reduced[False], stressed_uv=reduced[True])
+        for r in range(args.rounds):  # interleaved: each round samples with each, in turn
+            for name, s in samplers.items():
+                comm.Barrier()
+                t = time.perf_counter()
+                s.sample(r)
+                comm.Barrier()
+                times[name].append(time.perf_counter() - t)
+        for s in samplers.values():
+            s.destroy()
+    record = dict(kind="sample", revision=_revision(), n=p.n, ranks=comm.Get_size(),
+                  modes=args.modes, modes_method=modes.method, modes_seconds=t_modes,
+                  reduced_setup_seconds=t_setup, rounds=args.rounds,
+                  seconds={k: float(np.median(v)) for k, v in times.items()},
+                  load_before=load_before, load_after=_load())
+    record["ratio_v"] = record["seconds"]["stressed_v"] / record["seconds"]["unstressed"]
+    record["ratio_uv"] = record["seconds"]["stressed_uv"] / record["seconds"]["unstressed"]
+    if comm.Get_rank() == 0:
+        print(json.dumps(record, indent=1))
+        if args.out:
+            _append(args.out, record)
+
+
+def _timed(cmd, env):
+    print("[bench]", " ".join(cmd), flush=True)
+    t = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    wall = time.perf_counter() - t
+    if proc.returncode != 0:
+        print(proc.stderr[-3000:], file=sys.stderr)
+        raise SystemExit(f"failed: {' '.join(cmd)}")
+    return wall
+
+
+def path_cost(args):
+    env = dict(os.environ, OMP_NUM_THREADS="1", OMPI_ALLOW_RUN_AS_ROOT="1",
+               OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
+    work = tempfile.mkdtemp(prefix="granmpi-bench-stressed-")
+    granmpi = ["mpirun", "--oversubscribe", "-n", str(args.ranks), sys.executable, "-m",
+               "granmpi"]
+    load_before = _load()
+    out = {}
+    for hessian in ("unstressed", "stressed"):
+        copy = os.path.join(work, f"{hessian}.h5")
+        shutil.copyfile(args.packing, copy)
+        modes = _timed(granmpi + ["modes", copy, "--nev", str(args.nev), "--store-vectors",
+                                  "--hessian-model", hessian], env)
+        sample = _timed(granmpi + ["sample", copy, "--model", "normal", "--samples",
+                                   str(args.samples), "--hessian-model", hessian]
+                        + (["--reduced-tol", str(args.reduced_tol)]
+                           if hessian == "stressed" else []), env)
+        import h5py
+
+        with h5py.File(copy, "r") as f:
+            a = f["results/normal/exact"].attrs
+            extra = {k: (a[k].item() if hasattr(a[k], "item") else a[k])
+                     for k in ("reduced_n", "reduced_error_estimate") if k in a}
+        out[hessian] = dict(modes=modes, sample=sample, total=modes + sample, **extra)
+    shutil.rmtree(work, ignore_errors=True)
+    record = dict(kind="path", revision=_revision(), packing=os.path.basename(args.packing),
+                  ranks=args.ranks, nev=args.nev, samples=args.samples,
+                  reduced_tol=args.reduced_tol, seconds=out,
+                  ratio=out["stressed"]["total"] / out["unstressed"]["total"],
+                  load_before=load_before, load_after=_load())
+    print(json.dumps(record, indent=1))
+    if args.out:
+        _append(args.out, record)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="what", required=True)
+    a = sub.add_parser("sample")
+    a.add_argument("packing")
+    a.add_argument("--modes", type=int, default=128)
+    a.add_argument("--rounds", type=int, default=5)
+    a.add_argument("--out")
+    b = sub.add_parser("path")
+    b.add_argument("packing")
+    b.add_argument("--ranks", type=int, default=2)
+    b.add_argument("--nev", type=int, default=50)
+    b.add_argument("--samples", type=int, default=100)
+    b.add_argument("--reduced-tol", type=float, default=0.01)
+    b.add_argument("--out")
+    args = ap.parse_args()
+    (sample_cost if args.what == "sample" else path_cost)(args)
+
+
+if __name__ == "__main__":
+    main()

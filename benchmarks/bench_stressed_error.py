@@ -1,0 +1,126 @@
+#!/usr/bin/env python3
+"""Speed against error of the reduced Lyapunov sampler, against the dense Lyapunov solution.
+
+    .venv/bin/python benchmarks/bench_stressed_error.py p1000.h5 --ns 16 32 64 128 256 512 \\
+        --samples 300 --out docs/benchmarks/stressed-error.jsonl
+
+One process, one rank (the reference is dense). The reference: the
+stationary covariance of ``m u'' + Gamma u' + K u = F^R`` (normal damping,
+the paper's eta_n and B) from LAPACK's Schur-based Lyapunov solve of order
+2 (3N - 3) in the eigenbasis of the stressed K (``--cache PREFIX`` keeps
+it in PREFIX_{kap,E,S}.npy). For each n: K_l of the lowest ``--modes`` modes
+and S_v of the lowest shell from the sampler's exact quadratic forms, Psi
+(the mean cosine between touching particles' velocities, paper eq. 16)
+from ``--samples`` samples of the sampler and of the reference (its
+Cholesky factor), the estimate the sampler records (the change from n/2
+to n), the set-up time (n CG solves with Gamma) and the time per sample.
+Inputs: ``granmpi pack -n 1000 --seed 2 -o p1000.h5``.
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+B, ETA = 1e-4, 0.158
+
+
+def reference(K, damping, cache):
+    from granmpi.operators import to_dense
+    from granmpi.reduced import reduced_lyapunov
+
+    if cache and os.path.exists(cache + "_S.npy"):
+        return (np.load(cache + "_kap.npy"), np.load(cache + "_E.npy"),
+                np.load(cache + "_S.npy"), 0.0)
+    t = time.perf_counter()
+    kap, E = np.linalg.eigh(to_dense(K))
+    kap, E = kap[3:], E[:, 3:]
+    g = E.T @ to_dense(damping.matrix) @ E
+    S = reduced_lyapunov(kap, g, 1.0, B)
+    seconds = time.perf_counter() - t
+    if cache:
+        np.save(cache + "_kap.npy", kap)
+        np.save(cache + "_E.npy", E)
+        np.save(cache + "_S.npy", S)
+    return kap, E, S, seconds
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("packing")
+    ap.add_argument("--ns", type=int, nargs="+", default=[16, 32, 64, 128, 256])
+    ap.add_argument("--modes", type=int, default=20, help="K_l of the lowest this many modes")
+    ap.add_argument("--samples", type=int, default=300)
+    ap.add_argument("--cache", default=None)
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args()
+
+    from mpi4py import MPI
+
+    from granmpi.exact import _wave_columns
+    from granmpi.io import read_packing
+    from granmpi.noise import normal_forces
+    from granmpi.observables import Alignment
+    from granmpi.operators import assemble_hessian, damping_operator
+    from granmpi.reduced import ReducedSampler, relative_change
+
+    comm = MPI.COMM_SELF
+    p = read_packing(comm, args.packing)
+    K = assemble_hessian(p, stressed=True)
+    damping = damping_operator("normal", K, p, eta_n=ETA)
+    kap, E, S, ref_seconds = reference(K, damping, args.cache)
+    r = len(kap)
+    cvv = E @ S[r:, r:] @ E.T
+    m = args.modes
+    waves = np.hstack([_wave_columns(p.positions, p.box, nv) for nv in np.eye(3)])
+    waves_mf = waves.reshape(-1, 3, waves.shape[1]) - waves.reshape(-1, 3, waves.shape[1]).mean(0)
+    waves_mf = waves_mf.reshape(waves.shape)
+    exact_kl = 0.5 * np.einsum("al,ab,bl->l", E[:, :m], cvv, E[:, :m])
+    exact_sv = np.einsum("ac,ab,bc->", waves_mf, cvv, waves_mf) / (3 * p.n)
+    align = Alignment(p)
+    vec = K.createVecLeft()
+
+    def psi_of(v):
+        vec.setArray(v)
+        return float(np.mean(align.sample(vec)))
+
+    L = np.linalg.cholesky(S[r:, r:] + 1e-14 * np.abs(S).max() * np.eye(r))
+    psi_ref = np.mean([psi_of(E @ (L @ normal_forces(99, s, np.arange(-(-r // 3))).ravel()[:r]))
+                       for s in range(args.samples)])
+    rev = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"],
+                         capture_output=True, text=True).stdout.strip()
+    rows = []
+    for n in args.ns:
+        t = time.perf_counter()
+        s = ReducedSampler(p, K, damping, kap[:n], E[:, :n].T, B, 7, eta_n=ETA, need_u=False)
+        setup = time.perf_counter() - t
+        full, half = s.quadratic(np.hstack([E[:, :m], waves]))
+        kl, sv = 0.5 * full[:m], full[m:].sum() / (3 * p.n)
+        kl_h, sv_h = 0.5 * half[:m], half[m:].sum() / (3 * p.n)
+        t = time.perf_counter()
+        psi = []
+        for i in range(args.samples):
+            s.sample(i)
+            psi.append(psi_of(s.v.getArray(readonly=True)))
+        per_sample = (time.perf_counter() - t) / args.samples
+        s.destroy()
+        row = dict(n=n, kl_error=float(np.max(np.abs(kl / exact_kl - 1))),
+                   sv_error=float(sv / exact_sv - 1), psi=float(np.mean(psi)),
+                   psi_reference=float(psi_ref), psi_error=float(np.mean(psi) / psi_ref - 1),
+                   estimate=relative_change(np.append(kl, sv), np.append(kl_h, sv_h)),
+                   setup_seconds=setup, seconds_per_sample=per_sample)
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    record = dict(revision=rev, packing=os.path.basename(args.packing), n_particles=p.n,
+                  modes=m, samples=args.samples, reference_seconds=ref_seconds,
+                  exact_kl=exact_kl.tolist(), exact_sv=float(exact_sv), rows=rows)
+    with open(args.out, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+if __name__ == "__main__":
+    main()
