@@ -335,22 +335,16 @@ def lowest_modes(comm, H, nev, method="auto", tol=None, max_it=None, zero_tol=1e
             modes = _block(comm, H, nev, method, tol, max_it, threshold, positions, box, logger)
         else:
             modes = _slepc(comm, H, nev, method, tol, max_it, threshold, logger)
-    except FloppyError as exc:
+    except (FloppyError, PETSc.Error) as exc:
         if not H.getAttr("granmpi_stressed"):
             raise
-        force = H.getAttr("granmpi_max_force")
-        raise FloppyError(
-            f"{exc}. With the stressed K a negative eigenvalue counts as one too: K is "
-            "positive semi-definite only at a true minimum, and this packing's largest force "
-            f"is {force if force is not None else float('nan'):.3e} k sigma; minimise it again "
-            "(granmpi pack --from ... --relax) or use the unstressed H") from None
+        what = (f"{exc}. With the stressed K a negative eigenvalue counts as one too"
+                if isinstance(exc, FloppyError) else
+                f"the factorisation of the shifted stressed K failed ({str(exc).strip()})")
+        raise not_at_minimum(what, H.getAttr("granmpi_max_force")) from None
     if H.getAttr("granmpi_stressed") and len(modes.eigenvalues) and modes.eigenvalues[0] < 0:
-        force = H.getAttr("granmpi_max_force")
-        raise FloppyError(
-            f"the stressed K has a negative eigenvalue {modes.eigenvalues[0]:.3e}: the packing "
-            f"is not at a minimum (its largest force is "
-            f"{force if force is not None else float('nan'):.3e} k sigma); minimise it again "
-            "(granmpi pack --from ... --relax) or use the unstressed H")
+        raise not_at_minimum(f"the stressed K has a negative eigenvalue "
+                             f"{modes.eigenvalues[0]:.3e}", H.getAttr("granmpi_max_force"))
     modes.residuals = _residuals(H, modes.eigenvalues, modes.vectors)
     modes.settings.update(zero_threshold=threshold, n_requested=int(nev))
     if not keep_vectors:
@@ -951,6 +945,15 @@ def _factor_package(comm):
     if PETSc.Sys.hasExternalPackage("mumps"):
         return "mumps"
     return "petsc"
+
+
+def not_at_minimum(what, max_force):
+    """The error for a stressed K that is not positive semi-definite, naming the largest force."""
+    force = float("nan") if max_force is None else max_force
+    return FloppyError(
+        f"{what}: K is positive semi-definite only at a true minimum, and this packing's "
+        f"largest force is {force:.3e} k sigma; minimise it again (granmpi pack --from ... "
+        "--relax) or use the unstressed H")
 
 
 def _floppy(count, threshold):

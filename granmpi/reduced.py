@@ -49,6 +49,7 @@ import numpy as np
 from petsc4py import PETSc
 
 from .errors import ConvergenceError, InputError
+from .modes import not_at_minimum
 from .noise import normal_forces
 from .operators import Destroyable, cg_solver, damping_factor
 from .sampling import _mean_free
@@ -163,11 +164,8 @@ class ReducedSampler(Destroyable):
     @staticmethod
     def _check_modes(packing, kappa):
         if kappa[0] <= 0:
-            raise InputError(
-                f"the stressed Hessian K has an eigenvalue {kappa[0]:.3e} <= 0 beyond the "
-                f"translations: the packing is not at a minimum (its largest force is "
-                f"{packing.attrs.get('max_force', float('nan')):.3e} k sigma); minimise it "
-                "again (granmpi pack --from ... --relax) or use the unstressed H")
+            raise not_at_minimum(f"the stressed K has an eigenvalue {kappa[0]:.3e} <= 0 beyond "
+                                 "the translations", packing.attrs.get("max_force"))
         if np.any(np.diff(kappa) < -1e-12 * abs(kappa[-1])):
             raise InputError("the modes of K must be in ascending order")
 

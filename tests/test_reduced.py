@@ -14,7 +14,7 @@ import scipy.linalg
 from mpi4py import MPI
 
 from granmpi.errors import InputError
-from granmpi.modes import lowest_modes
+from granmpi.modes import FloppyError, lowest_modes
 from granmpi.operators import (assemble_hessian, damping_factor, damping_operator, destroying,
                                to_dense)
 from granmpi.packing import make_packing
@@ -223,7 +223,7 @@ def test_a_negative_eigenvalue_is_refused_naming_the_largest_force(packing, K):
     with damping_operator("normal", K, packing, eta_n=ETA_N) as damping:
         kappa = modes.eigenvalues.copy()
         kappa[0] = -1e-3
-        with pytest.raises(InputError, match="largest force"):
+        with pytest.raises(FloppyError, match="largest force"):
             ReducedSampler(packing, K, damping, kappa, modes.vectors, B, 1, eta_n=ETA_N)
 
 
@@ -233,3 +233,23 @@ def test_the_unstressed_hessian_is_refused(packing):
         with pytest.raises(InputError, match="stressed"):
             ReducedSampler(packing, H, damping, np.ones(4), np.zeros((4, 3 * len(packing.positions))),
                            B, 1, eta_n=ETA_N)
+
+
+@pytest.mark.parametrize("method", ["chebyshev", "sinvert-checked", "sinvert-block"])
+def test_modes_of_k_match_lapack(method):
+    """The lowest modes of the stressed K by granmpi's iterative methods, against LAPACK."""
+    p = make_packing(COMM, 400, 0.74, seed=2)
+    with destroying(assemble_hessian(p, stressed=True)) as K:
+        lam = np.linalg.eigvalsh(to_dense(K))[3:43]
+        found = lowest_modes(COMM, K, 40, method=method, positions=p.positions, box=p.box)
+    assert np.max(np.abs(found.eigenvalues / lam - 1)) < 1e-8
+
+
+def test_a_k_that_is_not_positive_semi_definite_names_the_largest_force(packing, K):
+    with destroying(K.duplicate(copy=True)) as shifted:
+        shifted.setAttr("granmpi_stressed", True)
+        shifted.setAttr("granmpi_max_force", 3.5e-7)
+        shifted.shift(-0.05)  # below lambda_1 of K: negative eigenvalues
+        for method in ("dense", "sinvert-checked"):
+            with pytest.raises(FloppyError, match="largest force is 3.500e-07"):
+                lowest_modes(COMM, shifted, 6, method=method)
