@@ -78,6 +78,18 @@ def _report_observables(model, d, a):
                   f"chi^2 per mode {chi2:.2f} over the {good.sum()} with reliable error bars")
         else:
             print(f"  K_l: {len(k)} modes, {k.min():.4g} .. {k.max():.4g}")
+        if "kinetic_energy_felt" in d:  # modes of the stressed K: which per-mode law holds
+            ref = d.get("kinetic_energy_expected", k)
+            for name, law in (("felt damping B / (2 e^T Gamma e)", d["kinetic_energy_felt"]),
+                              ("paper's law with K's eigenvalues", d["kinetic_energy_naive"])):
+                if np.all(np.isfinite(law)):
+                    r = ref / law
+                    print(f"    K_l / {name}: mean {np.mean(r):.4f}, {r.min():.4f} .. "
+                          f"{r.max():.4f}")
+    if "reduced_error_estimate" in a:
+        print(f"  reduced Lyapunov: n = {a['reduced_n']} modes of K (kappa_n = "
+              f"{a['reduced_kappa_n']:.4g}), estimated error {a['reduced_error_estimate']:.2g} "
+              f"(tolerance {a['reduced_tol']:g})")
     if "sv" in d:
         line = ", ".join(f"{q:.3f}: {s:.4g}" for q, s in zip(d["sv_q"][:4], d["sv"][:4]))
         print(f"  S_v(q) lowest q: {line}")
@@ -102,7 +114,10 @@ def figure(items, out):
             ax1.errorbar(np.sqrt(lam), d["kinetic_energy"], d["kinetic_energy_err"], fmt=".",
                          label=label)
             th = theory_k(model, lam, a)
-            if th is not None:
+            if "kinetic_energy_felt" in d:  # stressed: the felt-damping law, and the naive one
+                ax1.plot(np.sqrt(lam), d["kinetic_energy_felt"], "k-", lw=0.8)
+                ax1.plot(np.sqrt(lam), d["kinetic_energy_naive"], "k:", lw=0.8)
+            elif th is not None:
                 ax1.plot(np.sqrt(lam), th, "k-", lw=0.8)
         if "sv" in d:
             ax2.errorbar(d["sv_q"], d["sv"], d["sv_err"], fmt="o", ms=3, label=label)

@@ -150,8 +150,8 @@ class ReducedSampler(Destroyable):
             gv[:, col] = self._y.getArray(readonly=True)
             self._solve(self._x, self._y)
             self.G[:, col] = self._y.getArray(readonly=True)
-        g = self._gram(self.V, gv)
-        sg = self._gram(self.V, self.G)
+        g = self._dots(self.V, gv)
+        sg = self._dots(self.V, self.G)
         del gv
         self.g = 0.5 * (g + g.T)
         sg = 0.5 * (sg + sg.T)
@@ -187,13 +187,8 @@ class ReducedSampler(Destroyable):
         self._gamma_copy.shift(d.scale)
         return self._gamma_copy
 
-    def _gram(self, a, b):
-        local = a.T @ b
-        out = np.empty_like(local)
-        self.comm.Allreduce(local, out)
-        return out
-
     def _dots(self, a, x):
+        """a^T x over every rank's rows (a: columns, x: a vector or columns)."""
         local = a.T @ x
         out = np.empty_like(local)
         self.comm.Allreduce(local, out)
@@ -295,10 +290,9 @@ class ReducedSampler(Destroyable):
         scale = self.B / self.mass
         h = self.half.n
         full, half = np.empty(w.shape[1]), np.empty(w.shape[1])
+        sv_full, sv_half = self.full.S[self.full.n:, self.full.n:], self.half.S[h:, h:]
         for c in range(w.shape[1]):
             tc, gc = t[:, c], gw[:, c]
-            sv_full = self.full.S[self.full.n:, self.full.n:]
-            sv_half = self.half.S[h:, h:]
             if outside[c] <= IN_V * norms[c]:
                 wgw = gc @ self.full.sg_inv @ gc  # w in span V: w^T Gamma^+ w = this
             else:
