@@ -4,6 +4,8 @@
 # make docs   -- regenerate docs/options.md, the tables of docs/jobs.md and docs/campaign-cost.md,
 #                jobs/campaign-*.sh from the code (scripts/gen_docs.py)
 # make mini-campaign -- the paper's protocol at N = 1000..64000 on one machine, figures
+# make stressed-campaign -- the same packings in the stressed limit (K), figures overlaid
+#                on the mini campaign's where out/mini/summary.h5 exists
 PY      := .venv/bin/python
 export OMPI_ALLOW_RUN_AS_ROOT := 1
 export OMPI_ALLOW_RUN_AS_ROOT_CONFIRM := 1
@@ -11,7 +13,7 @@ export OMP_NUM_THREADS := 1
 MPIRUN  := mpirun --oversubscribe
 DEMO_RANKS ?= 2
 
-.PHONY: setup demo test test-fast test-serial test-mpi2 test-mpi3 bench clean mini-campaign docs
+.PHONY: setup demo test test-fast test-serial test-mpi2 test-mpi3 bench clean mini-campaign stressed-campaign docs
 
 setup:
 	@bash scripts/setup.sh
@@ -43,6 +45,9 @@ test-mpi3:
 
 mini-campaign: setup
 	bash jobs/mini/campaign.sh out/mini
+
+stressed-campaign: setup
+	bash jobs/stressed/campaign.sh out/stressed
 
 docs:
 	$(PY) scripts/gen_docs.py

@@ -89,6 +89,12 @@ def _consistent(job):
         if p["n"] > DENSE_LYAPUNOV_N:
             raise InputError(f"[exact] stressed_method = dense is limited to N <= "
                              f"{DENSE_LYAPUNOV_N}; [packing] n = {p['n']}: use 'reduced'")
+    ex_model, modes_model = job["exact"]["hessian_model"], job["modes"]["hessian_model"]
+    if job["exact"]["models"] and _needs(job)[1] and ex_model != modes_model:
+        # the exact sampler observes K_l on the stored modes and refuses another Hessian's
+        raise InputError(f"[exact] hessian_model = {ex_model!r} but [modes] hessian_model = "
+                         f"{modes_model!r}: K_l is observed on the stored modes, which must "
+                         f"be the sampled Hessian's; set [modes] hessian_model = {ex_model!r}")
     if job["modes"]["method"] == "dense" and not p["from"] and 3 * p["n"] > DENSE_LIMIT:
         raise InputError(f"[modes] method = dense is limited to 3N <= {DENSE_LIMIT}")
     if job["modes"]["nev"] == 0 and not p["from"] and 3 * p["n"] > DENSE_LIMIT:
@@ -219,6 +225,7 @@ def _stages(comm, job, logger, resume, force, folder, command):
         m = job["modes"]
         config = ModesConfig(nev=m["nev"] or "all", method=m["method"], tol=m["tol"],
                              store_vectors=need_vectors, elastic=need_elastic,
+                             hessian_model=m["hessian_model"],
                              petsc_options=petsc_options_json(m["petsc_options"]))
         logger.info("job: modes (%s)", "with vectors" if need_vectors else "eigenvalues only")
         stages.modes(comm, path, config, logger, force=True, command=command)

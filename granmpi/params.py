@@ -179,7 +179,8 @@ SPEC = (
           cli=dict(action="store_false")),
     Param("hessian_model", str, "unstressed", "modes of the paper's unstressed H or of the "
           "full Hessian with the prestress term; the elastic moduli are the unstressed "
-          "network's either way", ("modes",), choices=HESSIAN_MODELS),
+          "network's either way", ("modes",), toml="modes.hessian_model",
+          choices=HESSIAN_MODELS),
     Param("petsc_options", dict, {}, "PETSc options of the modes stage (names without the "
           "dash, all starting granmpi_), e.g. `granmpi_st_pc_type = \"lu\"`; recorded in "
           "/modes settings", ("modes",), flag=None, toml="modes.petsc_options"),

@@ -11,7 +11,10 @@
 #           (granmpi run --resume), and the summary is rebuilt.
 # Settings: PARALLEL jobs side by side (default 2), each on RANKS MPI ranks
 #           (default 1; one rank per job keeps both cores busy at every size);
-#           SIZES ("N:packings ...") and JOBS (folder of N<size>.toml) to change it.
+#           SIZES ("N:packings ...") and JOBS (folder of N<size>.toml) to change it;
+#           NAME (default mini) the jobs' output prefix NAME_N<size>_s<seed>.h5 and the
+#           report's name campaign-NAME.md; OVERLAY a second summary (another Hessian
+#           model, same packings) drawn over this one's figures and report.
 set -uo pipefail
 cd "$(dirname "$0")/../.."
 OUT=${1:-out/mini}
@@ -19,6 +22,8 @@ PARALLEL=${PARALLEL:-2}
 RANKS=${RANKS:-1}
 PY=${PY:-.venv/bin/python}
 JOBS=${JOBS:-jobs/mini}      # the folder of the job files N<size>.toml
+NAME=${NAME:-mini}           # their output files NAME_N<size>_s<seed>.h5
+OVERLAY=${OVERLAY:-}         # a summary to overlay on the figures and the report
 elapsed() { awk -v a="$1" -v b="$2" 'BEGIN { printf "%.1f", b - a }'; }
 export OMP_NUM_THREADS=1 OMPI_ALLOW_RUN_AS_ROOT=1 OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1
 mkdir -p "$OUT/logs"
@@ -40,14 +45,14 @@ run_one() {  # N SEED: one job, logged and timed (wall and CPU seconds to times.
     read -r wall user sys <<< "$t"
     printf '%s\t%s\t%s\t%s\t%s\n' "$n" "$seed" "$wall" "$RANKS" \
       "$(awk -v a="$user" -v b="$sys" 'BEGIN { printf "%.2f", a + b }')" >> "$OUT/times.tsv"
-    echo "mini: N = $n seed $seed done in $wall s"
+    echo "$NAME: N = $n seed $seed done in $wall s"
   else
-    echo "mini: N = $n seed $seed FAILED (see $OUT/logs/N${n}_s${seed}.log)" >&2
+    echo "$NAME: N = $n seed $seed FAILED (see $OUT/logs/N${n}_s${seed}.log)" >&2
     return 1
   fi
 }
 export -f run_one elapsed
-export OUT RANKS PY JOBS
+export OUT RANKS PY JOBS NAME
 
 begin=$(date +%s.%N)
 status=0
@@ -56,11 +61,17 @@ jobs_end=$(date +%s.%N)
 printf 'all\t-\t%s\t%s\n' "$(elapsed "$begin" "$jobs_end")" "$PARALLEL x $RANKS" >> "$OUT/times.tsv"
 
 files=()
-while read -r n s; do files+=("$OUT/mini_N${n}_s${s}.h5"); done < <(tasks)
+while read -r n s; do files+=("$OUT/${NAME}_N${n}_s${s}.h5"); done < <(tasks)
+overlay=()
+if [[ -n $OVERLAY ]]; then
+  if [[ -f $OVERLAY ]]; then overlay=(--overlay "$OVERLAY")
+  else echo "$NAME: no overlay summary $OVERLAY; drawing without it" >&2; fi
+fi
 "$PY" analysis/aggregate.py "${files[@]}" -o "$OUT/summary.h5" || status=1
-"$PY" analysis/paper_figures.py "$OUT/summary.h5" --out "$OUT/figures" || status=1
-"$PY" analysis/campaign_report.py "$OUT/summary.h5" --times "$OUT/times.tsv" \
-  -o "$OUT/campaign-mini.md" || status=1
+"$PY" analysis/paper_figures.py "$OUT/summary.h5" "${overlay[@]}" --out "$OUT/figures" \
+  || status=1
+"$PY" analysis/campaign_report.py "$OUT/summary.h5" "${overlay[@]}" --times "$OUT/times.tsv" \
+  -o "$OUT/campaign-$NAME.md" || status=1
 end=$(date +%s.%N)
-echo "mini: campaign finished in $(elapsed "$begin" "$end") s (status $status)"
+echo "$NAME: campaign finished in $(elapsed "$begin" "$end") s (status $status)"
 exit "$status"
