@@ -29,6 +29,25 @@ the files with its standard error (std / sqrt(packings)):
   expected S_v where the exact sampler stored it), printed and stored in
   ``/collapse/<model>/<method>``.
 
+- the low-q exponent of S_v: per packing a least-squares power law S_v = A q^p
+  over its lowest ``--fit-shells`` exact shells (|n|^2 = 1, 2, ...; default 4,
+  q_1 to 2 q_1), then the mean of p and its standard error over packings
+  (``sv_exponent_mean``, ``sv_exponent_sem``, ``sv_exponent_packings``);
+- for the stressed sampler (``hessian_model = "stressed"``) also the per-mode
+  laws on K's modes binned as K_l: the law with the damping the mode feels
+  (``k_felt``, B / (2 e^T Gamma e)) and the paper's law with K's eigenvalues
+  (``k_naive``).
+
+The Hessian model (``hessian_model`` of the linear runs, ``md`` and
+``exact``: ``unstressed``, the paper's H, or ``stressed``, K with the
+prestress kept) is one per summary, stored as the root attribute
+``hessian_model``: files of both are refused, naming one of each; aggregate
+them apart and overlay the two summaries (``paper_figures.py --overlay``,
+``campaign_report.py --overlay``). Nonlinear runs (``/results/<model>/
+nonlinear``, eq. 1, no Hessian model) join either summary as the method
+``nonlinear``. ``psi_finite_size_fit`` fits Psi(N) = Psi_inf + a N^(-1/3)
+over a summary's sizes, ``fit_power_law`` one packing's S_v.
+
 Files that do not belong together are refused, by name: another schema or
 schema version, a file without results, a truncated file, and files of one
 damping model whose physics (B, eta_s, eta_n, eta_t, phi, m, k) differ (the
@@ -53,7 +72,7 @@ import numpy as np
 
 from granmpi.schema import SCHEMA, SCHEMA_VERSION as VERSION, schema_version
 
-SUMMARY_SCHEMA, SUMMARY_VERSION = "granmpi-summary", 2
+SUMMARY_SCHEMA, SUMMARY_VERSION = "granmpi-summary", 2  # 2 read without hessian_model: unstressed
 # physics that must agree between the files of one damping model
 PHYSICS = ("B", "eta_s", "eta_n", "eta_t", "mass", "spring_constant")
 
@@ -100,8 +119,10 @@ def _read_file(path):
                 except OSError as exc:
                     raise AggregateError(f"{path}: /results/{model}/{method} is unreadable "
                                          f"(truncated?): {exc}") from None
-                attrs = dict(g.attrs)
+                attrs = {k: (v.decode() if isinstance(v, bytes) else v)
+                         for k, v in g.attrs.items()}
                 runs.append(dict(path=path, model=model, method=method, data=data, attrs=attrs,
+                                 hessian_model=str(attrs.get("hessian_model", "unstressed")),
                                  N=int(pa.get("n_initial", n_total)), n=n_total,
                                  phi=float(pa.get("phi", math.nan)), box=box,
                                  mass=float(pa.get("mass", 1.0)),
@@ -114,6 +135,7 @@ def collect(paths):
     if not paths:
         raise AggregateError("no result files given")
     runs = [r for path in paths for r in _read_file(path)]
+    hessian_model(runs)
     _check_physics(runs)
     groups = {}
     for r in runs:
@@ -126,6 +148,30 @@ def collect(paths):
                                      f"boxes ({r['box']} and {ref['box']})")
     _report_missing(groups, paths)
     return groups
+
+
+LINEAR = ("md", "exact")  # the methods of a linear model, with a Hessian model
+
+
+def hessian_model(runs):
+    """The one Hessian model of the linear runs (``unstressed`` if there are none).
+
+    AggregateError names a file of each when they mix: the paper's model and the
+    stressed limit go into two summaries, overlaid by the figures and the report.
+    """
+    first = {}
+    for r in runs:
+        if r["method"] in LINEAR:
+            first.setdefault(r["hessian_model"], r)
+    if len(first) > 1:
+        (ha, ra), (hb, rb) = sorted(first.items())[:2]
+        raise AggregateError(
+            f"{ra['path']} (/results/{ra['model']}/{ra['method']}) has hessian_model = {ha!r} "
+            f"but {rb['path']} (/results/{rb['model']}/{rb['method']}) has {hb!r}: the paper's "
+            "model and the stressed limit do not mix in one summary; aggregate them apart "
+            "and overlay the two summaries (paper_figures.py --overlay, campaign_report.py "
+            "--overlay)")
+    return next(iter(first), "unstressed")
 
 
 def _physics(run):
@@ -227,7 +273,8 @@ def reduce_modes(runs, bins):
     edges = np.geomspace(lo, hi * (1 + 1e-12), bins + 1) if hi > lo else \
         np.array([lo * (1 - 1e-9), hi * (1 + 1e-9)])
     out = dict(omega_edges=edges, omega=np.sqrt(edges[:-1] * edges[1:]))
-    for key, name in (("kinetic_energy", "k"), ("kinetic_energy_expected", "k_expected")):
+    for key, name in (("kinetic_energy", "k"), ("kinetic_energy_expected", "k_expected"),
+                      ("kinetic_energy_felt", "k_felt"), ("kinetic_energy_naive", "k_naive")):
         if not all(key in r["data"] for r in runs):
             continue
         table = np.full((len(runs), len(edges) - 1), np.nan)
@@ -241,8 +288,97 @@ def reduce_modes(runs, bins):
         out.update({f"{name}_mean": mean, f"{name}_sem": sem, f"{name}_count": count})
     first = runs[0]
     out["modes_omega"] = omegas[0]
-    if "kinetic_energy" in first["data"]:
-        out["modes_k"] = first["data"]["kinetic_energy"]
+    for key, name in (("kinetic_energy", "modes_k"), ("kinetic_energy_felt", "modes_k_felt"),
+                      ("kinetic_energy_naive", "modes_k_naive")):
+        if key in first["data"]:
+            out[name] = first["data"][key]
+    return out
+
+
+def fit_power_law(q, y):
+    """(p, A) of the least-squares line log y = log A + p log q; nan with fewer than 2 points."""
+    q, y = np.asarray(q, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    ok = np.isfinite(q) & np.isfinite(y) & (q > 0) & (y > 0)
+    if ok.sum() < 2 or np.ptp(q[ok]) == 0:
+        return math.nan, math.nan
+    p, c = np.polyfit(np.log(q[ok]), np.log(y[ok]), 1)
+    return float(p), float(np.exp(c))
+
+
+def sv_exponent(runs, shells=4):
+    """The low-q exponent of S_v: a power law per packing over its lowest ``shells``
+    exact shells, then the mean and standard error over packings.
+
+    dict(sv_exponent_mean, sv_exponent_sem, sv_exponent_packings, sv_fit_shells,
+    sv_fit_q_min, sv_fit_q_max, sv_fit_amplitude) (the amplitude: the geometric mean
+    over packings of A, for a line through the fitted range); empty if no packing has
+    two shells.
+    """
+    fits, q_lo, q_hi = [], [], []
+    for r in runs:
+        d = r["data"]
+        exact = d.get("sv_exact_shell", np.zeros(len(d["sv_q"]), dtype=bool))
+        keys = sv_keys(d["sv_q"], exact, r["box"])
+        picked = sorted((n2, j) for j, (kind, n2) in enumerate(keys) if kind == "shell")[:shells]
+        idx = [j for _, j in picked]
+        if len(idx) < 2:
+            continue
+        p, a = fit_power_law(d["sv_q"][idx], d["sv"][idx])
+        if np.isfinite(p):
+            fits.append((p, np.log(a)))
+            q_lo.append(float(np.min(d["sv_q"][idx])))
+            q_hi.append(float(np.max(d["sv_q"][idx])))
+    if not fits:
+        return {}
+    mean, sem, count = _mean_sem(np.array(fits))
+    return dict(sv_exponent_mean=float(mean[0]), sv_exponent_sem=float(sem[0]),
+                sv_exponent_packings=int(count[0]), sv_fit_shells=int(shells),
+                sv_fit_q_min=float(np.mean(q_lo)), sv_fit_q_max=float(np.mean(q_hi)),
+                sv_fit_amplitude=float(np.exp(mean[1])))
+
+
+def psi_finite_size_fit(n, psi, sem=None, power=1.0 / 3.0):
+    """Psi(N) = Psi_inf + a N^(-power), by weighted least squares (weights 1/sem^2).
+
+    dict(psi_inf, psi_inf_err, a, a_err, chi2, dof, power, n_sizes, weighted), or None
+    with fewer than 2 finite sizes. With every sem finite and positive the errors are
+    those of the weighted fit (chi2 against dof says whether the sems account for the
+    scatter); otherwise an unweighted fit with errors from the residuals (nan for two
+    sizes).
+    """
+    n, psi = np.asarray(n, dtype=np.float64), np.asarray(psi, dtype=np.float64)
+    sem = np.full_like(psi, np.nan) if sem is None else np.asarray(sem, dtype=np.float64)
+    ok = np.isfinite(n) & np.isfinite(psi) & (n > 0)
+    if ok.sum() < 2:
+        return None
+    x, y, s = n[ok] ** (-power), psi[ok], sem[ok]
+    weighted = bool(np.all(np.isfinite(s) & (s > 0)))
+    w = 1.0 / s**2 if weighted else np.ones_like(y)
+    A = np.column_stack([np.ones_like(x), x])
+    cov = np.linalg.inv(A.T @ (w[:, None] * A))
+    coef = cov @ (A.T @ (w * y))
+    chi2 = float(np.sum(w * (y - A @ coef) ** 2))
+    dof = int(ok.sum() - 2)
+    if not weighted:
+        cov = cov * (chi2 / dof) if dof > 0 else np.full_like(cov, np.nan)
+        chi2 = math.nan
+    return dict(psi_inf=float(coef[0]), psi_inf_err=float(np.sqrt(cov[0, 0])),
+                a=float(coef[1]), a_err=float(np.sqrt(cov[1, 1])), chi2=chi2, dof=dof,
+                power=float(power), n_sizes=int(ok.sum()), weighted=weighted)
+
+
+def psi_fits(summary, method=None):
+    """{(model, method): psi_finite_size_fit over the sizes of that group} (``method``: only it)."""
+    out = {}
+    for model, me in sorted({(mo, me) for mo, me, _ in summary["groups"]}):
+        if method and me != method:
+            continue
+        rows = sorted((n, a) for (mo, m2, n), (_, a) in summary["groups"].items()
+                      if mo == model and m2 == me and "psi_mean" in a)
+        fit = psi_finite_size_fit([n for n, _ in rows], [a["psi_mean"] for _, a in rows],
+                                  [a.get("psi_sem", math.nan) for _, a in rows])
+        if fit is not None:
+            out[(model, me)] = fit
     return out
 
 
@@ -313,13 +449,23 @@ def collapse(runs):
     return out
 
 
-def _group_summary(model, method, n, runs, bins):
+def _group_summary(model, method, n, runs, bins, fit_shells=4):
     first = runs[0]
     attrs = dict(N=n, model=model, method=method, n_packings=len(runs),
                  n_samples=int(sum(int(r["attrs"].get("n_samples", 0)) for r in runs)),
                  n_particles_mean=float(np.mean([r["n"] for r in runs])),
                  phi=first["phi"], box_side=float(np.min(first["box"])),
                  files="\n".join(r["path"] for r in runs))
+    if method in LINEAR:
+        attrs["hessian_model"] = first["hessian_model"]
+    for key in ("modes_hessian_model", "method"):  # the modes' Hessian, the sampler's method
+        found = sorted({str(r["attrs"][key]) for r in runs if key in r["attrs"]})
+        if found and any(found):
+            attrs["sampler_method" if key == "method" else key] = ", ".join(found)
+    for key in ("reduced_n", "reduced_error_estimate"):
+        found = [float(r["attrs"][key]) for r in runs if key in r["attrs"]]
+        if found:
+            attrs[f"{key}_max"] = float(np.nanmax(found))
     for key in PHYSICS:
         if key in first["attrs"]:
             attrs[key] = float(first["attrs"][key])
@@ -340,6 +486,7 @@ def _group_summary(model, method, n, runs, bins):
         data.update(reduce_modes(runs, bins))
     if all("sv" in r["data"] for r in runs):
         data.update(reduce_sv(runs))
+        attrs.update(sv_exponent(runs, fit_shells))
     if all("psi_hist" in r["data"] for r in runs):
         counts = np.sum([r["data"]["psi_hist"] for r in runs], axis=0)
         data["psi_hist_edges"] = first["data"]["psi_hist_edges"]
@@ -363,12 +510,14 @@ def _group_summary(model, method, n, runs, bins):
     return data, attrs, cl
 
 
-def summarise(paths, bins=30):
-    """dict(groups={(model, method, N): (data, attrs)}, collapse={(model, method): table})."""
+def summarise(paths, bins=30, fit_shells=4):
+    """dict(groups={(model, method, N): (data, attrs)}, collapse={(model, method): table},
+    files, hessian_model)."""
     groups = collect(paths)
     summary, table = {}, {}
+    model_h = hessian_model([r for runs in groups.values() for r in runs])
     for (model, method, n), runs in sorted(groups.items()):
-        data, attrs, cl = _group_summary(model, method, n, runs, bins)
+        data, attrs, cl = _group_summary(model, method, n, runs, bins, fit_shells)
         summary[(model, method, n)] = (data, attrs)
         if cl:
             table.setdefault((model, method), []).append(dict(N=n, **cl))
@@ -376,7 +525,8 @@ def summarise(paths, bins=30):
     for key, rows in table.items():
         cols = sorted(set().union(*rows))
         collapse_table[key] = {c: np.array([row.get(c, np.nan) for row in rows]) for c in cols}
-    return dict(groups=summary, collapse=collapse_table, files=list(paths))
+    return dict(groups=summary, collapse=collapse_table, files=list(paths),
+                hessian_model=model_h)
 
 
 # ------------------------------------------------------------------ writing and reading
@@ -391,6 +541,7 @@ def write(summary, out, command=""):
             f.attrs["created"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
             f.attrs["command"] = command
             f.attrs["files"] = json.dumps(summary["files"])
+            f.attrs["hessian_model"] = summary.get("hessian_model", "unstressed")
             for (model, method, n), (data, attrs) in summary["groups"].items():
                 g = f.create_group(f"{model}/{method}/N{n}")
                 for k, v in data.items():
@@ -435,7 +586,9 @@ def read_summary(path):
                              for k, v in g.attrs.items()}
                     groups[(model, method, int(g.attrs["N"]))] = (data, attrs)
         files = json.loads(f.attrs.get("files", "[]"))
-    return dict(groups=groups, collapse=table, files=files)
+        model_h = f.attrs.get("hessian_model", "unstressed")
+    model_h = model_h.decode() if isinstance(model_h, bytes) else str(model_h)
+    return dict(groups=groups, collapse=table, files=files, hessian_model=model_h)
 
 
 def collapse_lines(summary):
@@ -471,12 +624,16 @@ def main(argv=None):
     parser.add_argument("files", nargs="+", help="result files (globs allowed)")
     parser.add_argument("-o", "--output", required=True, help="summary file to write")
     parser.add_argument("--bins", type=int, default=30, help="frequency bins for K_l")
+    parser.add_argument("--fit-shells", type=int, default=4,
+                        help="exact shells of S_v's low-q power-law fit, per packing (default 4)")
     args = parser.parse_args(argv)
     if args.bins < 1:
         parser.error("--bins must be at least 1")
+    if args.fit_shells < 2:
+        parser.error("--fit-shells must be at least 2")
     paths = expand(args.files)
     try:
-        summary = summarise(paths, args.bins)
+        summary = summarise(paths, args.bins, args.fit_shells)
     except AggregateError as exc:
         print(f"aggregate: {exc}", file=sys.stderr)
         return 1
@@ -484,8 +641,17 @@ def main(argv=None):
                                                  ["aggregate.py", *argv]))
     for (model, method, n), (_, attrs) in summary["groups"].items():
         psi = f", Psi = {attrs['psi_mean']:.4f}" if "psi_mean" in attrs else ""
+        if "sv_exponent_mean" in attrs:
+            psi += (f", S_v ~ q^({attrs['sv_exponent_mean']:.3f} +- "
+                    f"{attrs['sv_exponent_sem']:.3f}) over {attrs['sv_exponent_packings']} "
+                    "packings")
         print(f"N = {n:7d} {model:10s} {method:5s}: {attrs['n_packings']} packings, "
               f"{attrs['n_samples']} samples{psi}")
+    for (model, method), fit in psi_fits(summary).items():
+        print(f"Psi(N) = Psi_inf + a N^(-1/3), {model} {method}: Psi_inf = "
+              f"{fit['psi_inf']:.4f} +- {fit['psi_inf_err']:.4f}, a = {fit['a']:.4f} +- "
+              f"{fit['a_err']:.4f} over {fit['n_sizes']} sizes")
+    print(f"Hessian model: {summary['hessian_model']}")
     for line in collapse_lines(summary):
         print(line)
     print(f"wrote {args.output}")

@@ -15,7 +15,21 @@ From a summary (``aggregate.py``) and the result files it names:
   values), and the jobs' wall time from ``--times`` (tab-separated N, seed,
   seconds as ``jobs/mini/campaign.sh`` writes them; a row ``all`` is the
   whole campaign's wall time): the rest of a job's time is start-up, the
-  moduli, reading and writing.
+  moduli, reading and writing;
+- the Hessian model of the summary (the paper's unstressed H or the stressed
+  K); for a stressed summary, K_l on K's modes against the law with the damping
+  each mode feels, B / (2 e_l^T Gamma e_l), against the paper's law with K's
+  eigenvalues, B k / (2 eta_n kappa_l), and against the exact expected value;
+- the low-q exponent of S_v per N: a power law fitted per packing over the
+  lowest shells (``aggregate.py --fit-shells``), mean and standard error over
+  packings, with the number of packings;
+- the finite-size fit Psi(N) = Psi_inf + a N^(-1/3), weighted by the standard
+  errors over packings, with its errors and chi^2.
+
+``--overlay SUMMARY`` adds a second summary (the other Hessian model, same
+packings) as columns beside this one's: its exponents and Psi, and its
+Psi_inf. Nonlinear runs (``/results/<model>/nonlinear``) in either summary
+add their Psi and its fit.
 
 Needs h5py and numpy only.
 """
@@ -97,10 +111,31 @@ def finite_q_fit(t):
     return float(a), float(da), chi2, int(ok.sum() - 1)
 
 
-def psi_table(summary, method):
+def describe(summary):
+    """The summary's Hessian model in words."""
+    return ("stressed K (prestress kept)" if summary.get("hessian_model") == "stressed"
+            else "unstressed H (the paper's)")
+
+
+def _nonlinear_groups(summaries):
+    """{(model, N): (data, attrs)} of nonlinear runs in any of the summaries."""
+    out = {}
+    for s in summaries:
+        for (model, me, n), v in (s["groups"].items() if s else ()):
+            if me == "nonlinear":
+                out.setdefault((model, n), v)
+    return out
+
+
+def psi_table(summary, method, overlay=None):
     sizes = sorted({n for (_, me, n) in summary["groups"] if me == method})
-    lines = ["| N | packings | Psi, Stokes | Psi, normal | contacts open at a sample, normal |",
-             "|---:|---:|---:|---:|---:|"]
+    nonlinear = _nonlinear_groups([summary, overlay])
+    head = ["N", "packings", "Psi, Stokes", "Psi, normal", "contacts open at a sample, normal"]
+    if overlay is not None:
+        head += [f"Psi, normal, {describe(overlay)}"]
+    if any(model == "normal" for model, _ in nonlinear):
+        head += ["Psi, normal, eq. 1 (nonlinear)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---:|" * len(head)]
     for n in sizes:
         row = [str(n)]
         s = summary["groups"].get(("stokes", method, n))
@@ -110,8 +145,116 @@ def psi_table(summary, method):
             row.append(_fmt(g[1].get("psi_mean"), g[1].get("psi_sem", np.nan)) if g else "-")
         row.append(_fmt(no[1].get("contacts_open_fraction_mean_mean"),
                         no[1].get("contacts_open_fraction_mean_sem", np.nan), 3) if no else "-")
+        extra = ([overlay["groups"].get(("normal", method, n))] if overlay is not None else [])
+        if "Psi, normal, eq. 1 (nonlinear)" in head:
+            extra.append(nonlinear.get(("normal", n)))
+        for g in extra:
+            row.append(_fmt(g[1].get("psi_mean"), g[1].get("psi_sem", np.nan)) if g else "-")
         lines.append("| " + " | ".join(row) + " |")
     return lines
+
+
+def psi_fit_lines(summary, method, overlay=None):
+    """The fits Psi(N) = Psi_inf + a N^(-1/3) of this summary, the overlay and eq. 1."""
+    lines = []
+    sources = [(summary, method, describe(summary))]
+    if overlay is not None:
+        sources.append((overlay, method, describe(overlay)))
+    sources += [(s, "nonlinear", "eq. 1 (nonlinear)") for s in (summary, overlay) if s]
+    seen = set()
+    for s, me, what in sources:
+        for (model, _), fit in aggregate.psi_fits(s, me).items():
+            if (what, model) in seen:
+                continue
+            seen.add((what, model))
+            chi = (f", chi^2 = {fit['chi2']:.1f} for {fit['dof']} degrees of freedom"
+                   if fit["weighted"] else ", unweighted (a size with one packing)")
+            lines.append(f"- {model}, {what}: Psi_inf = {_fmt(fit['psi_inf'], fit['psi_inf_err'])}, "
+                         f"a = {_fmt(fit['a'], fit['a_err'])} over {fit['n_sizes']} sizes "
+                         f"(N = {_sizes(s, model, me)}){chi}")
+    if lines:
+        lines = ["Weighted least-squares fit of Psi(N) = Psi_inf + a N^(-1/3) (weights: one "
+                 "over the squared standard error over packings; errors from the fit's "
+                 "covariance):", ""] + lines
+    return lines
+
+
+def _sizes(summary, model, method):
+    ns = sorted(n for (mo, me, n), (_, a) in summary["groups"].items()
+                if mo == model and me == method and "psi_mean" in a)
+    return f"{ns[0]} to {ns[-1]}" if ns else "-"
+
+
+def exponent_table(summary, method, overlay=None):
+    """The low-q exponent of S_v per N and model: fit per packing, mean ± sem over packings."""
+    keys = sorted({(model, n) for (model, me, n), (_, a) in summary["groups"].items()
+                   if me == method and "sv_exponent_mean" in a}, key=lambda k: (k[0] != "normal",
+                                                                                k[0], k[1]))
+    if not keys:
+        return []
+    head = ["model", "N", "packings fitted", "shells", "q range sigma^-1",
+            f"exponent p, {describe(summary)}"]
+    if overlay is not None:
+        head += [f"exponent p, {describe(overlay)}", "packings"]
+    lines = ["S_v = A q^p fitted per packing (least squares in log-log) over its lowest exact "
+             "shells; p is the mean over the packings ± its standard error over them. "
+             "The low-q law of the paper is p = -2 (normal model) and p = 0 (Stokes).", "",
+             "| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+    for model, n in keys:
+        a = summary["groups"][(model, method, n)][1]
+        row = [model, str(n), str(int(a["sv_exponent_packings"])), str(int(a["sv_fit_shells"])),
+               f"{a['sv_fit_q_min']:.3f} to {a['sv_fit_q_max']:.3f}",
+               _fmt(a["sv_exponent_mean"], a["sv_exponent_sem"], 3)]
+        if overlay is not None:
+            g = overlay["groups"].get((model, method, n))
+            if g and "sv_exponent_mean" in g[1]:
+                row += [_fmt(g[1]["sv_exponent_mean"], g[1]["sv_exponent_sem"], 3),
+                        str(int(g[1]["sv_exponent_packings"]))]
+            else:
+                row += ["-", "-"]
+        lines.append("| " + " | ".join(row) + " |")
+    return lines
+
+
+def felt_table(summary, method):
+    """Stressed summaries: K_l over the felt law, the naive law and the exact value, per N.
+
+    Every (packing, mode) ratio pooled, mean ± std / sqrt(count) (as theory_table).
+    """
+    sizes = sorted({n for (_, me, n) in summary["groups"] if me == method})
+    rows = []
+    for n in sizes:
+        for model in MODELS:
+            g = summary["groups"].get((model, method, n))
+            ratios = {"felt": [], "naive": [], "expected": []}
+            for path in (g[1]["files"].split("\n") if g else []):
+                if not os.path.exists(path):
+                    continue
+                with h5py.File(path, "r") as f:
+                    r = f[f"results/{model}/{method}"]
+                    if "kinetic_energy_felt" not in r:
+                        continue
+                    k = r["kinetic_energy"][()]
+                    for key in ratios:
+                        ratios[key].append(k / r[f"kinetic_energy_{key}"][()])
+            if not ratios["felt"]:
+                continue
+            cells = []
+            for key in ("felt", "naive", "expected"):
+                v = np.concatenate(ratios[key])
+                v = v[np.isfinite(v)]
+                cells.append(_fmt(float(v.mean()), float(v.std(ddof=1) / np.sqrt(len(v))))
+                             if len(v) > 1 else "-")
+            rows.append(f"| {n} | {model} | " + " | ".join(cells)
+                        + f" | {len(ratios['felt'][0])} |")
+    if not rows:
+        return []
+    return ["K_l on K's modes: over the law with the damping each mode feels, "
+            "B / (2 e_l^T Gamma e_l); over the paper's law with K's eigenvalues, "
+            "B k / (2 eta_n kappa_l) (Stokes: B / (2 eta_s)); over the exact expected value. "
+            "Every (packing, mode) ratio pooled; ± the standard error of the pooled mean.", "",
+            "| N | model | K_l / felt law | K_l / naive law | K_l / exact | modes per packing |",
+            "|---:|---|---:|---:|---:|---:|"] + rows
 
 
 def _theory_ratio(mean, sem, theory):
@@ -123,6 +266,9 @@ def _theory_ratio(mean, sem, theory):
     return float(r.mean()), float(np.sqrt(np.sum(e * e)) / ok.sum())
 
 
+MODELS = ("stokes", "normal")
+
+
 def theory_table(summary, method):
     """K_l over its exact per-mode value and S_v over 3 B / (m eta_s), per N and model.
 
@@ -132,8 +278,10 @@ def theory_table(summary, method):
     Stokes S_v over every q of every packing alike.
     """
     sizes = sorted({n for (_, me, n) in summary["groups"] if me == method})
+    normal = ("K_l / exact, normal" if summary.get("hessian_model") == "stressed"
+              else "K_l / (B k / 2 eta_n lambda_l), normal")
     lines = ["| N | K_l / (B / 2 eta_s), Stokes | S_v / (3 B / m eta_s), Stokes | "
-             "K_l / (B k / 2 eta_n lambda_l), normal | modes per packing |",
+             f"{normal} | modes per packing |",
              "|---:|---:|---:|---:|---:|"]
     for n in sizes:
         row, modes = [str(n)], "-"
@@ -223,14 +371,28 @@ def time_table(paths, times):
     return lines
 
 
-def report(summary, times=None, method="exact"):
+def report(summary, times=None, method="exact", overlay=None):
     paths = [p for p in summary["files"] if os.path.exists(p)]
-    lines = ["## Collapse of S_v(q) at the lowest shell", ""] + collapse_table(summary)
+    lines = [f"Hessian model: {describe(summary)}"
+             + (f"; overlaid: {describe(overlay)}" if overlay is not None else "") + ".", ""]
+    if summary.get("hessian_model") == "stressed":
+        lines += ["(The low-q law of the collapse uses the sound speeds of /elastic, the "
+                  "unstressed network's moduli.)", ""]
+    lines += ["## Collapse of S_v(q) at the lowest shell", ""] + collapse_table(summary)
+    felt = felt_table(summary, method)
+    if felt:
+        lines += ["## K_l against the felt and the naive laws, per N", ""] + felt + [""]
     lines += ["## K_l and S_v against the theory, per N", "",
               "Every stored mode of every packing pooled (K_l against its exact value B / "
               "(2 gamma_l)), and every q of S_v; ± the standard error of the pooled mean.", ""]
     lines += theory_table(summary, method)
-    lines += ["", "## Psi per N", ""] + psi_table(summary, method)
+    exponents = exponent_table(summary, method, overlay)
+    if exponents:
+        lines += ["", "## Low-q exponent of S_v(q), per N", ""] + exponents
+    lines += ["", "## Psi per N", ""] + psi_table(summary, method, overlay)
+    fits = psi_fit_lines(summary, method, overlay)
+    if fits:
+        lines += [""] + fits
     lines += ["", "## Time per stage", ""] + time_table(paths, times)
     return "\n".join(lines) + "\n"
 
@@ -241,13 +403,17 @@ def main(argv=None):
     parser.add_argument("--times", help="job wall times (N, seed, seconds; tab-separated)")
     parser.add_argument("--method", default="exact", choices=("exact", "md"))
     parser.add_argument("-o", "--output", help="write the report here (default: print it)")
+    parser.add_argument("--overlay", metavar="SUMMARY",
+                        help="a second summary (the other Hessian model, same packings) "
+                             "reported beside this one")
     args = parser.parse_args(argv)
     try:
         summary = aggregate.read_summary(args.summary)
+        overlay = aggregate.read_summary(args.overlay) if args.overlay else None
     except (aggregate.AggregateError, OSError) as exc:
         print(f"campaign_report: {exc}", file=sys.stderr)
         return 1
-    text = report(summary, args.times, args.method)
+    text = report(summary, args.times, args.method, overlay)
     if args.output:
         tmp = f"{args.output}.tmp-{os.getpid()}"
         with open(tmp, "w") as f:

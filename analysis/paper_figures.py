@@ -23,7 +23,22 @@ paper column):
   (B k / (m^2 eta_n q^2)) (1/c_L^2 + 2/c_T^2) from the largest size's sound
   speeds;
 - fig3_collapse: S_v q^2 at the lowest shell over that law, against N, sampled
-  and exact (the collapse table, which is also printed).
+  and exact (the collapse table, which is also printed);
+- fig4_psi_finite_size: the mean Psi against N^(-1/3), one panel per model,
+  with the weighted fit Psi(N) = Psi_inf + a N^(-1/3) and Psi_inf with its error.
+
+The summary's Hessian model (``hessian_model``: the paper's unstressed H or the
+stressed K) is in every title. For a stressed summary Fig. 1 is drawn on K's
+modes (omega_l = sqrt(kappa_l / m)) with two laws: the per-mode law with the
+damping the mode feels, B / (2 e_l^T Gamma e_l) (binned like K_l, a line per
+size), and the paper's law with K's eigenvalues, B k / (2 eta_n kappa_l) (black).
+Fig. 3 carries, per size, the low-q power law fitted per packing over the
+lowest shells (``aggregate.py --fit-shells``), its exponent's mean and
+standard error over packings and the number of packings in the legend.
+``--overlay SUMMARY`` draws a second summary (the other Hessian model, same
+packings) on the same panels of Figs. 1, 3 and 4 in open markers. Where a
+summary has nonlinear runs (``/results/<model>/nonlinear``, eq. 1) they are
+drawn too (crosses) in Figs. 1, 3 and 4.
 
 Needs h5py, numpy and matplotlib (Agg); no MPI.
 """
@@ -42,6 +57,32 @@ COLUMN = 3.4  # inches, one column of a two-column paper
 STYLE = {"font.size": 7, "axes.titlesize": 7, "axes.labelsize": 7, "legend.fontsize": 5.5,
          "xtick.labelsize": 6, "ytick.labelsize": 6, "lines.markersize": 2.5,
          "savefig.bbox": "tight", "savefig.pad_inches": 0.02}
+
+
+def describe(summary):
+    """The summary's Hessian model in words, for titles and legends."""
+    return ("stressed K" if summary.get("hessian_model") == "stressed"
+            else "unstressed H (paper)")
+
+
+def _nonlinear(summaries, model):
+    """{N: (data, attrs)} of the nonlinear runs of ``model`` in any of the summaries."""
+    out = {}
+    for s in summaries:
+        if s is not None:
+            for n, v in _groups(s, model, "nonlinear")[1].items():
+                out.setdefault(n, v)
+    return dict(sorted(out.items()))
+
+
+def _overlay_colours(plt, summary, overlay, method):
+    sizes = set(_all_sizes(summary, method))
+    if overlay is not None:
+        sizes |= set(_all_sizes(overlay, method))
+    for s in (summary, overlay):
+        for model in MODELS:
+            sizes |= set(_nonlinear([s], model))
+    return _colours(plt, sorted(sizes) or [1])
 
 
 def _groups(summary, model, method):
@@ -89,23 +130,57 @@ def _two_panels(plt, summary, method, height=0.75, **kw):
     return fig, axes, colour
 
 
-def fig1(plt, summary, method, out):
-    fig, axes, colour = _two_panels(plt, summary, method, sharey=True)
+def _binned_k(ax, d, colour, label, open_=False, marker="o"):
+    """The binned K_l with its errors; (lowest, highest) omega drawn, or None."""
+    if "k_mean" not in d:
+        return None
+    ok = np.isfinite(d["k_mean"])
+    if not ok.any():
+        return None
+    ax.errorbar(d["omega"][ok], d["k_mean"][ok], np.nan_to_num(d["k_sem"][ok]), fmt=marker,
+                ms=2.2, lw=0.6, color=colour, label=label, mfc="none" if open_ else None)
+    return d["omega"][ok].min(), d["omega"][ok].max()
+
+
+def fig1(plt, summary, method, out, overlay=None):
+    colour = _overlay_colours(plt, summary, overlay, method)
+    fig, axes = plt.subplots(1, 2, figsize=(2 * COLUMN, 0.75 * COLUMN), sharey=True)
+    stressed = summary.get("hessian_model") == "stressed"
     drawn = False
     for ax, model in zip(axes, MODELS):
         used, groups = _groups(summary, model, method)
         lo, hi = np.inf, 0.0
+        felt_label = True
         for n, (d, a) in groups.items():
             if "k_mean" not in d:
                 continue
             if "modes_k" in d and len(d["modes_k"]) >= 3 * a["n_particles_mean"] - 10:
                 ax.plot(d["modes_omega"], d["modes_k"], ".", ms=0.8, alpha=0.35,
                         color=colour[n], rasterized=True)
-            ok = np.isfinite(d["k_mean"])
-            ax.errorbar(d["omega"][ok], d["k_mean"][ok], np.nan_to_num(d["k_sem"][ok]),
-                        fmt="o", ms=2.2, lw=0.6, color=colour[n], label=f"N = {n}")
-            lo, hi = min(lo, d["omega"][ok].min()), max(hi, d["omega"][ok].max())
+            span = _binned_k(ax, d, colour[n], f"N = {n}")
+            if span is None:
+                continue
+            if "k_felt_mean" in d:  # the law with the damping each mode feels, binned
+                ok = np.isfinite(d["k_felt_mean"])
+                ax.plot(d["omega"][ok], d["k_felt_mean"][ok], "-", lw=0.7, color=colour[n],
+                        label=r"felt: $B/2e_l^T\Gamma e_l$" if felt_label else None)
+                felt_label = False
+            lo, hi = min(lo, span[0]), max(hi, span[1])
             drawn = True
+        first_overlay = True
+        for n, (d, a) in (_groups(overlay, model, method)[1].items() if overlay else ()):
+            span = _binned_k(ax, d, colour[n], f"{describe(overlay)}" if first_overlay
+                             else None, open_=True, marker="s")
+            if span is not None:
+                first_overlay = False
+                lo, hi = min(lo, span[0]), max(hi, span[1])
+        first_nl = True
+        for n, (d, a) in _nonlinear([summary, overlay], model).items():
+            span = _binned_k(ax, d, colour[n], "eq. 1 (nonlinear)" if first_nl else None,
+                             marker="x")
+            if span is not None:
+                first_nl = False
+                lo, hi = min(lo, span[0]), max(hi, span[1])
         if not groups or hi == 0:
             continue
         a = next(iter(groups.values()))[1]
@@ -115,8 +190,11 @@ def fig1(plt, summary, method, out):
                     label=r"$B/2\eta_s$")
         else:
             ax.plot(w, a["B"] * a["spring_constant"] / (2 * a["eta_n"] * a["mass"] * w * w),
-                    "k-", lw=0.8, label=r"$Bk/2\eta_n m\omega^2$")
-        ax.set(xscale="log", yscale="log", xlabel=r"$\omega_l$", title=f"{model} ({used})")
+                    "k-", lw=0.8, label=(r"naive: $Bk/2\eta_n\kappa_l$ (K's $\kappa_l$)"
+                                         if stressed else r"$Bk/2\eta_n m\omega^2$"))
+        ax.set(xscale="log", yscale="log",
+               xlabel=r"$\omega_l = \sqrt{\kappa_l/m}$, K's modes" if stressed
+               else r"$\omega_l$", title=f"{model} ({used}, {describe(summary)})")
         ax.legend(ncol=2, frameon=False)
     axes[0].set_ylabel(r"$\mathcal{K}_l$")
     if not drawn:
@@ -192,8 +270,26 @@ def fig2(plt, summary, method, out, target=16000, slab=2.0):
     return written
 
 
-def fig3(plt, summary, method, out):
-    fig, axes, colour = _two_panels(plt, summary, method)
+def exponent_label(a):
+    """'q^(p ± dp), P packings' of a group's low-q fit, or ''."""
+    if "sv_exponent_mean" not in a:
+        return ""
+    sem = a["sv_exponent_sem"]
+    err = f" \\pm {sem:.2f}" if np.isfinite(sem) else ""
+    return (rf"$q^{{{a['sv_exponent_mean']:.2f}{err}}}$ ({int(a['sv_exponent_packings'])} "
+            "pk)")
+
+
+def _fit_line(ax, a, colour, style=":"):
+    if "sv_fit_amplitude" in a and np.isfinite(a["sv_exponent_mean"]):
+        q = np.geomspace(a["sv_fit_q_min"], a["sv_fit_q_max"], 20)
+        ax.plot(q, a["sv_fit_amplitude"] * q ** a["sv_exponent_mean"], style, lw=0.9,
+                color=colour)
+
+
+def fig3(plt, summary, method, out, overlay=None):
+    colour = _overlay_colours(plt, summary, overlay, method)
+    fig, axes = plt.subplots(1, 2, figsize=(2 * COLUMN, 0.75 * COLUMN))
     drawn = False
     for ax, model in zip(axes, MODELS):
         used, groups = _groups(summary, model, method)
@@ -202,10 +298,26 @@ def fig3(plt, summary, method, out):
             if "sv_mean" not in d:
                 continue
             ax.errorbar(d["sv_q"], d["sv_mean"], np.nan_to_num(d["sv_sem"]), fmt="o", ms=2,
-                        lw=0.6, color=colour[n], label=f"N = {n}")
+                        lw=0.6, color=colour[n], label=f"N = {n}: {exponent_label(a)}")
+            _fit_line(ax, a, colour[n])
             q_lo, q_hi = min(q_lo, d["sv_q"].min()), max(q_hi, d["sv_q"].max())
             drawn = True
-        if q_hi == 0:
+        extra = []
+        if overlay is not None:
+            extra += [(n, d, a, "s", describe(overlay))
+                      for n, (d, a) in _groups(overlay, model, method)[1].items()]
+        extra += [(n, d, a, "x", "eq. 1 (nonlinear)")
+                  for n, (d, a) in _nonlinear([summary, overlay], model).items()]
+        labelled = set()
+        for n, d, a, marker, what in extra:
+            if "sv_mean" not in d:
+                continue
+            ax.errorbar(d["sv_q"], d["sv_mean"], np.nan_to_num(d["sv_sem"]), fmt=marker, ms=2,
+                        lw=0.5, color=colour[n], mfc="none" if marker == "s" else None,
+                        label=None if what in labelled else what)
+            labelled.add(what)
+            q_lo, q_hi = min(q_lo, d["sv_q"].min()), max(q_hi, d["sv_q"].max())
+        if q_hi == 0 or not groups:
             continue
         n_big = max(n for n, (d, _) in groups.items() if "sv_mean" in d)
         a = groups[n_big][1]
@@ -217,7 +329,8 @@ def fig3(plt, summary, method, out):
             ax.plot(q, aggregate.sv_low_q_law(q, a["c_L_mean"], a["c_T_mean"], a["B"], a["mass"],
                                               a["eta_n"], a["spring_constant"]), "k--", lw=0.8,
                     label=rf"$q^{{-2}}$ law ($c_L$, $c_T$ of N = {n_big})")
-        ax.set(xscale="log", yscale="log", xlabel=r"$q\sigma$", title=f"{model} ({used})")
+        ax.set(xscale="log", yscale="log", xlabel=r"$q\sigma$",
+               title=f"{model} ({used}, {describe(summary)}); dotted: low-q fits")
         ax.legend(frameon=False, ncol=2)
     axes[0].set_ylabel(r"$S_v(q)$")
     if not drawn:
@@ -227,23 +340,73 @@ def fig3(plt, summary, method, out):
     return _save(fig, out, "fig3_structure_factor")
 
 
-def fig3_collapse(plt, summary, out):
+def fig3_collapse(plt, summary, out, overlay=None):
     if not summary["collapse"]:
         return []
     fig, ax = plt.subplots(figsize=(COLUMN, 0.7 * COLUMN))
-    for (model, method), t in sorted(summary["collapse"].items()):
-        n = t["N"].astype(float)
-        for tag, fmt, label in (("ratio", "o", "sampled"), ("expected_ratio", "s", "exact")):
-            if tag in t:
-                ax.errorbar(n * (1.04 if tag == "ratio" else 1 / 1.04), t[tag],
-                            np.nan_to_num(t[f"{tag}_sem"]), fmt=fmt, ms=2.5, lw=0.7,
-                            label=f"{model} {method}, {label}", mfc="none" if fmt == "s" else None)
+    for s in (summary, overlay):
+        if s is None:
+            continue
+        for (model, method), t in sorted(s["collapse"].items()):
+            n = t["N"].astype(float)
+            for tag, fmt, label in (("ratio", "o", "sampled"), ("expected_ratio", "s", "exact")):
+                if tag in t:
+                    ax.errorbar(n * (1.04 if tag == "ratio" else 1 / 1.04), t[tag],
+                                np.nan_to_num(t[f"{tag}_sem"]), fmt=fmt, ms=2.5, lw=0.7,
+                                label=f"{model} {method}, {label}, {describe(s)}",
+                                mfc="none" if fmt == "s" else None)
     ax.axhline(1.0, color="k", lw=0.6)
     ax.axhspan(0.97, 1.03, color="0.9", zorder=0, label=r"$\pm 3\%$")
     ax.set(xscale="log", xlabel="N", ylabel=r"$S_v(q_1) q_1^2$ / low-$q$ law")
     ax.legend(frameon=False)
     fig.tight_layout()
     written = _save(fig, out, "fig3_collapse")
+    plt.close(fig)
+    return written
+
+
+def psi_label(fit):
+    """'Psi_inf = x ± e' of a finite-size fit."""
+    return (rf"$\Psi_\infty$ = {fit['psi_inf']:.3f} $\pm$ {fit['psi_inf_err']:.3f}"
+            if np.isfinite(fit["psi_inf_err"]) else rf"$\Psi_\infty$ = {fit['psi_inf']:.3f}")
+
+
+def fig4_psi(plt, summary, method, out, overlay=None):
+    """Psi(N) against N^(-1/3) with the fit Psi_inf + a N^(-1/3), per model."""
+    fig, axes = plt.subplots(1, 2, figsize=(2 * COLUMN, 0.7 * COLUMN))
+    drawn = False
+    for ax, model in zip(axes, MODELS):
+        series = [(summary, _groups(summary, model, method), "o", describe(summary))]
+        if overlay is not None:
+            series.append((overlay, _groups(overlay, model, method), "s", describe(overlay)))
+        nl = _nonlinear([summary, overlay], model)
+        if nl:
+            series.append((None, ("nonlinear", nl), "x", "eq. 1 (nonlinear)"))
+        for k, (_, (used, groups), marker, what) in enumerate(series):
+            rows = [(n, a["psi_mean"], a.get("psi_sem", np.nan)) for n, (_, a) in groups.items()
+                    if "psi_mean" in a]
+            if not rows:
+                continue
+            n, psi, sem = (np.array(c, dtype=float) for c in zip(*rows))
+            x = n ** (-1.0 / 3.0)
+            fit = aggregate.psi_finite_size_fit(n, psi, sem)
+            label = f"{what} ({used})" + (f": {psi_label(fit)}" if fit else "")
+            line = ax.errorbar(x, psi, np.nan_to_num(sem), fmt=marker, ms=3, lw=0.7,
+                               mfc="none" if marker == "s" else None, label=label,
+                               color=f"C{k}")
+            if fit is not None:
+                xs = np.linspace(0, x.max() * 1.05, 50)
+                ax.plot(xs, fit["psi_inf"] + fit["a"] * xs, "--", lw=0.7,
+                        color=line[0].get_color())
+            drawn = True
+        ax.set(xlabel=r"$N^{-1/3}$", ylabel=r"$\Psi$", xlim=(0, None),
+               title=rf"{model}: $\Psi(N) = \Psi_\infty + a N^{{-1/3}}$")
+        ax.legend(frameon=False)
+    if not drawn:
+        plt.close(fig)
+        return []
+    fig.tight_layout()
+    written = _save(fig, out, "fig4_psi_finite_size")
     plt.close(fig)
     return written
 
@@ -262,6 +425,9 @@ def main(argv=None):
     parser.add_argument("--slab", type=float, default=2.0,
                         help="thickness of Fig. 2's slab, sigma (default 2)")
     parser.add_argument("--bins", type=int, default=30, help="frequency bins for K_l")
+    parser.add_argument("--overlay", metavar="SUMMARY",
+                        help="a second summary (e.g. the paper's model on the same packings) "
+                             "drawn on the same panels in open markers")
     args = parser.parse_args(argv)
     paths = aggregate.expand(args.files)
     try:
@@ -269,7 +435,8 @@ def main(argv=None):
             summary = aggregate.read_summary(paths[0])
         else:
             summary = aggregate.summarise(paths, args.bins)
-    except aggregate.AggregateError as exc:
+        overlay = aggregate.read_summary(args.overlay) if args.overlay else None
+    except (aggregate.AggregateError, OSError) as exc:
         print(f"paper_figures: {exc}", file=sys.stderr)
         return 1
     if not summary["groups"]:
@@ -277,10 +444,11 @@ def main(argv=None):
         return 1
     os.makedirs(args.out, exist_ok=True)
     plt.rcParams.update(STYLE)
-    written = fig1(plt, summary, args.method, args.out)
+    written = fig1(plt, summary, args.method, args.out, overlay)
     written += fig2(plt, summary, args.method, args.out, args.snapshot_n, args.slab)
-    written += fig3(plt, summary, args.method, args.out)
-    written += fig3_collapse(plt, summary, args.out)
+    written += fig3(plt, summary, args.method, args.out, overlay)
+    written += fig3_collapse(plt, summary, args.out, overlay)
+    written += fig4_psi(plt, summary, args.method, args.out, overlay)
     for line in aggregate.collapse_lines(summary):
         print(line)
     for path in written:
