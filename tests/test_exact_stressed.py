@@ -167,7 +167,8 @@ def test_every_contact_model_is_sampled_with_k(stressed, module_tmp, model):
 def test_job_runs_stressed_normal_sampling():
     from granmpi.job import parse_job
 
-    job = parse_job(dict(exact=dict(models=["stokes", "normal"], hessian_model="stressed",
+    job = parse_job(dict(modes=dict(hessian_model="stressed"),  # K_l on K's modes
+                         exact=dict(models=["stokes", "normal"], hessian_model="stressed",
                                     stressed_method="reduced", reduced_tol=0.02)))
     assert job["exact"]["stressed_method"] == "reduced"
     with pytest.raises(InputError, match="stressed_method"):
