@@ -1,0 +1,108 @@
+#!/usr/bin/env python3
+"""The reduced Lyapunov sampler against a long stressed DPD-VV run of the same packing.
+
+    .venv/bin/granmpi pack -n 16000 --seed 1 -o p16000.h5
+    .venv/bin/granmpi modes p16000.h5 --hessian-model stressed --nev 300 --store-vectors
+    cp p16000.h5 md16000.h5
+    .venv/bin/granmpi md md16000.h5 --hessian-model stressed --model normal --dt 0.1 \\
+        --steps 50000 --sv-every 50 --psi-every 50
+    .venv/bin/python benchmarks/bench_stressed_md.py md16000.h5 --ns 64 128 300 \\
+        --samples 100 --out docs/benchmarks/stressed-md.jsonl
+
+The DPD-VV run (``/results/normal/md``, the stored modes of K) gives K_l
+averaged over the lowest, middle and highest third of the stored modes, S_v
+at the lowest shell and Psi, each with its blocking error; its K_l carry
+DPD-VV's time-step bias (below 3e-4 at omega_max dt = 0.26). For each n
+(at most the stored modes) the reduced sampler gives the same averages of
+its expected K_l and S_v, and Psi from ``--samples`` samples.
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def thirds(values):
+    return [float(np.mean(part)) for part in np.array_split(np.asarray(values), 3)]
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("file")
+    ap.add_argument("--ns", type=int, nargs="+", default=[64, 128, 300])
+    ap.add_argument("--samples", type=int, default=100)
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args()
+
+    import h5py
+    from mpi4py import MPI
+
+    from granmpi.exact import _wave_columns
+    from granmpi.io import read_mode_vectors, read_packing
+    from granmpi.observables import Alignment
+    from granmpi.operators import assemble_hessian, damping_operator
+
+    comm = MPI.COMM_WORLD
+    with h5py.File(args.file, "r") as f:
+        g = f["results/normal/md"]
+        a = g.attrs
+        k_md, k_err = g["kinetic_energy"][()], g["kinetic_energy_err"][()]
+        exact = np.flatnonzero(g["sv_exact_shell"][()]) if "sv_exact_shell" in g else [0]
+        md = dict(K_thirds=thirds(k_md),
+                  K_thirds_err=[float(np.sqrt(np.sum(e**2)) / len(e))
+                                for e in np.array_split(k_err, 3)],
+                  sv_low=float(g["sv"][exact[0]]), sv_low_err=float(g["sv_err"][exact[0]]),
+                  psi=float(a["psi_mean"]), psi_err=float(a["psi_mean_err"]),
+                  B=float(a["B"]), dt=float(a["dt"]), steps=int(a["production_steps"]))
+    p = read_packing(comm, args.file)
+    lo = p.offset
+    kappa, vectors = read_mode_vectors(comm, args.file, lo, lo + len(p.positions))
+    K = assemble_hessian(p, stressed=True)
+    damping = damping_operator("normal", K, p, eta_n=float(a["eta_n"]))
+    waves = np.hstack([_wave_columns(p.positions, p.box, nv) for nv in np.eye(3)])
+    align = Alignment(p)
+
+    from granmpi.reduced import ReducedSampler
+
+    rows = []
+    for n in args.ns:
+        t = time.perf_counter()
+        s = ReducedSampler(p, K, damping, kappa[:n], vectors[:n], md["B"], 11,
+                           eta_n=float(a["eta_n"]), need_u=False)
+        setup = time.perf_counter() - t
+        full, half = s.quadratic(np.hstack([vectors.T, waves]))
+        m = len(kappa)
+        kl = 0.5 * full[:m]
+        sv = full[m:].sum() / (3 * p.n)
+        t = time.perf_counter()
+        psi = []
+        for i in range(args.samples):
+            s.sample(i)
+            psi.append(float(comm.allreduce(align.sample(s.v).sum())) / p.n)
+        per = (time.perf_counter() - t) / args.samples
+        s.destroy()
+        row = dict(n=n, K_thirds=thirds(kl), sv_low=float(sv), psi=float(np.mean(psi)),
+                   psi_err=float(np.std(psi) / np.sqrt(len(psi))),
+                   K_ratio=[x / y for x, y in zip(thirds(kl), md["K_thirds"])],
+                   sv_ratio=float(sv) / md["sv_low"], psi_ratio=float(np.mean(psi)) / md["psi"],
+                   setup_seconds=setup, seconds_per_sample=per)
+        rows.append(row)
+        if comm.Get_rank() == 0:
+            print(json.dumps(row), flush=True)
+    if comm.Get_rank() == 0:
+        rev = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"],
+                             capture_output=True, text=True).stdout.strip()
+        with open(args.out, "a") as f:
+            f.write(json.dumps(dict(revision=rev, file=os.path.basename(args.file), n=p.n,
+                                    modes=len(kappa), md=md, rows=rows)) + "\n")
+        print(json.dumps(md))
+
+
+if __name__ == "__main__":
+    main()
