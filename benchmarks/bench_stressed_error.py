@@ -55,6 +55,8 @@ def main():
     ap.add_argument("--ns", type=int, nargs="+", default=[16, 32, 64, 128, 256])
     ap.add_argument("--modes", type=int, default=20, help="K_l of the lowest this many modes")
     ap.add_argument("--samples", type=int, default=300)
+    ap.add_argument("--relax", type=float, nargs="+", default=[0.0],
+                    help="relaxation times of the sampler (0: none), each with every n")
     ap.add_argument("--cache", default=None)
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
@@ -94,9 +96,10 @@ def main():
     rev = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"],
                          capture_output=True, text=True).stdout.strip()
     rows = []
-    for n in args.ns:
+    for n, relax in ((n, relax) for n in args.ns for relax in args.relax):
         t = time.perf_counter()
-        s = ReducedSampler(p, K, damping, kap[:n], E[:, :n].T, B, 7, eta_n=ETA, need_u=False)
+        s = ReducedSampler(p, K, damping, kap[:n], E[:, :n].T, B, 7, eta_n=ETA, need_u=False,
+                           relax_time=relax)
         setup = time.perf_counter() - t
         full, half = s.quadratic(np.hstack([E[:, :m], waves]))
         kl, sv = 0.5 * full[:m], full[m:].sum() / (3 * p.n)
@@ -108,7 +111,7 @@ def main():
             psi.append(psi_of(s.v.getArray(readonly=True)))
         per_sample = (time.perf_counter() - t) / args.samples
         s.destroy()
-        row = dict(n=n, kl_error=float(np.max(np.abs(kl / exact_kl - 1))),
+        row = dict(n=n, relax_time=relax, kl_error=float(np.max(np.abs(kl / exact_kl - 1))),
                    sv_error=float(sv / exact_sv - 1), psi=float(np.mean(psi)),
                    psi_reference=float(psi_ref), psi_error=float(np.mean(psi) / psi_ref - 1),
                    estimate=relative_change(np.append(kl, sv), np.append(kl_h, sv_h)),

@@ -67,6 +67,12 @@ DENSE_LYAPUNOV_N = 2000
 # particles up to which --stressed-method auto takes the dense Lyapunov solve (N = 500: a
 # minute on one core); the reduced method above
 DENSE_STRESSED_AUTO = 500
+# the reduced method's error estimate: this times the largest relative change of the
+# checked values from n / 2 to n modes. Were the error to fall as 1/n or faster, the change
+# alone would bound it; against the dense solution at N = 1000 it fell unevenly (the change
+# was 0.65 to 0.76 of the S_v error at n = 64 and 128, 7 to 8 times it at 256 and 512:
+# docs/stressed.md), so twice the change.
+ESTIMATE_FACTOR = 2.0
 
 
 @config
@@ -109,6 +115,9 @@ class ExactConfig:
             raise InputError(f"--reduced-tol must lie in (0, 1), got {self.reduced_tol!r}")
         if self.reduced_modes != 0 and self.reduced_modes < 4:
             raise InputError(f"--reduced-modes must be 0 or at least 4, got {self.reduced_modes}")
+        if not (math.isfinite(self.reduced_relax) and self.reduced_relax >= 0):
+            raise InputError(f"--reduced-relax must be non-negative and finite, got "
+                             f"{self.reduced_relax!r}")
         if self.reduced_max_modes < 4:
             raise InputError(f"--reduced-max-modes must be at least 4, got "
                              f"{self.reduced_max_modes}")
@@ -362,14 +371,17 @@ class ExactRun(Run):
                                      logger=self.logger)
                 kappa, vectors = found.eigenvalues, found.vectors
             sampler = ReducedSampler(p, self.H, self.damping, kappa, vectors, c.B, c.seed,
-                                     eta_n=c.eta_n, eta_t=c.eta_t, rtol=c.rtol, need_u=need_u)
+                                     eta_n=c.eta_n, eta_t=c.eta_t, rtol=c.rtol, need_u=need_u,
+                                     relax_time=c.reduced_relax)
             full, half = sampler.quadratic(columns)
             full, half = self._checked_values(full), self._checked_values(half)
-            estimate = relative_change(full, half)
+            estimate = ESTIMATE_FACTOR * relative_change(full, half)
             self.logger.info("sample: reduced Lyapunov on %d modes of K (kappa_n = %.4e): "
                              "estimated error %.2e (K_l %.2e, S_v(q_1) %.2e; --reduced-tol %g)",
-                             n, kappa[-1], estimate, relative_change(full[:-1], half[:-1]),
-                             relative_change(full[-1:], half[-1:]), c.reduced_tol)
+                             n, kappa[-1], estimate,
+                             ESTIMATE_FACTOR * relative_change(full[:-1], half[:-1]),
+                             ESTIMATE_FACTOR * relative_change(full[-1:], half[-1:]),
+                             c.reduced_tol)
             if estimate <= c.reduced_tol or n >= n_dofs - 3:
                 break
             sampler.destroy()

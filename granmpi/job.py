@@ -179,7 +179,7 @@ def _configs(job):
     exact_config = dict(common, samples=ex["samples"], expected_sv=ex["expected_sv"],
                         snapshot=ex["snapshot"], hessian_model=ex["hessian_model"],
                         stressed_method=ex["stressed_method"], reduced_tol=ex["reduced_tol"],
-                        reduced_modes=ex["reduced_modes"],
+                        reduced_modes=ex["reduced_modes"], reduced_relax=ex["reduced_relax"],
                         reduced_max_modes=ex["reduced_max_modes"],
                         petsc_options=petsc_options_json(ex["petsc_options"]))
     return md_config, exact_config

@@ -273,6 +273,10 @@ SPEC = (
     Param("reduced_modes", int, 0, "reduced method: the first n (0: twice the stored modes, "
           "at least 64)", ("sample",), toml="exact.reduced_modes",
           check=(lambda v: v == 0 or v >= 4, "0 or at least 4")),
+    Param("reduced_relax", float, 30.0, "reduced method: evolve each draw by this time of "
+          "the full stressed dynamics (DPD-VV, dt = 0.1) before it is observed, so its fast, "
+          "local part (Psi) relaxes to the true steady state; 0: none", ("sample",),
+          toml="exact.reduced_relax", check=(lambda v: v >= 0, "non-negative")),
     Param("reduced_max_modes", int, 2048, "reduced method: the largest n tried before the "
           "tolerance is declared out of reach", ("sample",), toml="exact.reduced_max_modes",
           check=(lambda v: v >= 4, "at least 4")),

@@ -48,6 +48,7 @@ import math
 import numpy as np
 from petsc4py import PETSc
 
+from .dynamics import Integrator
 from .errors import ConvergenceError, InputError
 from .modes import not_at_minimum
 from .noise import normal_forces
@@ -63,6 +64,7 @@ IN_V = 1e-6
 SIGN_SEED = 0x5EED  # the key of the vector that fixes the modes' signs
 DEFLATE_EVERY = 8   # Chebyshev products between projections off V and the translations
 SERIES_TOL = 1e-8   # largest relative error of the series for x^(-1/2) on its interval
+RELAX_DT = 0.1      # DPD-VV step of the optional relaxation (omega_max dt about 0.27)
 
 
 def reduced_lyapunov(kappa, g, mass, B):
@@ -104,10 +106,10 @@ class ReducedSampler(Destroyable):
     gives exact expected quadratic forms of v and the estimate of their error.
     """
 
-    OWNED = ("_ksp", "_gamma_copy", "C", "u", "v", "_x", "_y", "_z", "_z_k")
+    OWNED = ("_integ", "_ksp", "_gamma_copy", "C", "u", "v", "_x", "_y", "_z", "_z_k")
 
     def __init__(self, packing, K, damping, kappa, vectors, B, seed, eta_n, eta_t=0.0,
-                 rtol=1e-10, need_u=True):
+                 rtol=1e-10, need_u=True, relax_time=0.0, relax_dt=RELAX_DT):
         if not K.getAttr("granmpi_stressed"):
             raise InputError("the reduced Lyapunov sampler is for the stressed Hessian K")
         if damping.model == "stokes":
@@ -158,6 +160,13 @@ class ReducedSampler(Destroyable):
         self.full = _Reduced(kappa, self.g, sg, self.mass, self.B)
         h = n // 2
         self.half = _Reduced(kappa[:h], self.g[:h, :h], sg[:h, :h], self.mass, self.B)
+        self._integ = None
+        self.relax_steps = 0
+        if relax_time > 0:
+            self.need_u = True  # the dynamics moves u and v together
+            self.relax_steps = max(1, int(math.ceil(relax_time / relax_dt)))
+            self._integ = Integrator(K, damping, self.mass, relax_dt, self.B, self.seed,
+                                     packing.offset, len(packing.positions))
 
     # -- set-up
 
@@ -234,6 +243,27 @@ class ReducedSampler(Destroyable):
             self.u.setArray(math.sqrt(self.mass) * self._series(y) + u_v)
         else:
             self.u.setArray(u_v)
+        if self._integ is not None:
+            self._relax(index)
+
+    def _relax(self, index):
+        """Evolve the draw by relax_steps DPD-VV steps of the full stressed dynamics.
+
+        The noise of sample ``index`` has the random-step indices index (s + 1) ..
+        index (s + 1) + s (s = relax_steps), so every sample has its own. Whatever the
+        draw's error, the dynamics carries it towards the stationary state: each part
+        by exp(-2 r t) at its relaxation rate r, so the fast, local part of the
+        complement, which the commuting covariance describes worst, relaxes first.
+        """
+        integ = self._integ
+        v = self.v.getArray(readonly=True).copy()
+        if integ.remove_mean_force:  # the undamped translations: exactly none
+            _mean_free(self.comm, v, self.packing.n)
+        integ.restore(dict(u=self.u.getArray(readonly=True), v=v,
+                           step=index * (self.relax_steps + 1)))
+        integ.run(self.relax_steps)
+        self.u.setArray(integ.u.getArray(readonly=True))
+        self.v.setArray(integ.v.getArray(readonly=True))
 
     def _deflate(self, x):
         """x less its translations and its part in span V (in place)."""

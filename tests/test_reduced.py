@@ -253,3 +253,29 @@ def test_a_k_that_is_not_positive_semi_definite_names_the_largest_force(packing,
         for method in ("dense", "sinvert-checked"):
             with pytest.raises(FloppyError, match="largest force is 3.500e-07"):
                 lowest_modes(COMM, shifted, 6, method=method)
+
+
+def test_relaxation_carries_the_draw_to_the_dense_steady_state(packing, K):
+    """Relaxing each draw (8 modes of K) by 60 time units of the full dynamics keeps the
+    sample mean of v_i . v_j over contacts at the dense truth (the relaxed samples differ
+    from the draws; the draws' own bias is measured at N = 1000 in docs/stressed.md)."""
+    Kd, Gd = to_dense(K), _gamma_dense("normal", K, packing)
+    truth = _dense_truth(Kd, Gd).reshape(N, 3, N, 3)
+    pairs = np.concatenate(COMM.allgather(np.asarray(packing.contacts).reshape(-1, 2)))
+    exact = sum(truth[pairs[:, 0], a, pairs[:, 1], a] for a in range(3)).mean()
+    count, out = 300, {}
+    for relax in (0.0, 60.0):
+        modes = lowest_modes(COMM, K, 8, method="dense")
+        damping = damping_operator("normal", K, packing, eta_n=ETA_N)
+        s = ReducedSampler(packing, K, damping, modes.eigenvalues, modes.vectors, B, seed=3,
+                           eta_n=ETA_N, need_u=False, relax_time=relax)
+        with destroying(s, damping):
+            corr = np.empty(count)
+            for i in range(count):
+                s.sample(i)
+                v = gather_rows(COMM, s.v.getArray(readonly=True).reshape(-1, 3))
+                corr[i] = (v[pairs[:, 0]] * v[pairs[:, 1]]).sum(axis=1).mean()
+        out[relax] = (corr.mean(), corr.std() / np.sqrt(count))
+    mean, err = out[60.0]
+    assert abs(mean - exact) < 5 * err, (out, exact)
+    assert out[0.0][0] != mean
