@@ -63,7 +63,7 @@ def main():
 
     from mpi4py import MPI
 
-    from granmpi.exact import _wave_columns
+    from granmpi.exact import ESTIMATE_FACTOR, _wave_columns
     from granmpi.io import read_packing
     from granmpi.noise import normal_forces
     from granmpi.observables import Alignment
@@ -114,7 +114,9 @@ def main():
         row = dict(n=n, relax_time=relax, kl_error=float(np.max(np.abs(kl / exact_kl - 1))),
                    sv_error=float(sv / exact_sv - 1), psi=float(np.mean(psi)),
                    psi_reference=float(psi_ref), psi_error=float(np.mean(psi) / psi_ref - 1),
-                   estimate=relative_change(np.append(kl, sv), np.append(kl_h, sv_h)),
+                   change=relative_change(np.append(kl, sv), np.append(kl_h, sv_h)),
+                   estimate=ESTIMATE_FACTOR * relative_change(np.append(kl, sv),
+                                                              np.append(kl_h, sv_h)),
                    setup_seconds=setup, seconds_per_sample=per_sample)
         rows.append(row)
         print(json.dumps(row), flush=True)

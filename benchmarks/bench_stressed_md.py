@@ -37,6 +37,8 @@ def main():
     ap.add_argument("file")
     ap.add_argument("--ns", type=int, nargs="+", default=[64, 128, 300])
     ap.add_argument("--samples", type=int, default=100)
+    ap.add_argument("--relax", type=float, nargs="+", default=[0.0, 30.0],
+                    help="relaxation times of the sampler, each with every n")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
 
@@ -51,7 +53,7 @@ def main():
     comm = MPI.COMM_WORLD
     with h5py.File(args.file, "r") as f:
         g = f["results/normal/md"]
-        a = g.attrs
+        a = dict(g.attrs)
         k_md, k_err = g["kinetic_energy"][()], g["kinetic_energy_err"][()]
         exact = np.flatnonzero(g["sv_exact_shell"][()]) if "sv_exact_shell" in g else [0]
         md = dict(K_thirds=thirds(k_md),
@@ -71,10 +73,10 @@ def main():
     from granmpi.reduced import ReducedSampler
 
     rows = []
-    for n in args.ns:
+    for n, relax in ((n, relax) for n in args.ns for relax in args.relax):
         t = time.perf_counter()
         s = ReducedSampler(p, K, damping, kappa[:n], vectors[:n], md["B"], 11,
-                           eta_n=float(a["eta_n"]), need_u=False)
+                           eta_n=float(a["eta_n"]), need_u=False, relax_time=relax)
         setup = time.perf_counter() - t
         full, half = s.quadratic(np.hstack([vectors.T, waves]))
         m = len(kappa)
@@ -87,7 +89,7 @@ def main():
             psi.append(float(comm.allreduce(align.sample(s.v).sum())) / p.n)
         per = (time.perf_counter() - t) / args.samples
         s.destroy()
-        row = dict(n=n, K_thirds=thirds(kl), sv_low=float(sv), psi=float(np.mean(psi)),
+        row = dict(n=n, relax_time=relax, K_thirds=thirds(kl), sv_low=float(sv), psi=float(np.mean(psi)),
                    psi_err=float(np.std(psi) / np.sqrt(len(psi))),
                    K_ratio=[x / y for x, y in zip(thirds(kl), md["K_thirds"])],
                    sv_ratio=float(sv) / md["sv_low"], psi_ratio=float(np.mean(psi)) / md["psi"],
