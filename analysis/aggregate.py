@@ -51,7 +51,8 @@ from datetime import datetime, timezone
 import h5py
 import numpy as np
 
-from granmpi.schema import SCHEMA, SCHEMA_VERSION as VERSION, schema_version
+from granmpi.schema import (SCHEMA, SCHEMA_VERSION as VERSION, MissingGenerationError,  # noqa: F401
+                            check_links, schema_version)
 
 SUMMARY_SCHEMA, SUMMARY_VERSION = "granmpi-summary", 2
 # physics that must agree between the files of one damping model
@@ -81,6 +82,7 @@ def _read_file(path):
         if version != VERSION:
             raise AggregateError(f"{path}: granmpi schema version {version}, this script "
                                  f"reads version {VERSION}; aggregate the versions apart")
+        check_links(f, path)  # MissingGenerationError: a copy without its generation files
         if "checkpoint" in f:
             raise AggregateError(f"{path}: a checkpoint of an unfinished run, not a result "
                                  "file: finish the run (--resume) or leave the file out")
@@ -477,6 +479,9 @@ def main(argv=None):
     paths = expand(args.files)
     try:
         summary = summarise(paths, args.bins)
+    except MissingGenerationError as exc:
+        print(f"aggregate: {exc}", file=sys.stderr)
+        return 2
     except AggregateError as exc:
         print(f"aggregate: {exc}", file=sys.stderr)
         return 1

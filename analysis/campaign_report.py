@@ -142,6 +142,7 @@ def theory_table(summary, method):
             values = []
             for path in (g[1]["files"].split("\n") if g else []):
                 with h5py.File(path, "r") as f:
+                    aggregate.check_links(f, path)
                     r = f[f"results/{model}/{method}"]
                     if key == "k" and "kinetic_energy_expected" in r:
                         values.append(r["kinetic_energy"][()] / r["kinetic_energy_expected"][()])
@@ -163,6 +164,7 @@ def stage_seconds(paths):
     out = {}
     for path in paths:
         with h5py.File(path, "r") as f:
+            aggregate.check_links(f, path)
             n = int(f["packing"].attrs["n_initial"])
             row = out.setdefault(n, dict(packing=0.0, modes=0.0, exact=0.0, files=0))
             row["files"] += 1
@@ -247,7 +249,11 @@ def main(argv=None):
     except (aggregate.AggregateError, OSError) as exc:
         print(f"campaign_report: {exc}", file=sys.stderr)
         return 1
-    text = report(summary, args.times, args.method)
+    try:
+        text = report(summary, args.times, args.method)
+    except aggregate.MissingGenerationError as exc:
+        print(f"campaign_report: {exc}", file=sys.stderr)
+        return 2
     if args.output:
         tmp = f"{args.output}.tmp-{os.getpid()}"
         with open(tmp, "w") as f:

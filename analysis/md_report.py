@@ -17,7 +17,8 @@ import sys
 import h5py
 import numpy as np
 
-from granmpi.schema import SCHEMA_VERSION as VERSION, is_result_file
+from granmpi.schema import (SCHEMA_VERSION as VERSION, MissingGenerationError, check_links,
+                            is_result_file)
 
 
 def theory_k(model, lam, a):
@@ -34,6 +35,7 @@ def runs(path):
     with h5py.File(path, "r") as f:
         if not is_result_file(f):
             raise ValueError(f"{path}: not a granmpi schema {VERSION} file")
+        check_links(f, path)
         for model, group in f.get("results", {}).items():
             for method in ("md", "exact"):
                 if method in group:
@@ -126,13 +128,17 @@ def main(argv=None):
     for path in args.files:
         try:
             found = list(runs(path))
+        except MissingGenerationError as exc:  # a copy without its generation files
+            print(f"md_report: {exc}", file=sys.stderr)
+            status = 2
+            continue
         except (OSError, ValueError) as exc:
             print(f"{path}: cannot read: {exc}", file=sys.stderr)
-            status = 1
+            status = max(status, 1)
             continue
         if not found:
             print(f"{path}: no md or exact results", file=sys.stderr)
-            status = 1
+            status = max(status, 1)
         for model, method, d, a in found:
             report(path, model, method, d, a)
             items.append((path, model, method, d, a))

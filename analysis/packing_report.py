@@ -16,7 +16,8 @@ import sys
 import h5py
 import numpy as np
 
-from granmpi.schema import SCHEMA_VERSION as VERSION, contact_counts, is_result_file
+from granmpi.schema import (SCHEMA_VERSION as VERSION, MissingGenerationError, check_links,
+                            contact_counts, is_result_file)
 
 FIELDS = ("n", "n_initial", "n_rattlers", "phi_final", "z", "pressure",
           "energy_per_particle", "max_force", "q6", "minimization_iterations",
@@ -28,6 +29,7 @@ def read_report(path):
     with h5py.File(path, "r") as f:
         if not is_result_file(f):
             raise ValueError(f"{path}: not a granmpi schema {VERSION} file")
+        check_links(f, path)
         g = f["packing"]
         n = g["positions"].shape[0]
         m = g["contacts"].shape[0]
@@ -50,9 +52,13 @@ def main(argv=None):
     for path in paths:
         try:
             row = read_report(path)
+        except MissingGenerationError as exc:  # a copy without its generation files
+            print(f"packing_report: {exc}", file=sys.stderr)
+            status = 2
+            continue
         except (OSError, ValueError, KeyError) as exc:
             print(f"{path}: cannot read: {exc}", file=sys.stderr)
-            status = 1
+            status = max(status, 1)
             continue
         rows.append(row)
         print(f"{path}  ({row['command']}, {row['n_ranks']} ranks)")

@@ -269,6 +269,9 @@ def main(argv=None):
             summary = aggregate.read_summary(paths[0])
         else:
             summary = aggregate.summarise(paths, args.bins)
+    except aggregate.MissingGenerationError as exc:
+        print(f"paper_figures: {exc}", file=sys.stderr)
+        return 2
     except aggregate.AggregateError as exc:
         print(f"paper_figures: {exc}", file=sys.stderr)
         return 1

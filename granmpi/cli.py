@@ -23,10 +23,12 @@ __all__ = ["main", "build_parser"]
 PETSC_FREE = ("pack",)
 
 
-def _subcommand(sub, stage, func, help, description):
+def _subcommand(sub, stage, func, help, description, writes=None):
+    """A subcommand; ``writes``: the argument naming the file it writes, folded at the end
+    (:func:`_fold`)."""
     p = sub.add_parser(stage, help=help, description=description)
     add_options(p, stage)
-    p.set_defaults(func=func)
+    p.set_defaults(func=func, writes=writes)
     return p
 
 
@@ -34,7 +36,7 @@ def _add_pack(sub):
     _subcommand(sub, "pack", _run_pack, "make or import a jammed packing",
                 "Make a jammed packing of N frictionless harmonic spheres from random "
                 "positions (FIRE minimisation to --ftol, iterative rattler removal), or "
-                "import one with --from. Writes the granmpi HDF5 schema.")
+                "import one with --from. Writes the granmpi HDF5 schema.", writes="output")
 
 
 def _run_pack(args, comm, logger):
@@ -53,7 +55,7 @@ def _add_modes(sub):
                 "a packing with SLEPc (the three translations deflated) and the bulk and "
                 "shear moduli and sound speeds, and add /modes and /elastic to FILE. "
                 "PETSc/SLEPc options pass through with the prefix granmpi_, for example "
-                "-granmpi_eps_type lobpcg -granmpi_st_pc_type gamg -log_view.")
+                "-granmpi_eps_type lobpcg -granmpi_st_pc_type gamg -log_view.", writes="file")
 
 
 def _run_modes(args, comm, logger):
@@ -73,7 +75,7 @@ def _add_md(sub):
                 "Psi_i; write /results/<model>/md/ to FILE. Defaults are the paper's "
                 "(units sigma, m, k). Checkpoints every --checkpoint-every seconds and on "
                 f"SIGTERM/SIGUSR1 (then exits with status {EXIT_INTERRUPTED}); --resume "
-                "continues.")
+                "continues.", writes="file")
 
 
 def _damping(args):
@@ -102,7 +104,7 @@ def _add_sample(sub):
                 "= F^R with CG solves (stokes, normal, mixed: Gamma commutes with H) or "
                 "from the dense Lyapunov covariance (tangential, small N), accumulate the "
                 "same observables as granmpi md, and write them with their exact "
-                "expected values to /results/<model>/exact/ of FILE.")
+                "expected values to /results/<model>/exact/ of FILE.", writes="file")
 
 
 def _run_sample(args, comm, logger):
@@ -132,7 +134,10 @@ def _add_run(sub):
     p.add_argument("--force", action="store_true", help="start the job afresh")
     p.add_argument("--print-defaults", action="store_true",
                    help="print a complete job file with every default and exit")
-    p.set_defaults(func=_run_run)
+    p.add_argument("--no-consolidate", dest="consolidate", action="store_false",
+                   help="leave the generation files beside the output at the end instead of "
+                        "folding them in ([job] consolidate = false)")
+    p.set_defaults(func=_run_run, writes=None)  # the job folds at its end (run_job)
 
 
 def _run_run(args, comm, logger):
@@ -150,6 +155,8 @@ def _run_run(args, comm, logger):
         if args.seed < 0:
             raise InputError(f"--seed must be non-negative, got {args.seed}")
         job["job"]["seed"] = args.seed
+    if not args.consolidate:
+        job["job"]["consolidate"] = False
     path = run_job(comm, job, logger, resume=args.resume, force=args.force,
                    folder=args.output_dir, command=args.command_line)
     if path is None:
@@ -323,7 +330,7 @@ def main(argv=None):
     args.command_line = shlex.join(["granmpi", *(sys.argv[1:] if argv is None else argv)])
     from mpi4py import MPI
 
-    from .errors import GranmpiError
+    from .errors import ConvergenceError, GranmpiError
     from .log import get_logger
     from .parallel import abort_on_error
 
@@ -331,8 +338,25 @@ def main(argv=None):
     logger = get_logger(comm)
     with abort_on_error(comm):
         try:
-            return args.func(args, comm, logger)
+            try:
+                status = args.func(args, comm, logger)
+            except ConvergenceError:  # modes: the converged pairs are stored, then raised
+                _fold(args, comm, logger)
+                raise
+            if status == EXIT_OK:
+                _fold(args, comm, logger)
+            return status
         except GranmpiError as exc:
             if comm.Get_rank() == 0:
                 print(f"granmpi {args.command}: error: {exc}", file=sys.stderr)
             return EXIT_INPUT
+
+
+def _fold(args, comm, logger):
+    """The end of a command that wrote a file: one self-contained file, its generation
+    files removed (:func:`granmpi.stages.fold`), unless --no-consolidate. Not after an
+    interruption (exit status 3: the run continues with --resume) nor after bad input."""
+    if getattr(args, "writes", None) and getattr(args, "consolidate", False):
+        from .stages import fold
+
+        fold(comm, getattr(args, args.writes), logger)

@@ -18,7 +18,10 @@ with its config; ``[modes.petsc_options]``, ``[md.petsc_options]`` and
 command that ran the job (``command``) and the complete job as TOML (root
 attribute ``job``). Stages whose results are already in the file are skipped,
 so a job re-run with ``--resume`` continues where it stopped: md and exact
-runs resume from their checkpoints.
+runs resume from their checkpoints. When every stage has finished, the file's
+generation files are folded into it once (:func:`granmpi.stages.fold`; not with
+``[job] consolidate = false`` or ``--no-consolidate``): the job leaves one
+self-contained file.
 """
 
 import math
@@ -225,9 +228,8 @@ def _stages(comm, job, logger, resume, force, folder, command):
         config = ExactConfig(model=model, **exact_config)
         finished(stages.sample(comm, path, config, logger, resume=again, force=not again,
                                command=command))
-    if j["consolidate"]:
-        logger.info("job: consolidate")
-        stages.consolidate(comm, path, logger)
+    if j["consolidate"]:  # once, at the end: one self-contained file
+        stages.fold(comm, path, logger)
     return path
 
 

@@ -40,7 +40,8 @@ __all__ = ["SCHEMA", "SCHEMA_VERSION", "CHECKPOINT_SCHEMA", "CHECKPOINT_VERSION"
            "checkpoint_attrs", "snapshot_attrs", "check_checkpoint_file", "check_snapshot_file",
            "result_groups", "contact_counts", "generation_files", "consolidate",
            "consolidate_file", "stale_generation_files", "remove_stale_temporaries", "temporary_name",
-           "writer_state", "text"]
+           "writer_state", "text", "MissingGenerationError", "missing_generations",
+           "check_links"]
 
 SCHEMA = "granmpi"
 SCHEMA_VERSION = 1
@@ -80,6 +81,7 @@ def check_schema(f, path, error=InputError):
     if version != SCHEMA_VERSION:
         raise error(f"{path}: schema version {version}, this granmpi reads version "
                     f"{SCHEMA_VERSION}")
+    check_links(f, path)
     for required in REQUIRED:
         if required not in f:
             raise error(f"{path}: missing required dataset /{required}")
@@ -102,6 +104,49 @@ def open_result(path, mode="r"):
         raise InputError(f"{path}: unreadable ({exc}); a generation file "
                          f"{os.path.basename(path)}{GENERATION_MARK}* missing?") from None
     return f
+
+
+class MissingGenerationError(InputError):
+    """A result file whose datasets live in generation files that are not there (the file
+    was copied or moved without them); the message names them and the cure."""
+
+
+def missing_generations(f):
+    """{linked file name: [dataset paths]} of the external links of ``f`` that do not open.
+
+    HDF5 itself resolves each link (the absolute name, then the same name beside
+    the file); one dataset is opened per linked file, the rest share its fate.
+    """
+    by_file = {}
+    for name, link in _walk_links(f):
+        if isinstance(link, h5py.ExternalLink):
+            by_file.setdefault(link.filename, []).append(name)
+    missing = {}
+    for filename, names in sorted(by_file.items()):
+        try:
+            f[names[0]].id.close()
+        except (KeyError, OSError):
+            missing[filename] = names
+    return missing
+
+
+def check_links(f, path):
+    """Raise :class:`MissingGenerationError` if a dataset of ``f`` (the open ``path``) links
+    to a generation file that is not there: names the dataset, the file and the cure."""
+    missing = missing_generations(f)
+    if not missing:
+        return
+    filename, names = next(iter(missing.items()))
+    others = sum(len(v) for v in missing.values()) - 1
+    more = f" (and {others} more dataset{'' if others == 1 else 's'})" if others else ""
+    base = os.path.basename(path)
+    raise MissingGenerationError(
+        f"{path}: {names[0]}{more} is stored in the generation file "
+        f"{os.path.basename(filename)}, which is missing (neither at {filename} nor beside "
+        f"{base}; {len(missing)} generation file{'' if len(missing) == 1 else 's'} "
+        f"missing in all): {base} was copied or moved without its {base}"
+        f"{GENERATION_MARK}* files. The cure: 'granmpi consolidate {base}' where the "
+        "original is, beside its generation files, then copy the self-contained file")
 
 
 # ------------------------------------------------------------ checkpoints, snapshots

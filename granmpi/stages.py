@@ -1,12 +1,16 @@
 """granmpi's stages as library calls: pack, modes, md (linear or nonlinear), sample,
-consolidate (on rank 0: the file and two flags, no config).
+consolidate (on rank 0: the file and two flags, no config), and the fold that ends
+every writing command (:func:`fold`).
 
 Each takes the communicator first, then its typed config (``PackConfig``,
 ``ModesConfig``, ``MDConfig``, ``ExactConfig``, all generated from
 :mod:`granmpi.params`), writes its result to the granmpi file and returns it.
 The command line (:mod:`granmpi.cli`) and ``granmpi run`` (:mod:`granmpi.job`)
 both call these; ``command`` is what the file records as the command that made
-it (the true command line, or the ``granmpi run`` command of a job).
+it (the true command line, or the ``granmpi run`` command of a job). A stage
+adds its group without copying the file (generation files,
+``docs/schema.md``); the command line, and a job at its end, then call
+:func:`fold` once, so the file they leave is self-contained.
 
 A config's ``petsc_options`` (JSON text: name -> value) are in PETSc's options
 database while the stage runs and only then (:func:`petsc_options`); an md or
@@ -15,12 +19,13 @@ exact run records them in its results (attribute ``petsc_options``), modes in
 """
 
 import json
+import os
 import time
 from contextlib import contextmanager
 
 from .errors import ConvergenceError, InputError
 
-__all__ = ["pack", "modes", "md", "sample", "consolidate", "petsc_options"]
+__all__ = ["pack", "modes", "md", "sample", "consolidate", "fold", "petsc_options"]
 
 
 def _petsc_value(value):
@@ -218,6 +223,25 @@ def sample(comm, path, config, logger, resume=False, force=False, checkpoint=Non
 
 # ---------------------------------------------------------------- consolidate
 
+def _on_root(comm, fn):
+    """``fn()`` on rank 0, its result (or its InputError, raised) on every rank."""
+    result = None
+    if comm.Get_rank() == 0:
+        try:
+            result = fn()
+        except InputError as exc:
+            result = exc
+    result = comm.bcast(result, root=0)
+    if isinstance(result, InputError):
+        raise result
+    return result
+
+
+def _log_kept(logger, report):
+    for name, why in sorted(report["kept"].items()):
+        logger.info("  kept %s: %s", name, why)
+
+
 def consolidate(comm, path, logger, prune=False, dry_run=False):
     """Fold the generation files of ``path`` into it and remove the unneeded ones.
 
@@ -226,15 +250,7 @@ def consolidate(comm, path, logger, prune=False, dry_run=False):
     """
     from .schema import consolidate_file
 
-    report = None
-    if comm.Get_rank() == 0:
-        try:
-            report = consolidate_file(path, prune=prune, dry_run=dry_run)
-        except InputError as exc:
-            report = exc
-    report = comm.bcast(report, root=0)
-    if isinstance(report, InputError):
-        raise report
+    report = _on_root(comm, lambda: consolidate_file(path, prune=prune, dry_run=dry_run))
     would = "would be " if dry_run else ""
     if not prune:
         count = len(report["folded"])
@@ -242,8 +258,33 @@ def consolidate(comm, path, logger, prune=False, dry_run=False):
                     "" if count == 1 else "s", would)
     for name in report["removed"]:
         logger.info("  %sremoved %s", would, name)
-    for name, why in sorted(report["kept"].items()):
-        logger.info("  kept %s: %s", name, why)
+    _log_kept(logger, report)
     if not dry_run and not prune:
         logger.info("%s is self-contained", path)
+    return report
+
+
+def fold(comm, path, logger):
+    """End a command that wrote ``path``: fold its generation files in, remove them.
+
+    :func:`granmpi.schema.consolidate_file` on rank 0 (a temporary and a
+    rename: a kill leaves the file as the command's last write left it, or
+    folded), timed; collective. Returns the report with ``seconds`` (the fold's
+    wall time) and ``bytes`` (the folded file's size) added.
+    """
+    from .schema import consolidate_file
+
+    def run():
+        start = time.perf_counter()
+        report = consolidate_file(path)
+        return dict(report, seconds=time.perf_counter() - start,
+                    bytes=os.path.getsize(path))
+
+    report = _on_root(comm, run)
+    count, removed = len(report["folded"]), len(report["removed"])
+    if count or removed:
+        logger.info("%s: self-contained (%d generation file%s folded in, %d removed; %.1f "
+                    "MiB in %.2f s)", path, count, "" if count == 1 else "s", removed,
+                    report["bytes"] / 2**20, report["seconds"])
+    _log_kept(logger, report)
     return report

@@ -358,6 +358,7 @@ def test_mini_campaign_script_end_to_end(tmp_path):
                          env=env, capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stdout + run.stderr
     assert len(list(out.glob("mini_N*_s*.h5"))) == 4
+    assert not list(out.glob("*.grp-*"))  # every job folded its file at its end
     assert (out / "summary.h5").exists() and (out / "figures" / "fig3_collapse.png").exists()
     report = (out / "campaign-mini.md").read_text()
     assert "| 100 |" in report and "Wall-clock time of all jobs" in report
@@ -365,3 +366,4 @@ def test_mini_campaign_script_end_to_end(tmp_path):
     again = subprocess.run(["bash", os.path.join(ROOT, "jobs", "mini", "campaign.sh"),
                             str(out)], env=env, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stdout + again.stderr
+    assert not list(out.glob("*.grp-*"))

@@ -113,7 +113,8 @@ def test_a_job_runs_only_what_it_asks_and_resumes(shared_tmp, comm):
     assert main(["run", job_file, "--seed", "4", "--output-dir", shared_tmp, "--resume"]) == 0
     with h5py.File(path, "r") as f:
         assert f["results/stokes/exact"].attrs["wall_seconds"] == stamp  # not repeated
-    assert any(".grp-" in name for name in os.listdir(shared_tmp))  # [job] consolidate off
+    # [job] consolidate (on by default): the job folds once at its end, and leaves one file
+    assert not [name for name in os.listdir(shared_tmp) if ".grp-" in name]
 
 
 def test_a_consolidated_job_leaves_one_self_contained_file(shared_tmp, comm):
