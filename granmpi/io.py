@@ -14,7 +14,9 @@ temporary file beside the target, and renamed only after every rank has
 closed it, so a killed job never leaves a half-written or clobbered result.
 A group added to an existing file does not copy the file: the previous
 version stays as an immutable generation file beside it (a hard link) and
-the new version links to its datasets (``atomic_h5``; ``granmpi.schema``).
+the new version links to its datasets (``atomic_h5``; ``granmpi.schema``);
+the command folds them into one self-contained file when it ends
+(``granmpi.stages.fold``).
 
 The schema's names, versions and MPI-free readers live in ``granmpi.schema``.
 """

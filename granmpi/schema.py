@@ -22,8 +22,11 @@ link, no copy), and the new FILE holds the new group's data and HDF5 external
 links to the datasets of the older generations. h5py follows them
 transparently; :func:`generation_files` lists the files a result file needs,
 :func:`consolidate` writes one self-contained copy, :func:`consolidate_file`
-folds them into the file itself (``granmpi consolidate``) and
-:func:`stale_generation_files` lists those nothing needs (a killed writer's).
+folds them into the file itself (``granmpi consolidate``, and the end of every
+writing command) and :func:`stale_generation_files` lists those nothing needs
+(a killed writer's). A file whose generation files are missing (copied without
+them) is refused by :func:`open_result` with :class:`MissingGenerationError`
+(:func:`check_links`).
 """
 
 import os
@@ -240,11 +243,15 @@ def _walk_links(group, prefix=""):
     return out
 
 
-def generation_files(path):
-    """Absolute paths of the other files whose datasets ``path`` links to (sorted)."""
+def generation_files(path, locking=True):
+    """Absolute paths of the other files whose datasets ``path`` links to (sorted).
+
+    ``locking=False`` reads without HDF5's file lock: a file another process may be
+    about to open for writing (its read lock would make that open fail).
+    """
     folder = os.path.dirname(os.path.abspath(path))
     found = set()
-    with h5py.File(path, "r") as f:
+    with h5py.File(path, "r", locking=locking) as f:
         for _, link in _walk_links(f):
             if isinstance(link, h5py.ExternalLink):
                 name = link.filename
@@ -359,8 +366,10 @@ def _hdf5_beside(path):
 
 
 def _links_of(name):
+    """The generation files another file of the folder links to, read without a lock: it
+    may be another job's temporary or snapshot file, which its writer reopens "r+"."""
     try:
-        return set(generation_files(name))
+        return set(generation_files(name, locking=False))
     except (OSError, KeyError, ValueError):  # half written, or not ours: nothing we can see
         return set()
 

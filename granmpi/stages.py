@@ -284,7 +284,7 @@ def fold(comm, path, logger):
     count, removed = len(report["folded"]), len(report["removed"])
     if count or removed:
         logger.info("%s: self-contained (%d generation file%s folded in, %d removed; %.1f "
-                    "MiB in %.2f s)", path, count, "" if count == 1 else "s", removed,
+                    "MiB in %.3g s)", path, count, "" if count == 1 else "s", removed,
                     report["bytes"] / 2**20, report["seconds"])
     _log_kept(logger, report)
     return report
