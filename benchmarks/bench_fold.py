@@ -77,7 +77,8 @@ def main(argv=None):
                generations_folded=folded, generations_removed=removed, left_beside=left,
                load_before=[round(x, 2) for x in load_before],
                load_after=[round(x, 2) for x in load_after],
-               command=" ".join(["granmpi"] + command[command.index("sample"):]),
+               command=" ".join(["granmpi", "sample", os.path.basename(args.file)]
+                                + command[command.index("sample") + 2:]),
                date=time.strftime("%Y-%m-%d"))
     line = json.dumps(row, sort_keys=True)
     print(line)

@@ -121,13 +121,6 @@ SPEC = (
           "output file; {n} and {seed} are replaced (one file per sample)", toml="job.output"),
     Param("job_seed", int, 0, "sample seed: the packing's and (offset) the noise's",
           toml="job.seed", check=_NONNEG),
-    Param("consolidate", bool, True, "when the command (a job: its last stage) has "
-          "finished, fold the file's generation files into it and remove them (`granmpi "
-          "consolidate`): one self-contained file", ("pack", "modes", "md", "sample"),
-          flag="--no-consolidate", toml="job.consolidate", field=False,
-          cli=dict(action="store_false", help="leave the generation files FILE.grp-* "
-                   "beside FILE at the end instead of folding them in (the file then "
-                   "reads only beside them; `granmpi consolidate` folds it later)")),
     # -- granmpi pack / [packing]
     Param("n", int, None, "number of spheres before rattler removal", ("pack",), flag="-n",
           toml="packing.n", job_default=2000, check=(lambda v: v >= 2, "at least 2")),
@@ -275,6 +268,14 @@ SPEC = (
     Param("force", bool, False, "replace existing results, checkpoint and snapshots", ("md",),
           field=False),
     Param("force", bool, False, "replace existing results", ("sample",), field=False),
+    # -- the end of every writing command (a job: of its last stage)
+    Param("consolidate", bool, True, "when the command (a job: its last stage) has "
+          "finished, fold the file's generation files into it and remove them (`granmpi "
+          "consolidate`): one self-contained file", ("pack", "modes", "md", "sample"),
+          flag="--no-consolidate", toml="job.consolidate", field=False,
+          cli=dict(action="store_false", help="leave the generation files FILE.grp-* "
+                   "beside FILE at the end instead of folding them in (the file then "
+                   "reads only beside them; `granmpi consolidate` folds it later)")),
     # -- granmpi consolidate
     Param("file", str, None, "a granmpi result file (rewritten in place, atomically)",
           ("consolidate",), flag="file", field=False),

@@ -103,6 +103,9 @@ def test_non_convergence_keeps_what_converged(comm, packing_file, capsys):
         assert g.attrs["n_requested"] == 30 and g.attrs["n_converged"] < 30
         assert g["eigenvalues"].shape == (g.attrs["n_converged"],)
     assert read_packing(comm, packing_file).n > 0
+    # the failed command still folds what it stored: no generation file is left beside it
+    folder, name = os.path.split(packing_file)
+    assert not [n for n in os.listdir(folder) if n.startswith(name + ".grp-")]
 
 
 def test_floppy_packing_is_refused(comm, shared_tmp, capsys):
