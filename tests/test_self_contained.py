@@ -190,6 +190,31 @@ def test_the_analysis_scripts_exit_2_without_a_traceback(comm, shared_tmp):
         _says_what_and_how(run.stderr, copy)
 
 
+def test_campaign_report_names_a_result_file_whose_generations_went(comm, shared_tmp, capsys):
+    import campaign_report
+
+    job = os.path.join(shared_tmp, "job.toml")
+    if comm.rank == 0:
+        with open(job, "w") as f:
+            f.write('[job]\noutput = "r_s{seed}.h5"\n[packing]\nn = 100\n'
+                    '[observe]\nquantities = ["energy", "sv"]\nq_max = 3.0\n'
+                    '[exact]\nmodels = ["stokes"]\nsamples = 3\n')
+    comm.Barrier()
+    assert main(["run", job, "--output-dir", shared_tmp, "--no-consolidate"]) == 0
+    if comm.rank == 0:
+        path, summary = os.path.join(shared_tmp, "r_s0.h5"), os.path.join(shared_tmp, "s.h5")
+        assert aggregate.main([path, "-o", summary]) == 0  # read beside its generations
+        assert campaign_report.main([summary]) == 0
+        capsys.readouterr()
+        for name in _generations(shared_tmp):  # then they go: the summary names the file
+            os.remove(os.path.join(shared_tmp, name))
+        assert campaign_report.main([summary]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"campaign_report: {path}: /") and "Traceback" not in err, err
+        assert "granmpi consolidate" in err and f"r_s0.h5{GENERATION_MARK}" in err, err
+    comm.Barrier()
+
+
 CHILD = r"""
 import os, signal, sys
 import h5py
