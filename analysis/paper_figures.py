@@ -436,6 +436,9 @@ def main(argv=None):
         else:
             summary = aggregate.summarise(paths, args.bins)
         overlay = aggregate.read_summary(args.overlay) if args.overlay else None
+    except aggregate.MissingGenerationError as exc:
+        print(f"paper_figures: {exc}", file=sys.stderr)
+        return 2
     except (aggregate.AggregateError, OSError) as exc:
         print(f"paper_figures: {exc}", file=sys.stderr)
         return 1
