@@ -2,7 +2,8 @@
 """The stressed K under normal damping against the paper's H: cost of a sample and of a path.
 
     # one exact sample: the unstressed normal sampler (CG with H) against the reduced
-    # Lyapunov sampler of K (n modes of K given; with and without the displacements),
+    # Lyapunov sampler of K (n modes of K given; velocities only, with the displacements,
+    # and with both and the relaxation of --relax time units),
     # interleaved rounds in one process; K's modes timed separately
     mpirun -n 2 .venv/bin/python benchmarks/bench_stressed.py sample p16000.h5 --modes 128 \\
         --rounds 5 --out docs/benchmarks/stressed-sample-16000.json
@@ -68,12 +69,14 @@ def sample_cost(args):
             damping_operator("normal", K, p) as d_k:
         plain = ExactSampler(p, H, d_h, 1e-4, 1)
         t = time.perf_counter()
-        reduced = {need_u: ReducedSampler(p, K, d_k, modes.eigenvalues, modes.vectors, 1e-4, 1,
-                                          eta_n=0.158, need_u=need_u)
-                   for need_u in (False, True)}
-        t_setup = (time.perf_counter() - t) / 2
-        times = dict(unstressed=[], stressed_v=[], stressed_uv=[])
-        samplers = dict(unstressed=plain, stressed_v=reduced[False], stressed_uv=reduced[True])
+        reduced = {key: ReducedSampler(p, K, d_k, modes.eigenvalues, modes.vectors, 1e-4, 1,
+                                       eta_n=0.158, need_u=need_u, relax_time=relax)
+                   for key, need_u, relax in (("stressed_v", False, 0.0),
+                                              ("stressed_uv", True, 0.0),
+                                              ("stressed_relaxed", True, args.relax))}
+        t_setup = (time.perf_counter() - t) / len(reduced)
+        samplers = dict(unstressed=plain, **reduced)
+        times = {name: [] for name in samplers}
         for r in range(args.rounds):  # interleaved: each round samples with each, in turn
             for name, s in samplers.items():
                 comm.Barrier()
@@ -90,6 +93,9 @@ def sample_cost(args):
                   load_before=load_before, load_after=_load())
     record["ratio_v"] = record["seconds"]["stressed_v"] / record["seconds"]["unstressed"]
     record["ratio_uv"] = record["seconds"]["stressed_uv"] / record["seconds"]["unstressed"]
+    record["relax_time"] = args.relax
+    record["ratio_relaxed"] = (record["seconds"]["stressed_relaxed"]
+                               / record["seconds"]["unstressed"])
     if comm.Get_rank() == 0:
         print(json.dumps(record, indent=1))
         if args.out:
@@ -149,6 +155,7 @@ def main():
     a.add_argument("packing")
     a.add_argument("--modes", type=int, default=128)
     a.add_argument("--rounds", type=int, default=5)
+    a.add_argument("--relax", type=float, default=30.0, help="the relaxed sampler's time")
     a.add_argument("--out")
     b = sub.add_parser("path")
     b.add_argument("packing")

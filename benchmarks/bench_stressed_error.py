@@ -12,8 +12,8 @@ it in PREFIX_{kap,E,S}.npy). For each n: K_l of the lowest ``--modes`` modes
 and S_v of the lowest shell from the sampler's exact quadratic forms, Psi
 (the mean cosine between touching particles' velocities, paper eq. 16)
 from ``--samples`` samples of the sampler and of the reference (its
-Cholesky factor), the estimate the sampler records (the change from n/2
-to n), the set-up time (n CG solves with Gamma) and the time per sample.
+Cholesky factor), the estimate the sampler records (the larger of twice
+the change from n/2 to n and the complement's share), the set-up time (n CG solves with Gamma) and the time per sample.
 Inputs: ``granmpi pack -n 1000 --seed 2 -o p1000.h5``.
 """
 
@@ -101,7 +101,8 @@ def main():
         s = ReducedSampler(p, K, damping, kap[:n], E[:, :n].T, B, 7, eta_n=ETA, need_u=False,
                            relax_time=relax)
         setup = time.perf_counter() - t
-        full, half = s.quadratic(np.hstack([E[:, :m], waves]))
+        full, half, rest = s.quadratic(np.hstack([E[:, :m], waves]), complement=True)
+        share = max(float(np.max(np.abs(rest[:m] / full[:m]))), abs(rest[m:].sum() / full[m:].sum()))
         kl, sv = 0.5 * full[:m], full[m:].sum() / (3 * p.n)
         kl_h, sv_h = 0.5 * half[:m], half[m:].sum() / (3 * p.n)
         t = time.perf_counter()
@@ -115,8 +116,9 @@ def main():
                    sv_error=float(sv / exact_sv - 1), psi=float(np.mean(psi)),
                    psi_reference=float(psi_ref), psi_error=float(np.mean(psi) / psi_ref - 1),
                    change=relative_change(np.append(kl, sv), np.append(kl_h, sv_h)),
-                   estimate=ESTIMATE_FACTOR * relative_change(np.append(kl, sv),
-                                                              np.append(kl_h, sv_h)),
+                   complement_share=share,
+                   estimate=max(share, ESTIMATE_FACTOR * relative_change(np.append(kl, sv),
+                                                                         np.append(kl_h, sv_h))),
                    setup_seconds=setup, seconds_per_sample=per_sample)
         rows.append(row)
         print(json.dumps(row), flush=True)

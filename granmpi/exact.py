@@ -67,11 +67,14 @@ DENSE_LYAPUNOV_N = 2000
 # particles up to which --stressed-method auto takes the dense Lyapunov solve (N = 500: a
 # minute on one core); the reduced method above
 DENSE_STRESSED_AUTO = 500
-# the reduced method's error estimate: this times the largest relative change of the
-# checked values from n / 2 to n modes. Were the error to fall as 1/n or faster, the change
-# alone would bound it; against the dense solution at N = 1000 it fell unevenly (the change
-# was 0.65 to 0.76 of the S_v error at n = 64 and 128, 7 to 8 times it at 256 and 512:
-# docs/stressed.md), so twice the change.
+# the reduced method's error estimate: the larger of this times the largest relative change
+# of the checked values from n / 2 to n modes, and their largest share carried by the
+# complement of V. Were the error to fall as 1/n or faster, the change alone would bound
+# it; against the dense solution at N = 1000 it fell unevenly (the change was 0.65 to 0.76
+# of the S_v error at n = 64 and 128), so twice the change; and against long DPD-VV at
+# N = 16000 the change was 1 % where the error was 30 %: the complement's commuting
+# covariance was wrong by 55 to 80 % of its share there (docs/stressed.md), so the share
+# itself bounds the error.
 ESTIMATE_FACTOR = 2.0
 
 
@@ -373,15 +376,15 @@ class ExactRun(Run):
             sampler = ReducedSampler(p, self.H, self.damping, kappa, vectors, c.B, c.seed,
                                      eta_n=c.eta_n, eta_t=c.eta_t, rtol=c.rtol, need_u=need_u,
                                      relax_time=c.reduced_relax)
-            full, half = sampler.quadratic(columns)
-            full, half = self._checked_values(full), self._checked_values(half)
-            estimate = ESTIMATE_FACTOR * relative_change(full, half)
+            full, half, rest = (self._checked_values(x)
+                                for x in sampler.quadratic(columns, complement=True))
+            parts = [max(ESTIMATE_FACTOR * relative_change(full[sel], half[sel]),
+                         float(np.max(np.abs(rest[sel] / full[sel]), initial=0.0)))
+                     for sel in (slice(0, -1), slice(-1, None))]  # K_l, S_v(q_1)
+            estimate = max(parts)
             self.logger.info("sample: reduced Lyapunov on %d modes of K (kappa_n = %.4e): "
                              "estimated error %.2e (K_l %.2e, S_v(q_1) %.2e; --reduced-tol %g)",
-                             n, kappa[-1], estimate,
-                             ESTIMATE_FACTOR * relative_change(full[:-1], half[:-1]),
-                             ESTIMATE_FACTOR * relative_change(full[-1:], half[-1:]),
-                             c.reduced_tol)
+                             n, kappa[-1], estimate, *parts, c.reduced_tol)
             if estimate <= c.reduced_tol or n >= n_dofs - 3:
                 break
             sampler.destroy()

@@ -29,14 +29,16 @@ the translations every ``DEFLATE_EVERY`` products, where the series grows).
 
 What it leaves out: the damping couplings ``V^T Gamma Q`` between the two
 parts and the non-commutation of K and Gamma inside the complement. Both
-shrink as n grows. **The error estimate** is the largest relative change of
-the expected values (K_l of the requested vectors, S_v of the lowest shell)
-between the reduced solution on the first n / 2 modes and on all n; against
-the dense solution (``docs/stressed.md``) it was above the largest relative
-error at n in every case measured. The estimate and n are recorded with the
-results. Psi, a local quantity, lives mostly in the complement: its error
-converges more slowly in n and is not part of the estimate (measured in
-``docs/stressed.md``).
+shrink as n grows. The commuting covariance is right where the complement's
+modes are damped strongly against their spacing (high frequencies) and
+wrong, by 13 % of its share at N = 1000 and 55 to 80 % at N = 16000, where
+they are soft and weakly damped (measured in ``docs/stressed.md``). So the
+stage's error estimate (:mod:`granmpi.exact`) is the larger of twice the
+largest relative change of the checked expected values from n / 2 to n modes
+and the largest share of them that the complement carries. Psi, a local
+quantity, lives mostly in the complement; the optional relaxation
+(``relax_time``) carries each draw towards the true steady state by the full
+dynamics, which fixes the fast part first.
 
 Random numbers: the reduced block's from (seed, 8 * sample + 4, mode index),
 the complement's from (seed, 8 * sample + stream, global contact or particle
@@ -301,11 +303,13 @@ class ReducedSampler(Destroyable):
 
     # -- expected values
 
-    def quadratic(self, columns):
+    def quadratic(self, columns, complement=False):
         """Expected ``w^T v v^T w`` for each column w of ``columns`` (this rank's rows).
 
-        Returns (values at n, values at n / 2) on every rank; one CG solve for
-        each column that is not inside the span of V.
+        Returns (values at n, values at n / 2) on every rank, and with
+        ``complement`` also the part of the values at n that the complement of V
+        carries (the commuting covariance's share); one CG solve for each
+        column that is not inside the span of V.
         """
         w = np.array(columns, dtype=np.float64, copy=True)
         if w.ndim == 1:
@@ -319,7 +323,7 @@ class ReducedSampler(Destroyable):
         gw = self._dots(self.G, w)
         scale = self.B / self.mass
         h = self.half.n
-        full, half = np.empty(w.shape[1]), np.empty(w.shape[1])
+        full, half, rest = np.empty(w.shape[1]), np.empty(w.shape[1]), np.empty(w.shape[1])
         sv_full, sv_half = self.full.S[self.full.n:, self.full.n:], self.half.S[h:, h:]
         for c in range(w.shape[1]):
             tc, gc = t[:, c], gw[:, c]
@@ -329,10 +333,11 @@ class ReducedSampler(Destroyable):
                 self._x.setArray(w[:, c])
                 self._solve(self._x, self._y)
                 wgw = self.comm.allreduce(float(w[:, c] @ self._y.getArray(readonly=True)))
-            full[c] = tc @ sv_full @ tc + scale * (wgw - gc @ self.full.sg_inv @ gc)
+            rest[c] = scale * (wgw - gc @ self.full.sg_inv @ gc)
+            full[c] = tc @ sv_full @ tc + rest[c]
             half[c] = (tc[:h] @ sv_half @ tc[:h]
                        + scale * (wgw - gc[:h] @ self.half.sg_inv @ gc[:h]))
-        return full, half
+        return (full, half, rest) if complement else (full, half)
 
     def _dots_diag(self, w):
         return np.array(self.comm.allreduce((w * w).sum(axis=0)))
