@@ -128,8 +128,8 @@ def path_cost(args):
                                   "--hessian-model", hessian], env)
         sample = _timed(granmpi + ["sample", copy, "--model", "normal", "--samples",
                                    str(args.samples), "--hessian-model", hessian]
-                        + (["--reduced-tol", str(args.reduced_tol)]
-                           if hessian == "stressed" else []), env)
+                        + (["--reduced-tol", str(args.reduced_tol), "--reduced-relax",
+                            str(args.reduced_relax)] if hessian == "stressed" else []), env)
         import h5py
 
         with h5py.File(copy, "r") as f:
@@ -140,7 +140,7 @@ def path_cost(args):
     shutil.rmtree(work, ignore_errors=True)
     record = dict(kind="path", revision=_revision(), packing=os.path.basename(args.packing),
                   ranks=args.ranks, nev=args.nev, samples=args.samples,
-                  reduced_tol=args.reduced_tol, seconds=out,
+                  reduced_tol=args.reduced_tol, reduced_relax=args.reduced_relax, seconds=out,
                   ratio=out["stressed"]["total"] / out["unstressed"]["total"],
                   load_before=load_before, load_after=_load())
     print(json.dumps(record, indent=1))
@@ -163,6 +163,7 @@ def main():
     b.add_argument("--nev", type=int, default=50)
     b.add_argument("--samples", type=int, default=100)
     b.add_argument("--reduced-tol", type=float, default=0.01)
+    b.add_argument("--reduced-relax", type=float, default=30.0)
     b.add_argument("--out")
     args = ap.parse_args()
     (sample_cost if args.what == "sample" else path_cost)(args)
