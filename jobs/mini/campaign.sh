@@ -5,7 +5,8 @@
 # of the Stokes and normal models; then the summary, the figures and the report.
 #
 # Launch:   make mini-campaign        (or: bash jobs/mini/campaign.sh [OUT])
-# Cost:     28.5 minutes on 2 idle cores, measured (docs/campaign-mini.md has the
+# Cost:     19.4 minutes on the 2 cores while other work shared them (28.5 idle with
+#           older code; docs/campaign-mini.md has the
 #           time per stage); peak memory about 6 GiB per job at N = 64000.
 # Resume:   run it again: finished jobs are skipped, unfinished ones resume
 #           (granmpi run --resume), and the summary is rebuilt.
