@@ -94,16 +94,7 @@ def _read_on_root(comm, path, box):
     """Read an import file on rank 0 and broadcast it, errors included."""
     from .importers import read_configuration
 
-    result = None
-    if comm.Get_rank() == 0:
-        try:
-            result = read_configuration(path, box=box)
-        except InputError as exc:
-            result = exc
-    result = comm.bcast(result, root=0)
-    if isinstance(result, InputError):
-        raise result
-    return result
+    return _on_root(comm, lambda: read_configuration(path, box=box))
 
 
 def _report(logger, packing):
