@@ -264,13 +264,19 @@ class Modes:
     settings: dict = field(default_factory=dict)
 
 
-def default_method(n_dofs, ranks=1, nev=None, positions=False):
+def default_method(n_dofs, ranks=1, nev=None, positions=False, stressed=False):
     """The method ``auto`` takes for ``n_dofs`` = 3N on ``ranks`` ranks, for ``nev`` modes
     (``positions``: the particle positions and box are at hand): ``chebyshev`` for
     nev <= 3N / CHEBYSHEV_AUTO_DOFS (it needs the positions; for more modes its cut
-    rises into the spectrum and the factorisation of sinvert-checked pays)."""
+    rises into the spectrum and the factorisation of sinvert-checked pays). For the
+    stressed K (``stressed``) sinvert-checked wherever it is the fall-back: the plane
+    waves bound K's dense soft band poorly, so chebyshev's cut lies far above the wanted
+    eigenvalues (300 modes at N = 64000 on 2 ranks: 682.6 s against 212.2 s,
+    docs/benchmarks/modes-stressed-64000.md)."""
     if n_dofs <= DENSE_AUTO:
         return "dense"
+    if stressed and n_dofs <= BLOCK_AUTO:
+        return "sinvert-checked"
     if positions and nev is not None and nev <= n_dofs / CHEBYSHEV_AUTO_DOFS:
         return "chebyshev"
     if n_dofs <= BLOCK_AUTO:
@@ -312,7 +318,8 @@ def lowest_modes(comm, H, nev, method="auto", tol=None, max_it=None, zero_tol=1e
         raise InputError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
     if method == "auto":
         method = default_method(n_dofs, comm.Get_size(), None if nev == "all" else nev,
-                                positions is not None and box is not None)
+                                positions is not None and box is not None,
+                                bool(H.getAttr("granmpi_stressed")))
     if nev == "all":
         if method != "dense":
             raise InputError("--nev all needs the dense method")

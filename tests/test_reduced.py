@@ -279,3 +279,11 @@ def test_relaxation_carries_the_draw_to_the_dense_steady_state(packing, K):
     mean, err = out[60.0]
     assert abs(mean - exact) < 5 * err, (out, exact)
     assert out[0.0][0] != mean
+
+
+def test_auto_takes_sinvert_checked_for_k_where_it_can():
+    from granmpi.modes import default_method
+
+    assert default_method(192000, 2, 300, True) == "chebyshev"
+    assert default_method(192000, 2, 300, True, stressed=True) == "sinvert-checked"
+    assert default_method(1_536_000, 2, 300, True, stressed=True) == "chebyshev"
