@@ -13,7 +13,8 @@ and S_v of the lowest shell from the sampler's exact quadratic forms, Psi
 (the mean cosine between touching particles' velocities, paper eq. 16)
 from ``--samples`` samples of the sampler and of the reference (its
 Cholesky factor), the estimate the sampler records (the larger of twice
-the change from n/2 to n and the complement's share), the set-up time (n CG solves with Gamma) and the time per sample.
+the change from n/2 to n and the complement's share), the set-up time
+(n CG solves with Gamma) and the time per sample.
 Inputs: ``granmpi pack -n 1000 --seed 2 -o p1000.h5``.
 """
 
@@ -102,7 +103,8 @@ def main():
                            relax_time=relax)
         setup = time.perf_counter() - t
         full, half, rest = s.quadratic(np.hstack([E[:, :m], waves]), complement=True)
-        share = max(float(np.max(np.abs(rest[:m] / full[:m]))), abs(rest[m:].sum() / full[m:].sum()))
+        share = max(float(np.max(np.abs(rest[:m] / full[:m]))),
+                    abs(rest[m:].sum() / full[m:].sum()))
         kl, sv = 0.5 * full[:m], full[m:].sum() / (3 * p.n)
         kl_h, sv_h = 0.5 * half[:m], half[m:].sum() / (3 * p.n)
         t = time.perf_counter()

@@ -89,7 +89,8 @@ def main():
             psi.append(float(comm.allreduce(align.sample(s.v).sum())) / p.n)
         per = (time.perf_counter() - t) / args.samples
         s.destroy()
-        row = dict(n=n, relax_time=relax, K_thirds=thirds(kl), sv_low=float(sv), psi=float(np.mean(psi)),
+        row = dict(n=n, relax_time=relax, K_thirds=thirds(kl), sv_low=float(sv),
+                   psi=float(np.mean(psi)),
                    psi_err=float(np.std(psi) / np.sqrt(len(psi))),
                    K_ratio=[x / y for x, y in zip(thirds(kl), md["K_thirds"])],
                    sv_ratio=float(sv) / md["sv_low"], psi_ratio=float(np.mean(psi)) / md["psi"],

@@ -100,12 +100,15 @@ class ReducedSampler(Destroyable):
     """Independent steady-state (u, v) of the stressed K with non-commuting damping (collective).
 
     ``K`` the stressed Hessian, ``damping`` a Damping built on it (normal,
-    tangential or mixed) with dashpots ``eta_n`` (and ``eta_t``), ``kappa`` (n,) and ``vectors`` (n x 3 n_own, this rank's
-    columns, as :class:`granmpi.modes.Modes` holds them) the lowest eigenpairs of K, orthonormal and orthogonal to the
-    translations. ``need_u``: also fill u on the complement (a Lanczos solve
-    per sample); otherwise u holds only the reduced block ``V a_u``.
-    ``sample(index)`` fills ``self.u`` and ``self.v``; :meth:`quadratic`
-    gives exact expected quadratic forms of v and the estimate of their error.
+    tangential or mixed) with dashpots ``eta_n`` (and ``eta_t``), ``kappa``
+    (n,) and ``vectors`` (n x 3 n_own, this rank's columns, as
+    :class:`granmpi.modes.Modes` holds them) the lowest eigenpairs of K,
+    orthonormal and orthogonal to the translations. ``need_u``: also fill u on
+    the complement (a Chebyshev series per sample); otherwise u holds only the
+    reduced block ``V a_u``. ``relax_time``: evolve each draw by that time of
+    the full dynamics (DPD-VV at ``relax_dt``). ``sample(index)`` fills
+    ``self.u`` and ``self.v``; :meth:`quadratic` gives the expected quadratic
+    forms of v on n and n / 2 modes. Memory: two 3N x n blocks (V and G).
     """
 
     OWNED = ("_integ", "_ksp", "_gamma_copy", "C", "u", "v", "_x", "_y", "_z", "_z_k")
@@ -147,16 +150,14 @@ class ReducedSampler(Destroyable):
         n = len(kappa)
         # G = Gamma^+ V (n solves), g = V^T Gamma V, Sg = V^T G
         self.G = np.empty_like(self.V)
-        gv = np.empty_like(self.V)
-        for col in range(n):
+        g = np.empty((n, n))
+        for col in range(n):  # a column of Gamma V at a time: no third 3N x n block
             self._x.setArray(self.V[:, col])
             self._gamma.mult(self._x, self._y)
-            gv[:, col] = self._y.getArray(readonly=True)
+            g[:, col] = self._dots(self.V, self._y.getArray(readonly=True))
             self._solve(self._x, self._y)
             self.G[:, col] = self._y.getArray(readonly=True)
-        g = self._dots(self.V, gv)
         sg = self._dots(self.V, self.G)
-        del gv
         self.g = 0.5 * (g + g.T)
         sg = 0.5 * (sg + sg.T)
         self.full = _Reduced(kappa, self.g, sg, self.mass, self.B)

@@ -231,7 +231,8 @@ def test_the_unstressed_hessian_is_refused(packing):
     H = assemble_hessian(packing)
     with destroying(H), damping_operator("normal", H, packing, eta_n=ETA_N) as damping:
         with pytest.raises(InputError, match="stressed"):
-            ReducedSampler(packing, H, damping, np.ones(4), np.zeros((4, 3 * len(packing.positions))),
+            ReducedSampler(packing, H, damping, np.ones(4),
+                           np.zeros((4, 3 * len(packing.positions))),
                            B, 1, eta_n=ETA_N)
 
 
