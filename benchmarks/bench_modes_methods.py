@@ -37,6 +37,7 @@ import os
 import shlex
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -206,10 +207,17 @@ def run_anchor(work, packing, nev, which, tol_abs, timeout, hessian="unstressed"
            which, repr(tol_abs), hessian]
     print("[bench]", " ".join(cmd), flush=True)
     start = time.perf_counter()
+    # its own process group, killed whole at the timeout: killing /usr/bin/time alone
+    # left the solver running on a core through the runs that followed
+    child_proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                  text=True, env=ENV, start_new_session=True)
     try:
-        proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV, timeout=timeout)
+        out, err = child_proc.communicate(timeout=timeout)
+        proc = subprocess.CompletedProcess(cmd, child_proc.returncode, out, err)
         ok = proc.returncode == 0
     except subprocess.TimeoutExpired:
+        os.killpg(child_proc.pid, signal.SIGKILL)
+        child_proc.communicate()
         proc, ok = None, False
     wall = time.perf_counter() - start
     row = dict(name=which, ranks=1, wall=wall, mem=peak_mib(rss), ok=ok, events={})
