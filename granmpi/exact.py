@@ -376,8 +376,8 @@ class ExactRun(Run):
             sampler = ReducedSampler(p, self.H, self.damping, kappa, vectors, c.B, c.seed,
                                      eta_n=c.eta_n, eta_t=c.eta_t, rtol=c.rtol, need_u=need_u,
                                      relax_time=c.reduced_relax)
-            full, half, rest = (self._checked_values(x)
-                                for x in sampler.quadratic(columns, complement=True))
+            raw = sampler.quadratic(columns, complement=True)
+            full, half, rest = (self._checked_values(x) for x in raw)
             parts = [max(ESTIMATE_FACTOR * relative_change(full[sel], half[sel]),
                          float(np.max(np.abs(rest[sel] / full[sel]), initial=0.0)))
                      for sel in (slice(0, -1), slice(-1, None))]  # K_l, S_v(q_1)
@@ -394,6 +394,8 @@ class ExactRun(Run):
                     f"--reduced-max-modes {c.reduced_max_modes} modes of K: the estimate is "
                     f"{estimate:.3e} at n = {n}; raise --reduced-max-modes or --reduced-tol")
             n = min(2 * n, c.reduced_max_modes, n_dofs - 3)
+        m = self._n_check_modes
+        self._stored_quadratic = raw[0][:m], raw[1][:m]  # the stored modes': K_l needs them
         self.reduced = dict(reduced_n=n, reduced_kappa_n=float(kappa[-1]),
                             reduced_error_estimate=estimate, reduced_tol=c.reduced_tol)
         return sampler
@@ -513,7 +515,7 @@ class ExactRun(Run):
             return kinetic_energy(c.model, self.eigenvalues, c.B, c.eta_s, c.eta_n,
                                   p.attrs["spring_constant"])
         if self.method == "reduced":
-            full, half = self.sampler.quadratic(np.asarray(self.vectors).T)
+            full, half = self._stored_quadratic  # computed with the last n's estimate
             self.reduced["kinetic_energy_expected_change"] = 0.5 * p.attrs["mass"] * np.abs(
                 full - half)
             return 0.5 * p.attrs["mass"] * full

@@ -55,7 +55,7 @@ from .errors import ConvergenceError, InputError
 from .modes import not_at_minimum
 from .noise import normal_forces
 from .operators import Destroyable, cg_solver, damping_factor
-from .sampling import _mean_free
+from .sampling import mean_free
 
 __all__ = ["ReducedSampler", "reduced_lyapunov", "PREFIX"]
 
@@ -127,7 +127,6 @@ class ReducedSampler(Destroyable):
         self.comm, self.packing, self.K, self.damping = packing.comm, packing, K, damping
         self.B, self.seed, self.rtol, self.need_u = float(B), int(seed), rtol, bool(need_u)
         self.mass = packing.attrs["mass"]
-        self.model = damping.model
         self.V = np.ascontiguousarray(np.asarray(vectors, dtype=np.float64).T)
         self._fix_signs()
         self.kappa = kappa
@@ -261,7 +260,7 @@ class ReducedSampler(Destroyable):
         integ = self._integ
         v = self.v.getArray(readonly=True).copy()
         if integ.remove_mean_force:  # the undamped translations: exactly none
-            _mean_free(self.comm, v, self.packing.n)
+            mean_free(self.comm, v, self.packing.n)
         integ.restore(dict(u=self.u.getArray(readonly=True), v=v,
                            step=index * (self.relax_steps + 1)))
         integ.run(self.relax_steps)
@@ -270,7 +269,7 @@ class ReducedSampler(Destroyable):
 
     def _deflate(self, x):
         """x less its translations and its part in span V (in place)."""
-        _mean_free(self.comm, x, self.packing.n)
+        mean_free(self.comm, x, self.packing.n)
         x -= self.V @ self._dots(self.V, x)
         return x
 
@@ -316,8 +315,7 @@ class ReducedSampler(Destroyable):
         if w.ndim == 1:
             w = w[:, None]
         if self.damping.scale == 0.0:  # translations are undamped: v carries none
-            rows = w.reshape(-1, 3, w.shape[1])
-            rows -= self.comm.allreduce(rows.sum(axis=0)) / self.packing.n
+            mean_free(self.comm, w, self.packing.n)
         t = self._dots(self.V, w)
         norms = np.sqrt(self._dots_diag(w))
         outside = np.sqrt(np.maximum(norms**2 - (t * t).sum(axis=0), 0.0))

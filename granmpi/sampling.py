@@ -48,7 +48,7 @@ from .errors import ConvergenceError, InputError
 from .noise import normal_forces
 from .operators import Destroyable, cg_solver, compatibility_matrix
 
-__all__ = ["ExactSampler", "COMMUTING_MODELS", "PREFIX", "inverse_sqrt"]
+__all__ = ["ExactSampler", "COMMUTING_MODELS", "PREFIX", "inverse_sqrt", "mean_free"]
 
 COMMUTING_MODELS = ("stokes", "normal", "mixed")
 PREFIX = "granmpi_sampler_"
@@ -180,9 +180,10 @@ class ExactSampler(Destroyable):
 
 
 
-def _mean_free(comm, a, n_total):
-    """a (3 n_own,) less its mean per component over all ranks (in place)."""
-    rows = a.reshape(-1, 3)
+def mean_free(comm, a, n_total):
+    """a (3 n_own,) or its columns (3 n_own, c) less the mean per component over all
+    ranks (in place): the part along the uniform translations removed."""
+    rows = a.reshape(-1, 3, *a.shape[1:])
     rows -= np.array(comm.allreduce(rows.sum(axis=0))) / n_total
 
 
@@ -204,7 +205,7 @@ def inverse_sqrt(K, rhs, out, rtol=1e-10, max_it=None, constraints=None):
     max_it = max_it or K.getSize()[0]
     dot = lambda x, y: comm.allreduce(float(x @ y))
     def deflate(x):
-        _mean_free(comm, x, n_total)
+        mean_free(comm, x, n_total)
         if constraints is not None:
             local = constraints.T @ x
             coef = np.empty_like(local)
