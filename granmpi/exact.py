@@ -498,13 +498,13 @@ class ExactRun(Run):
 
     def _snapshot(self):
         """Rows of the last sample's velocity and instantaneous Psi_i (collective)."""
-        from .observables import Alignment
+        from .observables import PsiCalculator
 
         v, n = self.sampler.v, self.packing.n
         if self.obs.align is not None:
             psi = self.obs.align.sample(v)
         else:
-            with Alignment(self.packing) as align:
+            with PsiCalculator(self.packing) as align:
                 psi = align.sample(v)
         velocity = np.array(v.getArray(readonly=True)).reshape(-1, 3)
         return dict(velocity_snapshot=(velocity, n), psi_snapshot=(psi, n))

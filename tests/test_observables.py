@@ -1,11 +1,11 @@
 """Observables against independent references written here, on 1, 2 and 3 ranks.
 
 References: exact AR(1) statistics and hand-made blocks for BlockAverage; the
-eigenvectors of the dense Hessian for ModeProjection; brute-force lattice
-enumeration for WaveVectors; the O(N M) sum of complex exponentials for
-VelocityStructure; loops over the gathered contacts and minimum-image
-distances for Alignment and ContactStrain. Every rank gathers what it needs,
-so assertions are on values all ranks share.
+eigenvectors of the dense Hessian for ModeKineticEnergyCalculator; brute-force
+lattice enumeration for WaveVectors; the O(N M) sum of complex exponentials for
+StructureFactorCalculator; loops over the gathered contacts and minimum-image
+distances for PsiCalculator and ContactStrainCalculator. Every rank gathers what
+it needs, so assertions are on values all ranks share.
 """
 
 import io
@@ -16,8 +16,9 @@ import pytest
 from mpi4py import MPI
 
 from granmpi.errors import InputError
-from granmpi.observables import (Alignment, BlockAverage, ContactStrain, ModeProjection,
-                                 VelocityStructure, WaveVectors)
+from granmpi.observables import (BlockAverage, ContactStrainCalculator,
+                                 ModeKineticEnergyCalculator, PsiCalculator,
+                                 StructureFactorCalculator, WaveVectors)
 from granmpi.operators import contact_laplacian, destroying, to_dense
 from granmpi.packing import make_packing
 
@@ -160,14 +161,14 @@ def test_mode_projection_against_dense_eigenvectors(comm, packing, dense_h):
     modes = np.r_[0, 3, 4, 17, np.arange(100, 110), 3 * N - 1]
     v = np.random.default_rng(6).standard_normal(3 * N)
     rows = slice(3 * packing.offset, 3 * (packing.offset + len(packing.positions)))
-    projection = ModeProjection(comm, e[rows, modes].T, MASS)
+    projection = ModeKineticEnergyCalculator(comm, e[rows, modes].T, MASS)
     energies = projection.sample(v[rows])
     expected = 0.5 * MASS * (e[:, modes].T @ v) ** 2
     assert energies.shape == (len(modes),)
     assert np.allclose(energies, expected, rtol=1e-11, atol=1e-14)
     assert np.array_equal(np.concatenate(comm.allgather(energies)), np.tile(energies, comm.Get_size()))
     with pytest.raises(InputError):
-        ModeProjection(comm, e[rows, modes].T, 0.0)
+        ModeKineticEnergyCalculator(comm, e[rows, modes].T, 0.0)
 
 
 # ------------------------------------------------------------------ wave vectors
@@ -257,7 +258,7 @@ def test_velocity_structure_against_direct_sum(comm):
     x, v = rng.random((n_total, 3)) * box, rng.standard_normal((n_total, 3))
     waves = WaveVectors(box, 2 * np.pi * 15 / 10.0, shells=4, per_bin=600)  # chunks of > 512 one n_x
     assert np.bincount(waves.n[:, 0]).max() > 512
-    sv = VelocityStructure(comm, _split(comm, x), box, waves, n_total)
+    sv = StructureFactorCalculator(comm, _split(comm, x), box, waves, n_total)
     q = 2 * np.pi * waves.n / box
     a = np.exp(-1j * (x @ q.T)).T @ v  # (M, 3)
     power = (np.abs(a) ** 2).sum(axis=1) / n_total
@@ -267,7 +268,7 @@ def test_velocity_structure_against_direct_sum(comm):
     assert np.array_equal(sv.sample(_split(comm, v).ravel()), out)
     assert np.array_equal(np.concatenate(comm.allgather(out)), np.tile(out, comm.Get_size()))
     with pytest.raises(InputError):
-        VelocityStructure(comm, _split(comm, x), box + 1.0, waves, n_total)
+        StructureFactorCalculator(comm, _split(comm, x), box + 1.0, waves, n_total)
 
 
 def test_velocity_structure_flat_for_independent_velocities(comm):
@@ -276,7 +277,7 @@ def test_velocity_structure_flat_for_independent_velocities(comm):
     box, n_total, s, n_samples = np.full(3, 12.0), 2000, 0.7, 30
     x = rng.random((n_total, 3)) * box
     waves = WaveVectors(box, 2 * np.pi * 8 / 12.0, shells=6, per_bin=24)
-    sv = VelocityStructure(comm, _split(comm, x), box, waves, n_total)
+    sv = StructureFactorCalculator(comm, _split(comm, x), box, waves, n_total)
     mean = np.mean([sv.sample(_split(comm, s * rng.standard_normal((n_total, 3))))
                     for _ in range(n_samples)], axis=0)
     # each vector and sample: a sum of 3 near-exponential numbers of mean s^2
@@ -314,7 +315,7 @@ def test_alignment_against_contact_loop(comm, packing, geometry):
         count[i] += 1
         count[j] += 1
     psi /= count
-    with Alignment(packing) as alignment:
+    with PsiCalculator(packing) as alignment:
         assert np.array_equal(gather_rows(comm, alignment.contact_counts), count)
         with destroying(_vec(alignment.laplacian, packing, v)) as vec:
             got = gather_rows(comm, alignment.sample(vec))
@@ -339,7 +340,7 @@ def test_contact_strain_potential_and_first_order_stretch(comm, packing, hessian
     rng = np.random.default_rng(10)
     u = 1e-3 * rng.standard_normal(3 * N)
     tiny = 1e-7 * rng.standard_normal(3 * N)
-    with ContactStrain(packing) as strain:
+    with ContactStrainCalculator(packing) as strain:
         with destroying(_vec(hessian, packing, u)) as vec:
             out = strain.sample(vec)
         with destroying(_vec(hessian, packing, tiny)) as vec:
@@ -374,8 +375,8 @@ def test_contact_strain_opening_and_restart(comm, packing, hessian, geometry):
     assert [o.sum() for o in opened] == [k1, k2, 0]  # first order and true distances agree
     ever = opened[0] | opened[1]
     vecs = [_vec(hessian, packing, w) for w in states]
-    with destroying(*vecs), ContactStrain(packing) as whole, ContactStrain(packing) as first, \
-            ContactStrain(packing) as second:
+    with destroying(*vecs), ContactStrainCalculator(packing) as whole, \
+            ContactStrainCalculator(packing) as first, ContactStrainCalculator(packing) as second:
         outs = [whole.sample(vec) for vec in vecs]
         first.sample(vecs[0])
         second.restore(first.state())

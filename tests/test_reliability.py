@@ -212,7 +212,8 @@ def test_roundoff_of_sums_at_512000_particles(comm):
     """S_v and K_l sums over N = 512000 against exactly rounded (math.fsum) references."""
     import math
 
-    from granmpi.observables import ModeProjection, VelocityStructure, WaveVectors
+    from granmpi.observables import (ModeKineticEnergyCalculator, StructureFactorCalculator,
+                                     WaveVectors)
 
     n, side = 512_000, 84.0
     rng = np.random.default_rng(9)
@@ -220,7 +221,7 @@ def test_roundoff_of_sums_at_512000_particles(comm):
     v = rng.standard_normal((n, 3)) * 1e-2 + 3e-2  # a mean, as cancellation's hard case
     lo, hi = n * comm.rank // comm.size, n * (comm.rank + 1) // comm.size
     waves = WaveVectors(np.full(3, side), 2 * np.pi * 1.01 / side, shells=1, per_bin=4)
-    got = VelocityStructure(comm, x[lo:hi], np.full(3, side), waves, n).sample(v[lo:hi])
+    got = StructureFactorCalculator(comm, x[lo:hi], np.full(3, side), waves, n).sample(v[lo:hi])
     ref = []
     for g in range(len(waves.q)):
         acc = 0.0
@@ -235,7 +236,7 @@ def test_roundoff_of_sums_at_512000_particles(comm):
     assert np.allclose(got, ref, rtol=1e-10, atol=0)
     e = rng.standard_normal((2, 3 * n))
     e /= np.linalg.norm(e, axis=1)[:, None]
-    k = ModeProjection(comm, e[:, 3 * lo:3 * hi], 1.0).sample(v[lo:hi].ravel())
+    k = ModeKineticEnergyCalculator(comm, e[:, 3 * lo:3 * hi], 1.0).sample(v[lo:hi].ravel())
     exact = [0.5 * math.fsum(row * v.ravel()) ** 2 for row in e]
     assert np.allclose(k, exact, rtol=1e-10, atol=0)
 
@@ -283,7 +284,7 @@ def test_degenerate_shells_compare_through_basis_independent_sums(comm, packing)
     """Within a (near-)degenerate group of modes single K_l depend on the basis a solver
     returns, their sum over the group does not: rotate the basis of the lowest shell of
     modes and compare, on the same velocities."""
-    from granmpi.observables import ModeProjection
+    from granmpi.observables import ModeKineticEnergyCalculator
 
     with destroying(assemble_hessian(packing)) as H:
         lam, e = np.linalg.eigh(to_dense(H))
@@ -292,7 +293,7 @@ def test_degenerate_shells_compare_through_basis_independent_sums(comm, packing)
     rotated = rotation @ shell
     lo, hi = 3 * packing.offset, 3 * (packing.offset + len(packing.positions))
     v = np.random.default_rng(5).standard_normal(len(e))
-    a = ModeProjection(comm, shell[:, lo:hi], 1.0).sample(v[lo:hi])
-    b = ModeProjection(comm, rotated[:, lo:hi], 1.0).sample(v[lo:hi])
+    a = ModeKineticEnergyCalculator(comm, shell[:, lo:hi], 1.0).sample(v[lo:hi])
+    b = ModeKineticEnergyCalculator(comm, rotated[:, lo:hi], 1.0).sample(v[lo:hi])
     assert not np.allclose(a, b)  # single modes: basis-dependent
     assert np.isclose(a.sum(), b.sum(), rtol=1e-12)  # the shell's sum: not

@@ -24,7 +24,7 @@ from granmpi.log import get_logger
 from granmpi.md import MDConfig, run_md
 from granmpi.modes import lowest_modes
 from granmpi.noise import normal_forces
-from granmpi.observables import ModeProjection
+from granmpi.observables import ModeKineticEnergyCalculator
 from granmpi.operators import (assemble_hessian, contact_hessian, damping_operator, destroying,
                                to_dense)
 from granmpi.packing import make_packing
@@ -198,7 +198,7 @@ def test_exact_sampler_with_the_stressed_hessian(packing, ref):
                     ExactSampler(packing, K, damping, B, 0)
         with damping_operator("stokes", K, packing, eta_s=eta_s) as damping, \
                 ExactSampler(packing, K, damping, B, 7) as sampler:
-            proj = ModeProjection(COMM, vec[lo:hi, 3:].T, 1.0)
+            proj = ModeKineticEnergyCalculator(COMM, vec[lo:hi, 3:].T, 1.0)
             kin, pot, n_s = 0.0, 0.0, 200
             for s in range(n_s):
                 sampler.sample(s)
