@@ -1,10 +1,10 @@
-"""granmpi's block Krylov-Schur (granmpi/krylov.py) against dense LAPACK."""
+"""granmpi's block Krylov-Schur (granmpi/modes/krylov.py) against dense LAPACK."""
 
 import numpy as np
 import pytest
 from mpi4py import MPI
 
-from granmpi.krylov import Chebyshev, Negated, ShiftInvert, block_krylov_schur
+from granmpi.modes.krylov import Chebyshev, Negated, ShiftInvert, block_krylov_schur
 from granmpi.modes import _deterministic_block, _target, _zero_threshold
 from granmpi.operators import assemble_hessian, to_dense
 from granmpi.packing import make_packing

@@ -142,10 +142,10 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from .errors import ConvergenceError, GranmpiError, InputError
-from .log import Estimate, seconds_text
-from .params import MODE_METHODS as METHODS
-from .params import config
+from ..errors import ConvergenceError, GranmpiError, InputError
+from ..log import Estimate, seconds_text
+from ..params import MODE_METHODS as METHODS
+from ..params import config
 
 __all__ = ["METHODS", "Modes", "ModesConfig", "FloppyError", "lowest_modes", "default_method"]
 
@@ -830,7 +830,7 @@ def _target(threshold):
 
 def _translation_columns(H):
     """This rank's rows of the three orthonormal translations, as the columns of an array."""
-    from .operators import translation_vectors
+    from ..operators import translation_vectors
 
     translations = translation_vectors(H)
     constraints = _columns(translations)
@@ -971,7 +971,7 @@ def _floppy(count, threshold):
 
 
 def _dense(comm, H, nev, threshold):
-    from .operators import to_dense
+    from ..operators import to_dense
 
     dense = to_dense(H)
     values, vectors = np.linalg.eigh(dense)
@@ -1021,7 +1021,7 @@ def _configure(eps, method, nev, tol, max_it, threshold):
 def _slepc(comm, H, nev, method, tol, max_it, threshold, logger=None):
     from slepc4py import SLEPc
 
-    from .operators import translation_vectors
+    from ..operators import translation_vectors
 
     translations = translation_vectors(H)
     eps = SLEPc.EPS().create(comm)
