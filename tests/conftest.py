@@ -144,6 +144,23 @@ def dense_h(hessian):
     return to_dense(hessian)
 
 
+def hessian_system(n, seed, phi=0.74):
+    """A module-scoped fixture ``system`` (assign it to that name in the test module):
+    (packing, H, dense H) of ``make_packing(COMM, n, phi, seed=seed)``; H destroyed after."""
+
+    @pytest.fixture(scope="module", name="system")
+    def system():
+        from granmpi.operators import assemble_hessian, to_dense
+        from granmpi.packing import make_packing
+
+        p = make_packing(COMM, n, phi, seed=seed)
+        H = assemble_hessian(p)
+        yield p, H, to_dense(H)
+        H.destroy()
+
+    return system
+
+
 def gather_rows(comm, local):
     """Concatenate every rank's rows in rank order, on every rank."""
     import numpy as np

@@ -2,29 +2,23 @@
 
 import numpy as np
 import pytest
-from mpi4py import MPI
 
+from granmpi.modes.blocks import deterministic_block
 from granmpi.modes.krylov import Chebyshev, Negated, ShiftInvert, block_krylov_schur
-from granmpi.modes import _deterministic_block, _target, _zero_threshold
+from granmpi.modes.result import zero_threshold
+from granmpi.modes.shift_invert import shift_target
 from granmpi.operators import assemble_hessian, to_dense
 from granmpi.packing import make_packing
 
-from conftest import gather_rows
+from conftest import gather_rows, hessian_system
 
-
-@pytest.fixture(scope="module")
-def system():
-    p = make_packing(MPI.COMM_WORLD, 200, 0.74, seed=5)
-    H = assemble_hessian(p)
-    dense = to_dense(H)
-    yield p, H, dense
-    H.destroy()
+system = hessian_system(200, seed=5)
 
 
 def _operators(comm, H, dense):
     """Block products with H and (H - sigma I)^-1 of this rank's rows, by dense numpy."""
     lo, hi = H.getOwnershipRange()
-    sigma = _target(_zero_threshold(H, 1e-9))
+    sigma = shift_target(zero_threshold(H, 1e-9))
     inverse = np.linalg.inv(dense - sigma * np.eye(len(dense)))
 
     def full(x):
@@ -67,7 +61,7 @@ def test_lowest_pairs_against_lapack(comm, system, block, basis, keep):
     ref = np.linalg.eigvalsh(dense)[3:3 + nev]
     tol = 1e-8
     r = block_krylov_schur(comm, apply_a, ShiftInvert(sigma, apply_h),
-                           _deterministic_block(lo, hi, block), nev, tol, basis, keep, 100,
+                           deterministic_block(lo, hi, block), nev, tol, basis, keep, 100,
                            constraints=_translations(comm, H, p.n))
     # the decomposition's residuals are the true ones above the rounding floor of the
     # dense inverse (about 1e-11 here: what a pair converged far past tol shows)
@@ -88,7 +82,7 @@ def test_an_exhausted_space_ends_with_exact_pairs(comm):
         lo, hi = H.getOwnershipRange()
         nev = n - 9
         r = block_krylov_schur(comm, apply_a, ShiftInvert(sigma, apply_h),
-                               _deterministic_block(lo, hi, 8), nev, 1e-9, n, nev, 5,
+                               deterministic_block(lo, hi, 8), nev, 1e-9, n, nev, 5,
                                constraints=_translations(comm, H, p.n))
     finally:
         H.destroy()
@@ -104,7 +98,7 @@ def test_bad_sizes_are_refused(comm, system):
     lo, hi = H.getOwnershipRange()
     with pytest.raises(ValueError, match="nev <= keep"):
         block_krylov_schur(comm, apply_a, ShiftInvert(sigma, apply_h),
-                           _deterministic_block(lo, hi, 8), 20, 1e-9, 24, 16, 10)
+                           deterministic_block(lo, hi, 8), 20, 1e-9, 24, 16, 10)
 
 
 def test_chebyshev_filter_is_the_polynomial_of_h(comm, system):
@@ -118,7 +112,7 @@ def test_chebyshev_filter_is_the_polynomial_of_h(comm, system):
     values, vectors = np.linalg.eigh(dense)
     cut, upper, degree = values[40], values[-1] * 1.01, 9
     filt = Chebyshev(lambda x: (dense @ gather_rows(comm, x))[lo:hi], cut, upper, degree)
-    x = _deterministic_block(0, len(dense), 3)
+    x = deterministic_block(0, len(dense), 3)
     series = C.chebval((0.5 * (upper + cut) - values) / (0.5 * (upper - cut)),
                        [0] * degree + [1])
     ref = vectors @ (series[:, None] * (vectors.T @ x))
@@ -148,7 +142,7 @@ def test_lowest_pairs_from_products_only_against_lapack(comm, system, transform)
         apply_a, tr = (lambda x: -apply_h(x)), Negated()
     else:
         apply_a = tr = Chebyshev(apply_h, values[3 + 32], values[-1] * 1.01, 6)
-    r = block_krylov_schur(comm, apply_a, tr, _deterministic_block(lo, hi, 8), nev, tol,
+    r = block_krylov_schur(comm, apply_a, tr, deterministic_block(lo, hi, 8), nev, tol,
                            48, 28, 500, constraints=_translations(comm, H, p.n))
     _assert_lapack_pairs(comm, p, dense, r, ref, tol, floor=1e-13)
     # the residual tests: free for -H (the decomposition's), products of the Ritz vectors

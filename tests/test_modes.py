@@ -11,18 +11,11 @@ from granmpi.modes import FloppyError, lowest_modes
 from granmpi.operators import assemble_hessian, to_dense
 from granmpi.packing import make_packing
 
-from conftest import gather_rows
+from conftest import gather_rows, hessian_system
 
 NEV = 12
 
-
-@pytest.fixture(scope="module")
-def system():
-    p = make_packing(MPI.COMM_WORLD, 300, 0.74, seed=3)
-    H = assemble_hessian(p)
-    dense = to_dense(H)
-    yield p, H, dense
-    H.destroy()
+system = hessian_system(300, seed=3)
 
 
 @pytest.mark.parametrize("method", ["chebyshev", "sinvert", "sinvert-checked", "sinvert-cg",
@@ -257,11 +250,11 @@ def test_checked_krylov_schur_meets_tol_in_the_true_residual(comm, system, monke
     it held far looser than tol (divisor 1e-4: a test at 1e-5) every pair starts above
     tol, the pairs are refined with the same factor, and after that all meet it and equal
     LAPACK's to 1e-9."""
-    import granmpi.modes as modes_module
+    from granmpi.modes import checked
 
     p, H, dense = system
     ref = np.linalg.eigvalsh(dense)[3:3 + 40]
-    monkeypatch.setattr(modes_module, "KRYLOV_TOL_DIVISOR", divisor)
+    monkeypatch.setattr(checked, "KRYLOV_TOL_DIVISOR", divisor)
     modes = lowest_modes(comm, H, 40, method="sinvert-checked")
     refine = modes.settings["refine"]
     assert modes.settings["tol"] == 1e-9 and modes.settings["krylov_schur_tol"] == 1e-9 / divisor
@@ -281,11 +274,11 @@ def test_checked_refinement_that_stops_short_is_a_convergence_error(comm, system
     pair above --tol gets there: sinvert-checked raises ConvergenceError naming --max-it,
     and keeps only the leading pairs within tol, not pairs that miss the promised
     residual."""
-    import granmpi.modes as modes_module
+    from granmpi.modes import checked
 
     p, H, dense = system
-    monkeypatch.setattr(modes_module, "KRYLOV_TOL_DIVISOR", 1e-4)
-    monkeypatch.setattr(modes_module, "BLOCK_MAX_IT", 0)
+    monkeypatch.setattr(checked, "KRYLOV_TOL_DIVISOR", 1e-4)
+    monkeypatch.setattr(checked, "BLOCK_MAX_IT", 0)
     with pytest.raises(ConvergenceError, match="--max-it") as caught:
         lowest_modes(comm, H, 20, method="sinvert-checked")
     modes = caught.value.modes
@@ -413,16 +406,17 @@ def test_checked_krylov_schur_keeps_its_pairs_on_a_jammed_packing(comm, system, 
     check is not run; forced to run, it passes and nothing falls back. The eigenpairs are
     LAPACK's either way; 'auto' above DENSE_AUTO takes this path on any rank count."""
     import granmpi.modes
+    from granmpi.modes import checked, constants
 
     p, H, dense = system
     ref = np.linalg.eigvalsh(dense)
     modes = lowest_modes(comm, H, NEV, method="sinvert-checked")
     check = modes.settings["check"]
     assert check["ran"] is False and check["missed"] is False and check["solves"] == 0
-    assert 1 <= check["largest_cluster"] < granmpi.modes.KRYLOV_BLOCK
+    assert 1 <= check["largest_cluster"] < constants.KRYLOV_BLOCK
     assert check["largest_cluster"] == max(
         np.sum(np.abs(modes.eigenvalues - lam) <= 1e-3 * lam) for lam in modes.eigenvalues)
-    monkeypatch.setattr(granmpi.modes, "CHECK_CLUSTER", np.inf)  # every pair in one cluster
+    monkeypatch.setattr(checked, "CHECK_CLUSTER", np.inf)  # every pair in one cluster
     forced = lowest_modes(comm, H, NEV, method="sinvert-checked")
     monkeypatch.setattr(granmpi.modes, "DENSE_AUTO", 0)
     auto = lowest_modes(comm, H, NEV)
@@ -430,8 +424,7 @@ def test_checked_krylov_schur_keeps_its_pairs_on_a_jammed_packing(comm, system, 
     check = forced.settings["check"]
     assert check["ran"] and check["missed"] is False and check["fallback"] is None
     assert "fallback" not in forced.settings
-    assert (check["block"], check["steps"]) == (granmpi.modes.CHECK_BLOCK,
-                                                granmpi.modes.CHECK_STEPS)
+    assert (check["block"], check["steps"]) == (constants.CHECK_BLOCK, constants.CHECK_STEPS)
     assert check["solves"] == check["block"] * check["steps"]
     # Ritz values of the complement bound its eigenvalues (lambda_{nev+1} on) from above
     assert check["lowest_ritz"] >= ref[3 + NEV] * (1 - 1e-9)
@@ -445,10 +438,11 @@ def test_checked_krylov_schur_keeps_its_pairs_on_a_jammed_packing(comm, system, 
 
 def _dense_operators(comm, H, dense):
     """The check's block products with H and with (H - sigma I)^-1, by dense numpy."""
-    from granmpi.modes import _target, _zero_threshold
+    from granmpi.modes.result import zero_threshold
+    from granmpi.modes.shift_invert import shift_target
 
     lo, hi = H.getOwnershipRange()
-    sigma = _target(_zero_threshold(H, 1e-9))
+    sigma = shift_target(zero_threshold(H, 1e-9))
     inverse = np.linalg.inv(dense - sigma * np.eye(len(dense)))
     return [lambda x, m=m: (m @ gather_rows(comm, x))[lo:hi] for m in (dense, inverse)]
 
@@ -458,8 +452,8 @@ def test_missed_copy_check_against_lapack_vectors(comm, system, case):
     """The check alone, on LAPACK's eigenvectors as the 'returned' set: complete (also
     with a shell cut at the top: copies AT lambda_nev are no miss) it passes; with
     copies taken out below lambda_nev it fails, and counts them."""
-    from granmpi.modes import _missed_copy_check
-    from granmpi.operators import translation_vectors
+    from granmpi.modes.blocks import translation_columns
+    from granmpi.modes.checked import missed_copy_check
 
     if case.startswith("fcc"):
         H = assemble_hessian(_fcc(comm, 4))
@@ -473,12 +467,9 @@ def test_missed_copy_check_against_lapack_vectors(comm, system, case):
         keep = np.setdiff1d(np.arange(3, 3 + nev), np.array(drop, dtype=int) + 3)
         lo, hi = H.getOwnershipRange()
         apply_h, apply_t = _dense_operators(comm, H, dense)
-        translations = translation_vectors(H)
-        constraints = np.stack([v.getArray().copy() for v in translations], axis=1)
-        for v in translations:
-            v.destroy()
-        check = _missed_copy_check(comm, H, apply_h, apply_t, values[keep],
-                                   np.ascontiguousarray(vectors[lo:hi, keep].T), constraints)
+        check = missed_copy_check(comm, H, apply_h, apply_t, values[keep],
+                                  np.ascontiguousarray(vectors[lo:hi, keep].T),
+                                  translation_columns(H))
     finally:
         if case.startswith("fcc"):
             H.destroy()
@@ -497,7 +488,7 @@ def test_chebyshev_bounds_and_work_on_a_jammed_packing(comm, system):
     lambda_ceil(1.6 nev) from above (LAPACK), with every returned eigenvalue below the
     cut; on a jammed packing the missed-copy check does not run, so nothing is factored
     and every product is counted; without positions it is refused by name."""
-    from granmpi.modes import CHEBYSHEV_CUT_AT
+    from granmpi.modes.constants import CHEBYSHEV_CUT_AT
 
     p, H, dense = system
     ref = np.linalg.eigvalsh(dense)

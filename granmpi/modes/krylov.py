@@ -31,17 +31,17 @@ The same decomposition serves other operators A with the lowest eigenvalues of H
 as its largest (the ``transform`` argument): -H, a plain block Lanczos whose
 Krylov residual is the true one, and a Chebyshev polynomial filter of H
 (:class:`Chebyshev`), whose tests multiply the wanted Ritz vectors by H and take
-their Rayleigh quotients as the eigenvalues (``chebyshev`` in :mod:`granmpi.modes`).
+their Rayleigh quotients as the eigenvalues (:mod:`granmpi.modes.chebyshev`).
 
 A block of b columns finds up to b copies of an exactly degenerate eigenvalue
 from a start that has components in all of them (a crystal's shells can hold
-more; :mod:`granmpi.modes` checks for missed copies after this solver).
+more; :mod:`granmpi.modes.checked` checks for missed copies after this solver).
 """
 
 import numpy as np
 from mpi4py import MPI
 
-from .lobpcg import _gram, _norms, _svqb
+from .blocks import column_norms, gram, svqb
 
 __all__ = ["block_krylov_schur", "KrylovResult", "ShiftInvert", "Negated", "Chebyshev"]
 
@@ -77,20 +77,20 @@ def _orthonormal_block(comm, w, basis, constraints):
     Returns (q, coefficients of basis, r) with w = basis c + q r (c's rows: the basis
     columns), q (n_own, <= b): columns dependent on the basis are dropped."""
     c = np.zeros((basis.shape[1], w.shape[1]))
-    before = _norms(comm, w)
+    before = column_norms(comm, w)
     for _ in range(2):
         if constraints is not None and constraints.shape[1]:
-            w = w - constraints @ _gram(comm, constraints, w)
+            w = w - constraints @ gram(comm, constraints, w)
         if basis.shape[1]:
-            d = _gram(comm, basis, w)
+            d = gram(comm, basis, w)
             w = w - basis @ d
             c += d
     # columns that were in the span to rounding carry no new direction: an exhausted space
-    w = np.where(_norms(comm, w) > DEPENDENT * before, 1.0, 0.0) * w
+    w = np.where(column_norms(comm, w) > DEPENDENT * before, 1.0, 0.0) * w
     # w = q r by SVQB twice (the second mends the first's rounding): r = q^T w
-    q, _ = _svqb(comm, w)
-    q, _ = _svqb(comm, q)
-    r = _gram(comm, q, w)
+    q, _ = svqb(comm, w)
+    q, _ = svqb(comm, q)
+    r = gram(comm, q, w)
     return q, c, r
 
 
@@ -110,7 +110,7 @@ class ShiftInvert:
     def test(self, comm, ritz, q, coupling, theta):
         """(lambda, ||H y - lambda y||, columns multiplied by H) of the wanted pairs."""
         hq = self.apply_h(q) - self.sigma * q
-        return self.eigenvalues(theta), _norms(comm, hq @ coupling) / np.abs(theta), q.shape[1]
+        return self.eigenvalues(theta), column_norms(comm, hq @ coupling) / np.abs(theta), q.shape[1]
 
 
 class Negated:
@@ -172,7 +172,7 @@ class Chebyshev:
             sums = np.stack([np.einsum("ij,ij->j", y, hy), np.einsum("ij,ij->j", y, y)])
             comm.Allreduce(MPI.IN_PLACE, sums, op=MPI.SUM)
             lam[part] = sums[0] / sums[1]
-            res[part] = _norms(comm, hy - y * lam[part])
+            res[part] = column_norms(comm, hy - y * lam[part])
         return lam, res, want
 
 
@@ -191,9 +191,9 @@ def block_krylov_schur(comm, apply_a, transform, start, nev, tol, max_columns, k
     """
     x = np.array(start, dtype=np.float64)
     if constraints is not None and constraints.shape[1]:
-        x = x - constraints @ _gram(comm, constraints, x)
-    q, _ = _svqb(comm, x)
-    q, _ = _svqb(comm, q)
+        x = x - constraints @ gram(comm, constraints, x)
+    q, _ = svqb(comm, x)
+    q, _ = svqb(comm, q)
     b = q.shape[1]
     n_own = q.shape[0]
     if not nev <= keep < max_columns:

@@ -22,11 +22,11 @@ orthogonal to them), so the dense work shrinks as the solve proceeds.
 """
 
 import numpy as np
-from mpi4py import MPI
+
+from .blocks import DROP, column_norms, gram, svqb, symmetric
 
 __all__ = ["lobpcg", "LobpcgResult"]
 
-DROP = 1e-12  # SVQB: directions with relative Gram eigenvalue below this are dropped
 CLUSTER = 1e-10  # Ritz values this close (relative) are one degenerate eigenvalue
 
 
@@ -41,40 +41,15 @@ class LobpcgResult:
         self.converged = converged
 
 
-def _gram(comm, a, b):
-    g = a.T @ b
-    comm.Allreduce(MPI.IN_PLACE, g, op=MPI.SUM)
-    return g
-
-
-def _svqb(comm, v, hv=None):
-    """Orthonormalise the columns of v (and apply the same map to hv); drops dependent ones."""
-    if v.shape[1] == 0:
-        return v, hv
-    g = _gram(comm, v, v)
-    d = np.sqrt(np.maximum(np.diag(g), np.finfo(float).tiny))
-    g = g / d[:, None] / d[None, :]
-    w, u = np.linalg.eigh(0.5 * (g + g.T))
-    keep = w > DROP * w.max()
-    s = (u[:, keep] / np.sqrt(w[keep])) / d[:, None]
-    return v @ s, (None if hv is None else hv @ s)
-
-
 def _project_out(comm, basis, v, hbasis=None, hv=None):
     """v -= basis (basis^T v) for an orthonormal basis (and hv likewise)."""
     if basis is None or basis.shape[1] == 0 or v.shape[1] == 0:
         return v, hv
-    c = _gram(comm, basis, v)
+    c = gram(comm, basis, v)
     v = v - basis @ c
     if hv is not None:
         hv = hv - hbasis @ c
     return v, hv
-
-
-def _norms(comm, r):
-    s = np.einsum("ij,ij->j", r, r)
-    comm.Allreduce(MPI.IN_PLACE, s, op=MPI.SUM)
-    return np.sqrt(s)
 
 
 def lobpcg(comm, apply_h, apply_t, x0, nev, tol, max_it, constraints=None, monitor=None,
@@ -91,14 +66,14 @@ def lobpcg(comm, apply_h, apply_t, x0, nev, tol, max_it, constraints=None, monit
     """
     products = applications = 0
     x, _ = _project_out(comm, constraints, np.array(x0, dtype=np.float64))
-    x, _ = _svqb(comm, x)
-    x, _ = _svqb(comm, x)
+    x, _ = svqb(comm, x)
+    x, _ = svqb(comm, x)
     k = x.shape[1]
     if k < nev:
         raise ValueError(f"start block has rank {k} < nev = {nev}")
     hx = apply_h(x)
     products += k
-    theta, c = np.linalg.eigh(_sym(_gram(comm, x, hx)))
+    theta, c = np.linalg.eigh(symmetric(gram(comm, x, hx)))
     if block is not None and block < k:
         k = max(block, nev)
         c, theta = c[:, :k], theta[:k]
@@ -109,7 +84,7 @@ def lobpcg(comm, apply_h, apply_t, x0, nev, tol, max_it, constraints=None, monit
     it = 0
     while True:
         r = hx - x * theta
-        res = _norms(comm, r)
+        res = column_norms(comm, r)
         done = res <= tol * np.abs(theta)
         want = nev - locked.shape[1]
         if monitor:
@@ -133,17 +108,17 @@ def lobpcg(comm, apply_h, apply_t, x0, nev, tol, max_it, constraints=None, monit
         for _ in range(2):  # orthogonal to x and p, orthonormal: [x, w, p] is
             w, _ = _project_out(comm, x, w)
             w, _ = _project_out(comm, p, w)
-            w, _ = _svqb(comm, w)
+            w, _ = svqb(comm, w)
         hw = apply_h(w)
         products += w.shape[1]
         mw, mp = w.shape[1], (0 if p is None else p.shape[1])
         a = np.zeros((k + mw + mp, k + mw + mp))
         a[:k, :k] = np.diag(theta)
-        a[:k, k:k + mw] = _gram(comm, x, hw)
-        a[k:k + mw, k:k + mw] = _gram(comm, w, hw)
+        a[:k, k:k + mw] = gram(comm, x, hw)
+        a[k:k + mw, k:k + mw] = gram(comm, w, hw)
         if mp:
-            a[k:k + mw, k + mw:] = _gram(comm, hw, p)
-            a[:k, k + mw:] = _gram(comm, x, hp)
+            a[k:k + mw, k + mw:] = gram(comm, hw, p)
+            a[:k, k + mw:] = gram(comm, x, hp)
             a[k + mw:, k + mw:] = php
         a = np.triu(a) + np.triu(a, 1).T
         theta_all, cc = np.linalg.eigh(a)
@@ -159,7 +134,7 @@ def lobpcg(comm, apply_h, apply_t, x0, nev, tol, max_it, constraints=None, monit
             ev, u = np.linalg.eigh(0.5 * (g + g.T))
             keep = ev > DROP * max(ev.max(), 1e-300)
             z = z @ (u[:, keep] / np.sqrt(ev[keep]))
-        php = _sym(z.T @ a @ z)
+        php = symmetric(z.T @ a @ z)
         basis, hbasis = [x, w] + ([p] if mp else []), [hx, hw] + ([hp] if mp else [])
         x, hx = _combine(basis, cx), _combine(hbasis, cx)
         if z.shape[1]:
@@ -177,15 +152,15 @@ def lobpcg(comm, apply_h, apply_t, x0, nev, tol, max_it, constraints=None, monit
     # factor, whose map is triangular and close to the identity: an SVQB first would
     # rotate the columns arbitrarily (its Gram matrix is the identity to rounding)
     try:
-        lt = np.linalg.inv(np.linalg.cholesky(_sym(_gram(comm, x, x)))).T
-        theta, c = np.linalg.eigh(_sym(lt.T @ _gram(comm, x, hx) @ lt))
+        lt = np.linalg.inv(np.linalg.cholesky(symmetric(gram(comm, x, x)))).T
+        theta, c = np.linalg.eigh(symmetric(lt.T @ gram(comm, x, hx) @ lt))
         c = lt @ c
     except np.linalg.LinAlgError:  # dependent columns: drop them (SVQB), as in the loop
-        x, hx = _svqb(comm, x, hx)
-        theta, c = np.linalg.eigh(_sym(_gram(comm, x, hx)))
+        x, hx = svqb(comm, x, hx)
+        theta, c = np.linalg.eigh(symmetric(gram(comm, x, hx)))
     c = _nearest_in_clusters(theta, c)
     x, hx = x @ c, hx @ c
-    res = _norms(comm, hx - x * theta)
+    res = column_norms(comm, hx - x * theta)
     conv = int(np.argmin(np.append(res[:nev] <= tol * np.abs(theta[:nev]), False)))
     return LobpcgResult(theta[:nev].copy(), x[:, :nev].copy(), res[:nev].copy(), it, products,
                         applications, conv)
@@ -219,6 +194,3 @@ def _combine(blocks, c):
         row += b.shape[1]
     return out
 
-
-def _sym(a):
-    return 0.5 * (a + a.T)
