@@ -1,7 +1,7 @@
 """The cost of a job and of a campaign, from measured costs: one model for all of granmpi.
 
-``granmpi jobs render`` prints it in the header of every campaign script,
-``benchmarks/campaign_cost.py`` writes the tables of ``docs/campaign-cost.md``
+``granmpi jobs render`` prints it in the header of every campaign script
+(:func:`cost_lines`), ``benchmarks/campaign_cost.py`` writes the tables of ``docs/campaign-cost.md``
 with it from ``jobs/paper/*.toml``, and ``docs/cluster.md`` quotes it. Every
 constant below is a measurement on one 2-core machine, 2 ranks (core-seconds
 are wall seconds times 2), with the page that records it; costs between the
@@ -18,7 +18,8 @@ from .params import ETA
 from .theory import relaxation_time
 
 __all__ = ["lambda_1", "pack_core_seconds", "modes_core_seconds", "md_steps",
-           "sample_core_seconds", "campaign_core_hours", "PARTS"]
+           "sample_core_seconds", "sample_wall_hours", "md_samples", "campaign_core_hours",
+           "cost_lines", "PARTS"]
 
 # lambda_1, the lowest non-zero eigenvalue, at two sizes (docs/benchmarks/speed-error.md):
 # lambda_1 ~ N^-0.637 (N = 512000: the law gives 1.53e-3, the eigensolve found 1.44e-3)
@@ -151,3 +152,23 @@ def campaign_core_hours(job, samples, first_seed=0):
     full = sample_core_seconds(job, with_md=True)
     return {part: (full[part] * (with_md if part == "md" else samples)) / 3600.0
             for part in PARTS}
+
+
+def sample_wall_hours(job, ranks, with_md=True):
+    """Wall hours of one sample on ``ranks`` ranks (perfect scaling assumed)."""
+    return sum(sample_core_seconds(job, with_md).values()) / 3600.0 / max(ranks, 1)
+
+
+def cost_lines(job, samples, first, ranks, hours):
+    """The ``Cost:`` lines of a campaign script's header (``granmpi jobs render``)."""
+    runs_md = md_samples(job, samples, first)
+    total = sum(campaign_core_hours(job, samples, first).values())
+    lines = [f"about {sample_wall_hours(job, ranks, False):.2g} h per sample on {ranks} ranks"]
+    if runs_md:
+        which = "every seed" if runs_md == samples else f"{runs_md} of the seeds"
+        lines[0] += (f" without md, {sample_wall_hours(job, ranks, True):.2g} h with md "
+                     f"({which});")
+    lines.append(f"{total:.3g} core-hours in all (granmpi/cost.py: measured costs, perfect "
+                 "scaling assumed;")
+    lines.append(f"docs/campaign-cost.md); {hours:g} h requested.")
+    return "\n#           ".join(lines)

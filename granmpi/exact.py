@@ -48,10 +48,11 @@ from .io import (check_checkpoint, check_group_free, check_same_config, h5_open,
                  read_modes_for, read_modes_hessian, read_packing, write_group)
 from .log import Progress
 from .noise import normal_forces
-from .observables import OBSERVABLES, Observers
-from .params import (EXIT_INTERRUPTED, EXPECTED_SV, EXPECTED_SV_DEFAULT, HESSIAN_MODELS,
-                     STRESSED_METHODS, checkpoint_path as _checkpoint_path, config)
-from .operators import (DAMPING_MODELS, assemble_hessian, cg_solver, damping_operator,
+from .config import ExactConfig
+from .observables import Observers
+from .params import (EXIT_INTERRUPTED, EXPECTED_SV, EXPECTED_SV_DEFAULT,
+                     checkpoint_path as _checkpoint_path)
+from .operators import (assemble_hessian, cg_solver, damping_operator,
                         require_rigid, to_dense)
 from .runs import Estimate, Run, read_data
 from .reduced import ReducedSampler, relative_change
@@ -76,58 +77,6 @@ DENSE_STRESSED_AUTO = 500
 # covariance was wrong by 55 to 80 % of its share there (docs/stressed.md), so the share
 # itself bounds the error.
 ESTIMATE_FACTOR = 2.0
-
-
-@config
-class ExactConfig:
-    """Parameters of an exact-sampling run; defaults are the paper's.
-
-    The fields, their order and defaults are those of the ``sample`` stage in
-    :data:`granmpi.params.SPEC` (``expected_sv``: all groups, the exact
-    'shells', the 'lowest' shell or 'none'; ``hessian_model`` 'stressed': K
-    with the prestress, Stokes only; ``petsc_options``: JSON text, recorded).
-    """
-
-    def check(self):
-        if self.model not in DAMPING_MODELS:
-            raise InputError(f"unknown model {self.model!r}: choose one of "
-                             f"{', '.join(DAMPING_MODELS)}")
-        if self.samples < 1:
-            raise InputError(f"--samples must be at least 1, got {self.samples}")
-        for name in ("B", "eta_s", "eta_n", "eta_t"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise InputError(f"--{name.replace('_', '-')} must be non-negative and "
-                                 f"finite, got {value!r}")
-        unknown = set(self.observe) - set(OBSERVABLES)
-        if unknown:
-            raise InputError(f"unknown observables {', '.join(sorted(unknown))}: choose from "
-                             f"{', '.join(OBSERVABLES)}")
-        if not 0 < self.rtol < 1:
-            raise InputError(f"--rtol must lie in (0, 1), got {self.rtol!r}")
-        if self.expected_sv not in EXPECTED_SV:
-            raise InputError(f"--expected-sv must be one of {', '.join(EXPECTED_SV)}, got "
-                             f"{self.expected_sv!r}")
-        if self.hessian_model not in HESSIAN_MODELS:
-            raise InputError(f"--hessian-model must be one of {', '.join(HESSIAN_MODELS)}, got "
-                             f"{self.hessian_model!r}")
-        if self.stressed_method not in STRESSED_METHODS:
-            raise InputError(f"--stressed-method must be one of {', '.join(STRESSED_METHODS)}, "
-                             f"got {self.stressed_method!r}")
-        if not 0 < self.reduced_tol < 1:
-            raise InputError(f"--reduced-tol must lie in (0, 1), got {self.reduced_tol!r}")
-        if self.reduced_modes != 0 and self.reduced_modes < 4:
-            raise InputError(f"--reduced-modes must be 0 or at least 4, got {self.reduced_modes}")
-        if not (math.isfinite(self.reduced_relax) and self.reduced_relax >= 0):
-            raise InputError(f"--reduced-relax must be non-negative and finite, got "
-                             f"{self.reduced_relax!r}")
-        if self.reduced_max_modes < 4:
-            raise InputError(f"--reduced-max-modes must be at least 4, got "
-                             f"{self.reduced_max_modes}")
-        if not 0 <= self.seed < 2**64:
-            raise InputError("--seed must lie in [0, 2**64)")
-        return self
-
 
 
 def checkpoint_path(path, model):

@@ -24,6 +24,7 @@ generation files are folded into it once (:func:`granmpi.stages.fold`; not with
 self-contained file.
 """
 
+import dataclasses
 import math
 import os
 import shlex
@@ -35,25 +36,21 @@ except ImportError:  # Python < 3.11: the same parser, from PyPI
     import tomli as tomllib
 
 from . import stages
+from .config import ExactConfig, MDConfig, PackConfig
+from .cost import cost_lines
 from .errors import InputError
-from .exact import ExactConfig
-from .md import MDConfig
-from .modes import ModesConfig
-from .packing import PackConfig
-from .cost import campaign_core_hours, md_samples, sample_core_seconds
-from .params import (EXIT_INTERRUPTED, NOISE_SEED_OFFSET, checkpoint_path,
-                     defaults_toml, job_defaults, job_toml, parse_job_tables,
-                     petsc_options_json, suggest)
+from .params import (DENSE_LIMIT, EXIT_INTERRUPTED, NOISE_SEED_OFFSET, checkpoint_path,
+                     config_from_job, defaults_toml, job_defaults, job_toml, parse_job_tables,
+                     suggest)
 
 __all__ = ["DEFAULTS", "load_job", "parse_job", "defaults_toml", "job_toml", "run_job",
-           "output_path", "render", "estimate_hours", "SCHEDULERS", "INTERRUPTED"]
+           "output_path", "render", "SCHEDULERS", "INTERRUPTED"]
 
 # section -> key -> (default, type, check, help), from granmpi.params.SPEC
 DEFAULTS = {section: {key: (p.toml_default, p.type, p.check, p.help)
                       for key, p in keys.items()}
             for section, keys in job_defaults().items()}
 INTERRUPTED = EXIT_INTERRUPTED
-DENSE_LIMIT = 30000  # dofs: the dense eigensolver's limit (granmpi.modes)
 
 
 def parse_job(data):
@@ -73,7 +70,7 @@ def _consistent(job):
         if md["models"] and needed and md[key] > md["steps"]:
             raise InputError(f"[md] {key} = {md[key]} exceeds [md] steps = {md['steps']}")
     p = job["packing"]
-    if p["from"] and p["box"] and not p["from"].endswith(".npy"):
+    if p["box"] and not p["from"].endswith(".npy"):
         raise InputError("[packing] box applies only to a .npy import")
     if p["from"].endswith(".npy") and not p["box"]:
         raise InputError("[packing] from = a .npy file needs [packing] box")
@@ -169,23 +166,9 @@ def _record_job(comm, path, job):
 
 def _configs(job):
     """The configs of the md and exact stages, less the model (and md's dynamics)."""
-    ph, ob, md, ex = job["physics"], job["observe"], job["md"], job["exact"]
-    common = dict(B=ph["B"], eta_s=ph["eta_s"], eta_n=ph["eta_n"], eta_t=ph["eta_t"],
-                  observe=tuple(ob["quantities"]), q_max=ob["q_max"],
-                  sv_shells=ob["sv_shells"], sv_per_bin=ob["sv_per_bin"],
-                  seed=job["job"]["seed"] + NOISE_SEED_OFFSET)  # not the packing's stream
-    md_config = dict(common, dt=md["dt"], steps=md["steps"], equil=md["equil"],
-                     sample_every=md["sample_every"], sv_every=md["sv_every"],
-                     psi_every=md["psi_every"], snapshot_every=md["snapshot_every"],
-                     hessian_model=md["hessian_model"],
-                     petsc_options=petsc_options_json(md["petsc_options"]))
-    exact_config = dict(common, samples=ex["samples"], expected_sv=ex["expected_sv"],
-                        snapshot=ex["snapshot"], hessian_model=ex["hessian_model"],
-                        stressed_method=ex["stressed_method"], reduced_tol=ex["reduced_tol"],
-                        reduced_modes=ex["reduced_modes"], reduced_relax=ex["reduced_relax"],
-                        reduced_max_modes=ex["reduced_max_modes"],
-                        petsc_options=petsc_options_json(ex["petsc_options"]))
-    return md_config, exact_config
+    seed = job["job"]["seed"] + NOISE_SEED_OFFSET  # not the packing's stream
+    return (config_from_job(MDConfig, job, seed=seed),
+            config_from_job(ExactConfig, job, seed=seed))
 
 
 def _stages(comm, job, logger, resume, force, folder, command):
@@ -213,23 +196,18 @@ def _stages(comm, job, logger, resume, force, folder, command):
             raise _Interrupted()
 
     if force or not exists:
-        if p["from"]:
-            config = PackConfig(source=p["from"], box=tuple(p["box"]), ftol=p["ftol"],
-                                min_contacts=p["min_contacts"])
-        else:
-            config = PackConfig(n=p["n"], phi=p["phi"], seed=j["seed"], ftol=p["ftol"],
-                                min_contacts=p["min_contacts"])
+        config = config_from_job(PackConfig, job, seed=j["seed"],
+                                 **(dict(n=None) if p["from"] else {}))
         logger.info("job: packing -> %s", path)
         stages.pack(comm, config, path, logger, force=True, command=command)
         _record_job(comm, path, job)
         resume = False
     need_modes, need_vectors, need_elastic = _needs(job)
     if need_modes and not (resume and done("modes")):
-        m = job["modes"]
-        config = ModesConfig(nev=m["nev"] or "all", method=m["method"], tol=m["tol"],
-                             store_vectors=need_vectors, elastic=need_elastic,
-                             hessian_model=m["hessian_model"],
-                             petsc_options=petsc_options_json(m["petsc_options"]))
+        from .modes import ModesConfig
+
+        config = config_from_job(ModesConfig, job, nev=job["modes"]["nev"] or "all",
+                                 store_vectors=need_vectors, elastic=need_elastic)
         logger.info("job: modes (%s)", "with vectors" if need_vectors else "eigenvalues only")
         stages.modes(comm, path, config, logger, force=True, command=command)
     md_config, exact_config = _configs(job)
@@ -240,7 +218,7 @@ def _stages(comm, job, logger, resume, force, folder, command):
             continue
         again = resume and has_checkpoint(model, kind)
         logger.info("job: md, %s model, %s dynamics", model, dynamics)
-        config = MDConfig(model=model, dynamics=dynamics, **md_config)
+        config = dataclasses.replace(md_config, model=model, dynamics=dynamics)
         finished(stages.md(comm, path, config, logger, resume=again, force=not again,
                            command=command))
     for model in job["exact"]["models"]:
@@ -248,7 +226,7 @@ def _stages(comm, job, logger, resume, force, folder, command):
             continue
         again = resume and has_checkpoint(model, "exact")
         logger.info("job: exact sampling, %s model", model)
-        config = ExactConfig(model=model, **exact_config)
+        config = dataclasses.replace(exact_config, model=model)
         finished(stages.sample(comm, path, config, logger, resume=again, force=not again,
                                command=command))
     if j["consolidate"]:  # once, at the end: one self-contained file
@@ -259,26 +237,6 @@ def _stages(comm, job, logger, resume, force, folder, command):
 # ---------------------------------------------------------------- campaigns
 
 SCHEDULERS = ("slurm", "pbs", "mpirun")
-
-
-def estimate_hours(job, ranks, with_md=True):
-    """Wall hours of one sample on ``ranks`` ranks (granmpi.cost; perfect scaling assumed)."""
-    return sum(sample_core_seconds(job, with_md).values()) / 3600.0 / max(ranks, 1)
-
-
-def _cost_lines(job, samples, first, ranks, hours):
-    """The ``Cost:`` lines of a campaign script's header."""
-    runs_md = md_samples(job, samples, first)
-    total = sum(campaign_core_hours(job, samples, first).values())
-    lines = [f"about {estimate_hours(job, ranks, False):.2g} h per sample on {ranks} ranks"]
-    if runs_md:
-        which = "every seed" if runs_md == samples else f"{runs_md} of the seeds"
-        lines[0] += (f" without md, {estimate_hours(job, ranks, True):.2g} h with md "
-                     f"({which});")
-    lines.append(f"{total:.3g} core-hours in all (granmpi/cost.py: measured costs, perfect "
-                 "scaling assumed;")
-    lines.append(f"docs/campaign-cost.md); {hours:g} h requested.")
-    return "\n#           ".join(lines)
 
 
 _HEADER = """#!/bin/bash
@@ -348,7 +306,7 @@ def render(job_path, job, scheduler, samples, ranks, hours, out, first_seed=0,
     minutes = int(math.ceil(hours * 60))
     fields = dict(samples=samples, job_name=os.path.basename(job_path), first=first_seed,
                   last=first_seed + samples - 1, last_index=samples - 1, ranks=ranks,
-                  cost=_cost_lines(job, samples, first_seed, ranks, hours),
+                  cost=cost_lines(job, samples, first_seed, ranks, hours),
                   output=job["job"]["output"].format(n=job["packing"]["n"], seed="SEED"),
                   launch=_LAUNCH[scheduler].format(out=out),
                   hhmmss=f"{minutes // 60:02d}:{minutes % 60:02d}:00", job=job_path,

@@ -50,10 +50,11 @@ from .dynamics import Integrator, largest_eigenvalue, limit_from_spectrum
 from .errors import InputError
 from .io import (atomic_h5, check_checkpoint, check_group_free, check_same_config, h5_open,
                  read_modes_for, read_modes_hessian, read_packing, snapshot_attrs, write_group)
+from .config import MDConfig
 from .params import (DYNAMICS, EXIT_INTERRUPTED, HESSIAN_MODELS, HESSIANS, checkpoint_path,
-                     config, snapshot_path)
+                     snapshot_path)
 from .observables import OBSERVABLES, Observers
-from .operators import (DAMPING_MODELS, assemble_hessian, contact_hessian, damping_operator,
+from .operators import (assemble_hessian, contact_hessian, damping_operator,
                         require_rigid)
 from .runs import Run, put_rows, read_data
 from .theory import relaxation_time
@@ -68,58 +69,6 @@ INACCURATE_OMEGA_DT = 0.5  # warn above this omega_max dt
 # contacts (2.0 to 2.7 times faster per product than the assembled matrix,
 # docs/benchmarks/md.md); "assembled" the aij matrix of operators.assemble_hessian.
 # DYNAMICS: "nonlinear" is eq. 1 itself (granmpi.nonlinear).
-
-
-@config
-class MDConfig:
-    """Parameters of a run; defaults are the paper's (units sigma, m, k).
-
-    The fields, their order and defaults are those of the ``md`` stage in
-    :data:`granmpi.params.SPEC` (``remove_mean_force`` None: remove the net
-    random force where the translations are undamped; ``petsc_options``: the
-    run's PETSc options as JSON text, recorded in its results).
-    """
-
-    def check(self):
-        if self.model not in DAMPING_MODELS:
-            raise InputError(f"unknown model {self.model!r}: choose one of "
-                             f"{', '.join(DAMPING_MODELS)}")
-        if self.hessian not in HESSIANS:
-            raise InputError(f"unknown --hessian {self.hessian!r}: choose one of "
-                             f"{', '.join(HESSIANS)}")
-        for name, allowed in (("hessian_model", HESSIAN_MODELS), ("dynamics", DYNAMICS)):
-            if getattr(self, name) not in allowed:
-                raise InputError(f"unknown --{name.replace('_', '-')} {getattr(self, name)!r}: "
-                                 f"choose one of {', '.join(allowed)}")
-        for name in ("dt", "q_max"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise InputError(f"--{name.replace('_', '-')} must be positive and finite, "
-                                 f"got {value!r}")
-        for name in ("B", "eta_s", "eta_n", "eta_t", "open_threshold"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise InputError(f"--{name.replace('_', '-')} must be non-negative and "
-                                 f"finite, got {value!r}")
-        if self.steps < 1 or self.equil < -1 or self.seed < 0 or self.seed >= 2**64:
-            raise InputError("--steps must be at least 1, --equil -1 (auto) or more, "
-                             "--seed in [0, 2**64)")
-        unknown = set(self.observe) - set(OBSERVABLES)
-        if unknown:
-            raise InputError(f"unknown observables {', '.join(sorted(unknown))}: choose from "
-                             f"{', '.join(OBSERVABLES)}")
-        for name, needed in (("sample_every", True), ("sv_every", "sv" in self.observe),
-                             ("psi_every", "psi" in self.observe)):
-            value = getattr(self, name)
-            if value < 1 or (needed and value > self.steps):
-                raise InputError(f"--{name.replace('_', '-')} must lie in [1, --steps = "
-                                 f"{self.steps}], got {value}")
-        if self.snapshot_every < 0:
-            raise InputError("--snapshot-every must be 0 (none) or positive")
-        if self.model == "stokes" and self.eta_s == 0 or self.model == "normal" and \
-                self.eta_n == 0 or self.model == "tangential" and self.eta_t == 0:
-            raise InputError(f"the {self.model} model needs a positive damping coefficient")
-        return self
 
 
 def _slowest_time(comm, config, packing, eigenvalues, vectors, damping, H, logger):

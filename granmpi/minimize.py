@@ -19,11 +19,12 @@ from .decomposition import Halo, wrap
 from .errors import ConvergenceError
 from .log import Estimate, Progress
 from .parallel import exact_sum, global_max
+from .params import default
 import time
 
 __all__ = ["FireParameters", "FireResult", "fire", "LocalForces", "expected_iterations"]
 
-# FIRE iterations from random positions to ftol 1e-13 grow about as N^(1/3): measured
+# FIRE iterations from random positions to the default ftol (1e-13) grow about as N^(1/3): measured
 # 4000 to 6461 at N = 8000, 8273 at 64000 (docs/benchmarks/packing.md), 19934 at 512000
 # (packing-512000.md); 250 N^(1/3) gives 5000, 10000 and 20000
 ITERATIONS_PER_CUBE_ROOT = 250.0
@@ -151,7 +152,7 @@ class LocalForces:
         return self.pairs.forces(self.local_displacements(u), self.sigma, self.k)
 
 
-def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=1_000_000,
+def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=default("max_iter"),
          params=FireParameters(), logger=None, expected=None):
     """Minimise the energy until the largest force on any particle is below ``ftol``.
 
@@ -174,10 +175,11 @@ def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=1_000_000
     progress = Progress(logger, "FIRE iteration") if logger else None
     estimate = None
     if logger and expected:
-        other = f"; this ftol is {ftol:g}" if ftol != 1e-13 else ""
+        measured = default("ftol")  # the ftol of the measured iteration counts
+        other = f"; this ftol is {ftol:g}" if ftol != measured else ""
         estimate = Estimate(comm, logger, "FIRE", "iterations",
                             f"an estimate: {ITERATIONS_PER_CUBE_ROOT:g} N^(1/3), measured at "
-                            f"ftol 1e-13{other}; a later one costs about {LATER_FRACTION:g} "
+                            f"ftol {measured:g}{other}; a later one costs about {LATER_FRACTION:g} "
                             "of these")
     terms_buffer = np.empty((len(u), 3))
 

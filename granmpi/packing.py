@@ -21,7 +21,8 @@ from .decomposition import Halo, max_ranks, ownership_range, reorder, sfc_order,
 from .errors import InputError
 from .minimize import FireParameters, expected_iterations, fire
 from .parallel import allreduce_sum_int, exact_sum, exscan_int, global_max
-from .params import config
+from .config import PackConfig
+from .params import check_fields, default
 from .structure import q6_global
 
 __all__ = ["Packing", "PackConfig", "make_packing", "prepare_packing", "box_for",
@@ -30,23 +31,6 @@ __all__ = ["Packing", "PackConfig", "make_packing", "prepare_packing", "box_for"
 # Overlaps deeper than this fraction of the diameter make the harmonic
 # contact model meaningless; imported configurations with them are refused.
 MAX_IMPORT_OVERLAP = 0.5
-
-
-@config
-class PackConfig:
-    """How to make (``n``, ``phi``, ``seed``) or import (``source``, ``box``, ``relax``) a
-    packing, and the contact model; fields and defaults from :data:`granmpi.params.SPEC`."""
-
-    def check(self):
-        if self.source:
-            if self.n is not None:
-                raise InputError("-n and --from exclude each other: an import brings its own N")
-        else:
-            if self.n is None:
-                raise InputError("give -n N (the number of spheres) or --from FILE")
-            if self.box or self.relax:
-                raise InputError("--box and --relax apply only to --from imports")
-        return self
 
 
 @dataclass
@@ -72,20 +56,11 @@ def box_for(n, phi, diameter):
     return (n * math.pi * diameter**3 / (6.0 * phi)) ** (1.0 / 3.0)
 
 
-def _positive_finite(name, value):
-    if not (isinstance(value, (int, float, np.floating, np.integer)) and math.isfinite(value) and value > 0):
-        raise InputError(f"{name} must be a positive finite number, got {value!r}")
-
-
 def validate_common(ftol, min_contacts, diameter, spring_constant, mass, max_iter):
-    """Checks shared by made and imported packings; raises InputError."""
-    for name, value in (("--ftol", ftol), ("--diameter", diameter),
-                        ("--spring-constant", spring_constant), ("--mass", mass)):
-        _positive_finite(name, value)
-    if not isinstance(min_contacts, (int, np.integer)) or min_contacts < 0:
-        raise InputError(f"--min-contacts must be a non-negative integer, got {min_contacts!r}")
-    if not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
-        raise InputError(f"--max-iter must be a positive integer, got {max_iter!r}")
+    """Checks shared by made and imported packings (the spec's, as for a PackConfig);
+    raises InputError."""
+    check_fields("pack", dict(ftol=ftol, min_contacts=min_contacts, diameter=diameter,
+                              spring_constant=spring_constant, mass=mass, max_iter=max_iter))
 
 
 def _check_box(comm, n, box, diameter, skin):
@@ -116,16 +91,14 @@ def random_start(comm, n, box, seed, diameter=1.0):
     return np.arange(lo, hi), x_all[order[lo:hi]].copy()
 
 
-def make_packing(comm, n, phi, seed, ftol=1e-13, min_contacts=4, diameter=1.0,
-                 spring_constant=1.0, mass=1.0, max_iter=1_000_000, logger=None,
+def make_packing(comm, n, phi, seed, ftol=default("ftol"), min_contacts=default("min_contacts"),
+                 diameter=default("diameter"), spring_constant=default("spring_constant"),
+                 mass=default("mass"), max_iter=default("max_iter"), logger=None,
                  fire_params=FireParameters()):
     """Make a jammed packing from uniformly random positions (collective)."""
-    if not isinstance(n, (int, np.integer)) or n < 2:
-        raise InputError(f"-n must be an integer of at least 2, got {n!r}")
-    if not (isinstance(phi, (int, float)) and math.isfinite(phi) and 0 < phi < 1):
-        raise InputError(f"--phi must lie strictly between 0 and 1, got {phi!r}")
-    if not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise InputError(f"--seed must be a non-negative integer, got {seed!r}")
+    if n is None:
+        raise InputError("give -n N (the number of spheres)")
+    check_fields("pack", dict(n=n, phi=phi, seed=seed))
     validate_common(ftol, min_contacts, diameter, spring_constant, mass, max_iter)
     box = np.full(3, box_for(n, phi, diameter))
     _check_box(comm, n, box, diameter, fire_params.skin)
@@ -137,9 +110,10 @@ def make_packing(comm, n, phi, seed, ftol=1e-13, min_contacts=4, diameter=1.0,
     return packing
 
 
-def prepare_packing(comm, positions, box, relax=False, ftol=1e-13, min_contacts=4,
-                    diameter=1.0, spring_constant=1.0, mass=1.0, max_iter=1_000_000,
-                    logger=None, fire_params=FireParameters()):
+def prepare_packing(comm, positions, box, relax=False, ftol=default("ftol"),
+                    min_contacts=default("min_contacts"), diameter=default("diameter"),
+                    spring_constant=default("spring_constant"), mass=default("mass"),
+                    max_iter=default("max_iter"), logger=None, fire_params=FireParameters()):
     """Turn imported positions (the same full array on every rank) into a packing."""
     validate_common(ftol, min_contacts, diameter, spring_constant, mass, max_iter)
     positions = np.asarray(positions, dtype=np.float64)

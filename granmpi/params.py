@@ -21,6 +21,7 @@ import dataclasses
 import difflib
 import json
 import math
+import numbers
 import os
 import sys
 
@@ -28,8 +29,9 @@ from .errors import InputError
 
 __all__ = ["ETA", "MODELS", "OBSERVABLES", "MODE_METHODS", "HESSIANS", "HESSIAN_MODELS",
            "DYNAMICS", "EXPECTED_SV", "EXPECTED_SV_DEFAULT", "EXIT_OK", "EXIT_INPUT",
-           "EXIT_INTERRUPTED", "Param", "SPEC", "SECTIONS", "config", "add_options",
-           "config_from_args", "job_defaults", "parse_job_tables", "defaults_toml", "job_toml",
+           "EXIT_INTERRUPTED", "Param", "SPEC", "SECTIONS", "config", "default", "check_value",
+           "check_fields",
+           "add_options", "config_from_args", "config_from_job", "job_defaults", "parse_job_tables", "defaults_toml", "job_toml",
            "toml_value", "docs_table", "checkpoint_path", "snapshot_path", "petsc_options_json",
            "suggest"]
 
@@ -40,6 +42,11 @@ MODELS = ("stokes", "normal", "mixed", "tangential")  # damping models
 OBSERVABLES = ("modes", "energy", "sv", "psi")
 MODE_METHODS = ("auto", "chebyshev", "sinvert", "sinvert-checked", "sinvert-cg", "sinvert-block",
                 "lobpcg-amg", "lobpcg", "davidson", "dense")
+# the lines of --method auto (granmpi.modes.default_method; measured in docs/benchmarks): dense
+# up to DENSE_AUTO dofs, chebyshev for nev <= 3N / CHEBYSHEV_AUTO_DOFS, sinvert-checked up
+# to BLOCK_AUTO dofs, sinvert up to SINVERT_AUTO, then sinvert-cg
+DENSE_AUTO, CHEBYSHEV_AUTO_DOFS, BLOCK_AUTO, SINVERT_AUTO = 3000, 600, 200_000, 600_000
+DENSE_LIMIT = 30000  # dofs: the dense eigensolver's limit (granmpi.operators.to_dense)
 # "contacts": products with H straight from the contacts (matrix-free); "assembled": PETSc aij
 HESSIANS = ("contacts", "assembled")
 # the paper's unstressed H (d phi/dr = 0), or the full Hessian with the prestress term
@@ -79,8 +86,10 @@ class Param:
     config dataclass has it); ``flag``: the option ('' derives ``--name-with-
     dashes``; no leading dash: a positional; None: not on the command line);
     ``toml``: 'section.key' in job files (None: not there); ``job_default``: a
-    job file's default where it differs from the command line's; ``check``:
-    (predicate, what it means) for job files; ``cli``: extra argparse arguments.
+    job file's default where it differs from the command line's; ``choices``
+    and ``check`` (predicate, what it means): what a value may be, checked
+    (:func:`check_value`) wherever a config is made and in job files;
+    ``cli``: extra argparse arguments.
     """
 
     name: str
@@ -126,7 +135,7 @@ SPEC = (
     Param("n", int, None, "number of spheres before rattler removal", ("pack",), flag="-n",
           toml="packing.n", job_default=2000, check=(lambda v: v >= 2, "at least 2")),
     Param("phi", float, 0.74, "volume fraction", ("pack",), toml="packing.phi", check=_UNIT),
-    Param("seed", int, 0, "random seed of the positions", ("pack",)),
+    Param("seed", int, 0, "random seed of the positions", ("pack",), check=_NONNEG),
     Param("source", str, "",
           "import positions from an extended XYZ (.xyz, .extxyz), a LAMMPS data file (.data, "
           ".lmp, data.*) or a .npy array (with box) instead", ("pack",), flag="--from",
@@ -138,10 +147,10 @@ SPEC = (
     Param("min_contacts", int, 4, "rattler threshold: particles with fewer contacts are "
           "removed", ("pack",), toml="packing.min_contacts", check=_NONNEG),
     Param("max_iter", int, 1_000_000, "most FIRE iterations per minimisation", ("pack",),
-          shown="1e6"),
-    Param("diameter", float, 1.0, "sphere diameter sigma", ("pack",)),
-    Param("mass", float, 1.0, "sphere mass m", ("pack",)),
-    Param("spring_constant", float, 1.0, "contact stiffness k", ("pack",)),
+          check=_POS, shown="1e6"),
+    Param("diameter", float, 1.0, "sphere diameter sigma", ("pack",), check=_POS),
+    Param("mass", float, 1.0, "sphere mass m", ("pack",), check=_POS),
+    Param("spring_constant", float, 1.0, "contact stiffness k", ("pack",), check=_POS),
     Param("relax", bool, False, "minimise an imported configuration before removing "
           "rattlers", ("pack",)),
     Param("output", str, None, "output HDF5 file", ("pack",), flag="-o", field=False,
@@ -151,15 +160,15 @@ SPEC = (
     Param("file", str, None, f"{_FILE_HELP} (updated in place, atomically)", ("modes",),
           flag="file", field=False),
     Param("nev", int, 20, "lowest non-zero modes to compute (when needed); `0`: every mode "
-          "(dense LAPACK, 3N <= 30000), for Fig. 1", ("modes",), toml="modes.nev",
+          f"(dense LAPACK, 3N <= {DENSE_LIMIT}), for Fig. 1", ("modes",), toml="modes.nev",
           job_default=30, check=_NONNEG,
           cli=dict(help="number of eigenpairs, or 'all' with --method dense (default 20)")),
-    Param("method", str, "auto", "eigensolver; auto: dense for 3N <= 3000, then chebyshev "
-          "(granmpi's block Krylov-Schur on a Chebyshev filter of H, products only) for nev <= "
-          "3N / 600, else up to 3N = 200000 "
+    Param("method", str, "auto", f"eigensolver; auto: dense for 3N <= {DENSE_AUTO}, then "
+          "chebyshev (granmpi's block Krylov-Schur on a Chebyshev filter of H, products only) "
+          f"for nev <= 3N / {CHEBYSHEV_AUTO_DOFS}, else up to 3N = {BLOCK_AUTO} "
           "sinvert-checked (the same block Krylov-Schur on (H - sigma I)^-1, then a check for "
           "missed copies of degenerate eigenvalues that falls back to sinvert-block), sinvert "
-          "up to 600000, then sinvert-cg", ("modes",),
+          f"up to {SINVERT_AUTO}, then sinvert-cg", ("modes",),
           toml="modes.method", choices=MODE_METHODS),
     Param("tol", float, None, "relative tolerance: for chebyshev, sinvert-block, lobpcg-amg "
           "and sinvert-checked the largest ||H e - lambda e|| / lambda, for the other SLEPc "
@@ -210,7 +219,7 @@ SPEC = (
           toml="physics.eta_n", check=_NONNEG),
     Param("eta_t", float, ETA, "tangential contact damping, sqrt(m k) (tangential model)",
           _DYN, toml="physics.eta_t", check=_NONNEG),
-    Param("seed", int, 0, "noise seed", _DYN),
+    Param("seed", int, 0, "noise seed", _DYN, check=(lambda v: 0 <= v < 2**64, "in [0, 2**64)")),
     Param("sample_every", int, 10, "steps between samples of K_l and energies", ("md",),
           toml="md.sample_every", check=_POS),
     Param("sv_every", int, 500, "steps between S_v samples (one costs about 100 products "
@@ -231,7 +240,7 @@ SPEC = (
     Param("snapshots", str, None, "snapshot file", ("md",), field=False,
           shown="FILE-stem.<model>-md.snapshots.h5"),
     Param("open_threshold", float, 1e-3, "warn above this fraction of opened contacts",
-          ("md",)),
+          ("md",), check=_NONNEG),
     Param("remove_mean_force", object, None, "keep the net random force in the "
           "normal/tangential models (the centre of mass then random-walks); default: remove "
           "it each step", ("md",), flag="--raw-noise",
@@ -248,7 +257,7 @@ SPEC = (
     Param("dynamics", str, "linear", "the linearised equation or the full equation of motion "
           "(eq. 1: contacts open and form; results in /results/<model>/nonlinear)", ("md",),
           choices=DYNAMICS),
-    Param("rtol", float, 1e-10, "CG tolerance", ("sample",)),
+    Param("rtol", float, 1e-10, "CG tolerance", ("sample",), check=_UNIT),
     Param("expected_sv", str, EXPECTED_SV_DEFAULT, "exact S_v for every group, the shells "
           "only, the lowest shell (`\"lowest\"`: what the low-q collapse check needs, 18 CG "
           "solves), or none", ("sample",), toml="exact.expected_sv", choices=EXPECTED_SV),
@@ -321,16 +330,102 @@ def petsc_options_json(options):
     return json.dumps({k: options[k] for k in sorted(options)}, sort_keys=True)
 
 
+def default(name, stage=None):
+    """The spec's default of the parameter ``name`` (of ``stage``, where the name is shared):
+    the single source of the library's default arguments."""
+    found = {repr(p.default): p.default for p in SPEC
+             if p.name == name and (stage is None or stage in p.stages)}
+    if len(found) != 1:
+        raise KeyError(f"{name!r}{f' of {stage}' if stage else ''}: {len(found)} defaults in SPEC")
+    return next(iter(found.values()))
+
+
+def where(p):
+    """How a message names ``p`` outside job files: its option (or its name)."""
+    if p.flag is None:
+        return p.name
+    return p.option
+
+
+_TYPE_NAME = {int: "int", float: "float", str: "str", bool: "bool", tuple: "a sequence",
+              dict: "JSON text of a table", object: "None or a bool"}
+
+
+def _field_typed(p, value):
+    """Whether ``value`` has the type of the config field ``p`` (numbers of any numeric type;
+    None where the default is None; ``nev`` also 'all')."""
+    if value is None and p.default is None or p.name == "nev" and value == "all":
+        return True
+    real = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if p.type is float:
+        return real
+    if p.type is int:
+        return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+    if p.type is tuple:
+        return isinstance(value, (tuple, list)) and (p.choices is not None or all(
+            isinstance(v, numbers.Real) and not isinstance(v, bool) for v in value))
+    if p.type is dict:
+        try:
+            return isinstance(value, str) and isinstance(json.loads(value), dict)
+        except ValueError:
+            return False
+    if p.type is object:
+        return isinstance(value, bool)
+    return isinstance(value, p.type)
+
+
+def check_value(p, value, name):
+    """Raise an InputError naming ``name`` unless ``value`` is finite (numbers), one of
+    ``p.choices`` and within ``p.check``: the checks of a value wherever it comes from (a
+    config made by the command line, a job file or a library call)."""
+    if value is None:
+        return
+    items = value if isinstance(value, (list, tuple)) else [value]
+    for item in items:
+        if isinstance(item, float) and not math.isfinite(item):
+            raise InputError(f"{name} must be finite, got {value!r}")
+    if p.choices:
+        for item in items:
+            if item not in p.choices:
+                raise InputError(f"{name}: unknown {item!r}{suggest(item, p.choices)}; choose "
+                                 f"from {', '.join(p.choices)}")
+        if isinstance(value, (list, tuple)) and len(set(value)) != len(value):
+            raise InputError(f"{name} lists an entry twice: {list(value)}")
+    if p.check is not None and not (p.name == "nev" and value == "all") \
+            and not p.check[0](value):
+        raise InputError(f"{name} = {value!r} is out of range (must be {p.check[1]}: "
+                         f"{p.help})")
+
+
+def _check_field(p, value):
+    if not _field_typed(p, value):
+        raise InputError(f"{where(p)} must be {_TYPE_NAME.get(p.type, p.type.__name__)}, got "
+                         f"{type(value).__name__} {value!r}")
+    check_value(p, value, where(p))
+
+
+def check_fields(stage, values):
+    """Check ``values`` (name -> value) as the fields of ``stage``'s config are checked: for
+    library functions that take a config's fields as arguments."""
+    fields = {p.name: p for p in _fields(stage)}
+    for name, value in values.items():
+        _check_field(fields[name], value)
+
+
 def config(cls):
     """Give the class ``cls`` (named in STAGE_OF) its stage's fields; a frozen dataclass.
 
-    The class body holds only methods (``check``); the fields, their order and
-    defaults come from :data:`SPEC`. ``petsc_options`` is held as its canonical
-    JSON text (:func:`petsc_options_json`) and left out of ``as_json``, the
-    identity a checkpoint must match.
+    The class body holds only methods (``check``, for consistency between
+    fields); the fields, their order, defaults and checks come from
+    :data:`SPEC`: every field is checked (:func:`check_value`) when a config is
+    made, by the command line, a job or a library call, and an InputError
+    names its option. ``petsc_options`` is held as its canonical JSON text
+    (:func:`petsc_options_json`) and left out of ``as_json``, the identity a
+    checkpoint must match.
     """
     annotations, stage = {}, STAGE_OF[cls.__name__]
-    for p in _fields(stage):
+    fields = _fields(stage)
+    for p in fields:
         annotations[p.name] = p.type
         default = p.default
         if p.type is dict:
@@ -338,10 +433,15 @@ def config(cls):
         setattr(cls, p.name, default)
     cls.__annotations__ = annotations
 
+    def __post_init__(self):
+        for p in fields:
+            _check_field(p, getattr(self, p.name))
+
     def as_json(self):
         return json.dumps({k: v for k, v in dataclasses.asdict(self).items()
                            if k != "petsc_options"}, sort_keys=True)
 
+    cls.__post_init__ = __post_init__
     if "as_json" not in cls.__dict__:
         cls.as_json = as_json
     return dataclasses.dataclass(frozen=True)(cls)
@@ -414,6 +514,25 @@ def config_from_args(cls, args, **override):
     return cls(**values)
 
 
+def config_from_job(cls, job, **override):
+    """The config ``cls`` of a stage from a parsed job (:func:`parse_job_tables`): every
+    field with a job key takes the key's value (lists become tuples, PETSc tables their
+    JSON text), the others their default or ``override``."""
+    values = {}
+    for p in _fields(STAGE_OF[cls.__name__]):
+        if not p.toml:
+            continue
+        section, key = p.toml.split(".")
+        value = job[section][key]
+        if p.type is tuple:
+            value = tuple(value)
+        elif p.type is dict:
+            value = petsc_options_json(value)
+        values[p.name] = value
+    values.update(override)
+    return cls(**values)
+
+
 # ---------------------------------------------------------------- job files
 
 def suggest(word, options):
@@ -439,6 +558,7 @@ _KIND = {int: "int", float: "float", str: "str", bool: "bool", list: "list", tup
 
 
 def _typed(where, value, p):
+    """A TOML value as the key's type (an int for a float key becomes a float)."""
     kind = list if p.type in (list, tuple) else p.type
     if kind is float and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
@@ -449,21 +569,9 @@ def _typed(where, value, p):
                                      or kind is int and isinstance(value, bool)):
         raise InputError(f"{where} must be {kind.__name__}, got {type(value).__name__} "
                          f"{value!r}")
-    if kind is float and not math.isfinite(value):
-        raise InputError(f"{where} must be finite, got {value!r}")
     if kind is list and p.name == "box":
         value = [_typed(where, v, Param("box", float, 0.0, "")) for v in value]
     return value
-
-
-def _chosen(where, value, p):
-    items = value if isinstance(value, list) else [value]
-    for item in items:
-        if item not in p.choices:
-            raise InputError(f"{where}: unknown {item!r}{suggest(item, p.choices)}; choose "
-                             f"from {', '.join(p.choices)}")
-    if isinstance(value, list) and len(set(value)) != len(value):
-        raise InputError(f"{where} lists an entry twice: {value}")
 
 
 def _petsc_table(where, table):
@@ -502,13 +610,10 @@ def parse_job_tables(data):
                 job[section][key] = None
                 continue
             value = _typed(where, value, p)
-            if p.choices:
-                _chosen(where, value, p)
             if p.type is dict:
                 value = _petsc_table(where, value)
-            if p.check is not None and not p.check[0](value):
-                raise InputError(f"{where} = {value!r} is out of range (must be "
-                                 f"{p.check[1]}: {p.help})")
+            else:
+                check_value(p, value, where)
             job[section][key] = value
     return job
 

@@ -24,8 +24,11 @@ import time
 from contextlib import contextmanager
 
 from .errors import ConvergenceError, InputError
+from .params import default
 
 __all__ = ["pack", "modes", "md", "sample", "consolidate", "fold", "petsc_options"]
+
+_CHECKPOINT_EVERY = default("checkpoint_every")  # seconds, the command line's default
 
 
 def _petsc_value(value):
@@ -172,7 +175,7 @@ def _positive_interval(checkpoint_every):
 
 
 def md(comm, path, config, logger, resume=False, force=False, checkpoint=None,
-       snapshots=None, checkpoint_every=600.0, command=None, stop_at=None):
+       snapshots=None, checkpoint_every=_CHECKPOINT_EVERY, command=None, stop_at=None):
     """Run (or resume) md on ``path`` (``config.dynamics`` linear or nonlinear).
 
     Returns the results, or None when a signal stopped it after its checkpoint.
@@ -194,7 +197,7 @@ def md(comm, path, config, logger, resume=False, force=False, checkpoint=None,
 
 
 def sample(comm, path, config, logger, resume=False, force=False, checkpoint=None,
-           checkpoint_every=600.0, command=None, stop_at=None):
+           checkpoint_every=_CHECKPOINT_EVERY, command=None, stop_at=None):
     """Exact steady-state sampling on ``path``; the results, or None if stopped by a signal."""
     from .exact import run_exact
 

@@ -27,11 +27,13 @@ import math
 import numpy as np
 
 from .errors import InputError
-from .params import ETA
+from .params import ETA, default
 
 __all__ = ["mode_damping", "kinetic_energy", "kinetic_energy_felt", "relaxation_time",
            "sv_stokes", "sv_low_q",
            "dpdvv_step_matrices", "dpdvv_covariance", "dpdvv_kinetic_energy"]
+
+_B = default("B")  # the paper's noise strength, the spec's default
 
 
 def mode_damping(model, eigenvalues, eta_s=ETA, eta_n=ETA, spring_constant=1.0):
@@ -46,12 +48,12 @@ def mode_damping(model, eigenvalues, eta_s=ETA, eta_n=ETA, spring_constant=1.0):
     raise InputError(f"no per-mode damping for the {model!r} model: Gamma does not commute with H")
 
 
-def kinetic_energy(model, eigenvalues, B=1e-4, eta_s=ETA, eta_n=ETA, spring_constant=1.0):
+def kinetic_energy(model, eigenvalues, B=_B, eta_s=ETA, eta_n=ETA, spring_constant=1.0):
     """The stationary K_l = B / (2 gamma_l) of each mode (continuous time)."""
     return B / (2.0 * mode_damping(model, eigenvalues, eta_s, eta_n, spring_constant))
 
 
-def kinetic_energy_felt(gammas, B=1e-4):
+def kinetic_energy_felt(gammas, B=_B):
     """K_l = B / (2 gamma_l) with gamma_l = e_l^T Gamma e_l, the damping mode l feels.
 
     Exact when Gamma commutes with the operator of the dynamics (gamma_l is then its
@@ -75,12 +77,12 @@ def relaxation_time(eigenvalues, gammas, mass=1.0):
         return np.where(rate > 0, 0.5 / rate, math.inf)
 
 
-def sv_stokes(B=1e-4, mass=1.0, eta_s=ETA):
+def sv_stokes(B=_B, mass=1.0, eta_s=ETA):
     """S_v(q) of the Stokes model: flat, 3 B / (m eta_s)."""
     return 3.0 * B / (mass * eta_s)
 
 
-def sv_low_q(q, c_L, c_T, B=1e-4, mass=1.0, eta_n=ETA, spring_constant=1.0):
+def sv_low_q(q, c_L, c_T, B=_B, mass=1.0, eta_n=ETA, spring_constant=1.0):
     """The paper's low-q S_v(q) of the normal model: B k / (m^2 eta_n q^2) (1/c_L^2 + 2/c_T^2)."""
     q = np.asarray(q, dtype=np.float64)
     return (B * spring_constant / (mass**2 * eta_n * q * q)
