@@ -13,8 +13,8 @@ import shlex
 import sys
 
 from . import __version__
-from .params import (EXIT_INPUT, EXIT_INTERRUPTED, EXIT_OK, add_options, config_from_args,
-                     petsc_options_json)
+from .params import (EXIT_INPUT, EXIT_INTERRUPTED, EXIT_OK, add_options, check_value,
+                     config_from_args, job_defaults, petsc_options_json)
 
 __all__ = ["main", "build_parser"]
 
@@ -40,7 +40,7 @@ def _add_pack(sub):
 
 
 def _run_pack(args, comm, logger):
-    from .packing import PackConfig
+    from .config import PackConfig
     from .stages import pack
 
     pack(comm, config_from_args(PackConfig, args), args.output, logger, force=args.force,
@@ -86,7 +86,7 @@ def _damping(args):
 
 
 def _run_md(args, comm, logger):
-    from .md import MDConfig
+    from .config import MDConfig
     from .stages import md
 
     config = config_from_args(MDConfig, args, petsc_options=args.petsc_options,
@@ -108,7 +108,7 @@ def _add_sample(sub):
 
 
 def _run_sample(args, comm, logger):
-    from .exact import ExactConfig
+    from .config import ExactConfig
     from .stages import sample
 
     config = config_from_args(ExactConfig, args, petsc_options=args.petsc_options,
@@ -151,9 +151,8 @@ def _run_run(args, comm, logger):
     if not args.job:
         raise InputError("give a job file (or --print-defaults)")
     job = load_job(args.job)
-    if args.seed is not None:
-        if args.seed < 0:
-            raise InputError(f"--seed must be non-negative, got {args.seed}")
+    if args.seed is not None:  # checked as [job] seed is
+        check_value(job_defaults()["job"]["seed"], args.seed, "--seed")
         job["job"]["seed"] = args.seed
     if not args.consolidate:
         job["job"]["consolidate"] = False

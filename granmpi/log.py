@@ -1,13 +1,31 @@
-"""One rank-aware logger (INFO on rank 0, WARNING and above on the others), progress lines
-and up-front estimates of a stage's wall time from its work count."""
+"""One rank-aware logger, progress lines and up-front estimates of a stage's wall time from
+its work count.
+
+Rank 0 prints INFO and above. A warning is taken to be computed from global
+values (the same on every rank: an opened-contact fraction, a stability
+limit), so the other ranks do not print it again: they print errors, and the
+warnings marked rank-local (``extra=RANK_LOCAL``: a problem of this rank's
+own data), whose line names the rank (``[r] ``, on more than one rank). Every
+rank still records its warnings (:class:`WarningRecorder`).
+"""
 
 import logging
 import sys
 import time
 
-__all__ = ["get_logger", "Progress", "Estimate", "WarningRecorder", "LONG_SECONDS"]
+__all__ = ["get_logger", "Progress", "Estimate", "WarningRecorder", "LONG_SECONDS", "RANK_LOCAL"]
 
 LONG_SECONDS = 30.0  # an estimate above this is logged as a long stage
+RANK_LOCAL = {"rank_local": True}  # logger.warning(..., extra=RANK_LOCAL): this rank's problem
+
+
+def _printed_here(rank):
+    """The stderr filter of rank ``rank``: rank 0 prints what its level lets through, the
+    others errors and rank-local warnings only (a global warning is rank 0's to print)."""
+    def keep(record):
+        return rank == 0 or record.levelno >= logging.ERROR or getattr(record, "rank_local",
+                                                                       False)
+    return keep
 
 
 class _StderrHandler(logging.StreamHandler):
@@ -33,6 +51,7 @@ def get_logger(comm, name="granmpi"):
         rank = comm.Get_rank()
         prefix = "" if comm.Get_size() == 1 else f"[{rank}] "
         handler.setFormatter(logging.Formatter(f"{prefix}%(message)s"))
+        handler.addFilter(_printed_here(rank))
         logger.addHandler(handler)
         logger.propagate = False
         logger._granmpi_configured = True

@@ -39,6 +39,7 @@ order (the garbage collector does not). :class:`Damping` is a context
 manager; :func:`destroying` turns any objects into one.
 """
 
+import functools
 import math
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -424,9 +425,34 @@ def translation_nullspace(mat):
 class Destroyable:
     """Objects that own PETSc objects: ``destroy()`` destroys the attributes named in
     ``OWNED``, in that order, those not None, and sets them to None (collective, so
-    the order is the same on every rank); ``with obj:`` calls it on leaving."""
+    the order is the same on every rank); ``with obj:`` calls it on leaving.
+
+    A subclass's ``__init__`` that raises destroys what it had made (``destroy()``
+    on the half-made object, before the error goes on): an object that was never
+    returned cannot be destroyed by its caller, and left to the garbage collector
+    its PETSc objects would outlive PETSc.
+    """
 
     OWNED = ()
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        init = cls.__dict__.get("__init__")
+        if init is None:
+            return
+
+        @functools.wraps(init)
+        def __init__(self, *args, **kw):
+            try:
+                init(self, *args, **kw)
+            except BaseException:
+                try:
+                    self.destroy()
+                except Exception:  # a half-made object: the first error is the one to see
+                    pass
+                raise
+
+        cls.__init__ = __init__
 
     def destroy(self):
         for name in self.OWNED:

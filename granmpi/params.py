@@ -3,13 +3,16 @@
 :data:`SPEC` lists each parameter with its type, default, help, the stages
 (``pack``, ``modes``, ``md``, ``sample``, ``consolidate``) whose command-line
 option it is, its
-flag and its key in job files. From it come the stage configs
-(:func:`config`: ``MDConfig``, ``ExactConfig``, ``PackConfig``,
-``ModesConfig``), the argparse options of each subcommand (:func:`add_options`),
-the defaults and validation of job files (:func:`job_defaults`,
-:func:`parse_job_tables`), ``granmpi run --print-defaults``
-(:func:`defaults_toml`) and the table of ``docs/jobs.md``
-(``python -m granmpi.params docs/jobs.md`` rewrites it).
+flag, its key in job files and what values it may take. From it come the
+stage configs (:func:`config`: ``PackConfig``, ``MDConfig``, ``ExactConfig``
+in :mod:`granmpi.config`, ``ModesConfig``), checked field by field
+(:func:`check_value`) whenever one is made, the same way from the command
+line (:func:`config_from_args`), a job (:func:`config_from_job`) or a library
+call; the argparse options of each subcommand (:func:`add_options`); the
+defaults and validation of job files (:func:`job_defaults`,
+:func:`parse_job_tables`); the library's default arguments (:func:`default`);
+``granmpi run --print-defaults`` (:func:`defaults_toml`) and the table of
+``docs/jobs.md`` (``python -m granmpi.params docs/jobs.md`` rewrites it).
 
 No PETSc or MPI import here: the command line builds its parser from this
 module before PETSc has seen its options. The paper's damping, the damping
@@ -295,7 +298,7 @@ SPEC = (
     Param("checkpoint", str, None, "checkpoint file", _DYN, field=False,
           shown="FILE-stem.<model>-<md|nonlinear|exact>.ckpt.h5"),
     Param("checkpoint_every", float, 600.0, "seconds of wall time between checkpoints", _DYN,
-          field=False, shown="600"),
+          field=False, check=_POS, shown="600"),
     Param("resume", bool, False, "continue from the checkpoint", _DYN, field=False),
     Param("force", bool, False, "replace existing results, checkpoint and snapshots", ("md",),
           field=False),
@@ -393,8 +396,7 @@ def check_value(p, value, name):
             raise InputError(f"{name} lists an entry twice: {list(value)}")
     if p.check is not None and not (p.name == "nev" and value == "all") \
             and not p.check[0](value):
-        raise InputError(f"{name} = {value!r} is out of range (must be {p.check[1]}: "
-                         f"{p.help})")
+        raise InputError(f"{name} must be {p.check[1]}, got {value!r} ({p.help})")
 
 
 def _check_field(p, value):

@@ -18,17 +18,44 @@ exact run records them in its results (attribute ``petsc_options``), modes in
 ``/modes`` settings (``petsc_options``).
 """
 
+import functools
 import json
 import os
 import time
+import traceback
 from contextlib import contextmanager
 
 from .errors import ConvergenceError, InputError
-from .params import default
+from .params import SPEC, check_value, default
 
 __all__ = ["pack", "modes", "md", "sample", "consolidate", "fold", "petsc_options"]
 
 _CHECKPOINT_EVERY = default("checkpoint_every")  # seconds, the command line's default
+
+
+def _releasing(stage):
+    """A stage that raises leaves no PETSc object alive.
+
+    Its objects are destroyed on the way out (``with`` blocks and
+    :class:`~granmpi.operators.Destroyable`); what the frames of the traceback
+    still hold (the locals of every function the error passed through) is
+    dropped here, while PETSc is up. Held by the traceback instead, they would
+    live as long as the error, that is, for an error escaping a script, until
+    the interpreter exits, after PETSc has finalised.
+    """
+    @functools.wraps(stage)
+    def run(*args, **kwargs):
+        try:
+            return stage(*args, **kwargs)
+        except BaseException as exc:
+            seen = set()
+            while exc is not None and id(exc) not in seen:
+                seen.add(id(exc))
+                traceback.clear_frames(exc.__traceback__)
+                exc = exc.__cause__ or exc.__context__
+            raise
+
+    return run
 
 
 def _petsc_value(value):
@@ -70,6 +97,7 @@ def petsc_options(text):
 
 # ---------------------------------------------------------------- pack
 
+@_releasing
 def pack(comm, config, output, logger, force=False, command=None):
     """Make (``config.n``) or import (``config.source``) a packing and write ``output``."""
     from .io import check_output_path, write_packing
@@ -113,6 +141,7 @@ def _report(logger, packing):
 
 # ---------------------------------------------------------------- modes
 
+@_releasing
 def modes(comm, path, config, logger, force=False, command=None):
     """Add /modes (and /elastic unless ``config.elastic`` is False) to ``path``.
 
@@ -170,10 +199,11 @@ def modes(comm, path, config, logger, force=False, command=None):
 # ---------------------------------------------------------------- md, sample
 
 def _positive_interval(checkpoint_every):
-    if not checkpoint_every > 0:
-        raise InputError("--checkpoint-every must be positive (seconds)")
+    p = next(p for p in SPEC if p.name == "checkpoint_every")
+    check_value(p, checkpoint_every, p.option)
 
 
+@_releasing
 def md(comm, path, config, logger, resume=False, force=False, checkpoint=None,
        snapshots=None, checkpoint_every=_CHECKPOINT_EVERY, command=None, stop_at=None):
     """Run (or resume) md on ``path`` (``config.dynamics`` linear or nonlinear).
@@ -196,6 +226,7 @@ def md(comm, path, config, logger, resume=False, force=False, checkpoint=None,
     return result
 
 
+@_releasing
 def sample(comm, path, config, logger, resume=False, force=False, checkpoint=None,
            checkpoint_every=_CHECKPOINT_EVERY, command=None, stop_at=None):
     """Exact steady-state sampling on ``path``; the results, or None if stopped by a signal."""

@@ -253,7 +253,7 @@ def test_assembled_and_matrix_free_hessian_give_the_same_run(base, folder):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--observe", "modes,velocity"], "unknown observables velocity"),
+    (["--observe", "modes,velocity"], "--observe: unknown 'velocity'"),
     (["--hessian", "dense"], "--hessian"),
     (["--sample-every", "0"], "--sample-every"),
     (["--sv-every", "2000"], "--sv-every must lie in [1, --steps = 1000]"),

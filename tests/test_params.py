@@ -14,12 +14,10 @@ import pytest
 from granmpi import params
 from granmpi.params import parse_job_tables
 from granmpi.errors import InputError
-from granmpi.exact import ExactConfig
+from granmpi.config import ExactConfig, MDConfig, PackConfig
 from granmpi.job import parse_job, run_job
 from granmpi.log import get_logger
-from granmpi.md import MDConfig
 from granmpi.modes import ModesConfig
-from granmpi.packing import PackConfig
 
 try:
     import tomllib
@@ -139,6 +137,139 @@ def test_job_defaults_are_the_config_defaults_unless_said_otherwise():
     assert sorted(differ) == ["modes.nev", "packing.n"]
     job = parse_job({})
     assert job["physics"]["eta_n"] == MDConfig().eta_n == ExactConfig().eta_s == 0.158
+
+
+def test_configs_are_importable_where_they_were():
+    from granmpi import exact, md, packing
+
+    assert md.MDConfig is MDConfig and exact.ExactConfig is ExactConfig
+    assert packing.PackConfig is PackConfig
+
+
+# one bad value per kind of check, on the three paths that make a config: the library
+# constructor, the command line, a job file: (config, field, value, argv, job data)
+BAD = [
+    (MDConfig, "dt", -1.0, ["md", "F", "--dt", "-1"], {"md": {"dt": -1.0}}),
+    (MDConfig, "B", float("nan"), ["md", "F", "--B", "nan"], {"physics": {"B": float("nan")}}),
+    (MDConfig, "equil", -2, ["md", "F", "--equil", "-2"], {"md": {"equil": -2}}),
+    (MDConfig, "observe", ("energy", "psii"), ["md", "F", "--observe", "energy,psii"],
+     {"observe": {"quantities": ["energy", "psii"]}}),
+    (MDConfig, "sv_shells", 0, ["md", "F", "--sv-shells", "0"], {"observe": {"sv_shells": 0}}),
+    (ExactConfig, "samples", 0, ["sample", "F", "--samples", "0"],
+     {"exact": {"samples": 0}}),
+    (ExactConfig, "reduced_modes", 2, ["sample", "F", "--reduced-modes", "2"],
+     {"exact": {"reduced_modes": 2}}),
+    (ExactConfig, "reduced_tol", 1.5, ["sample", "F", "--reduced-tol", "1.5"],
+     {"exact": {"reduced_tol": 1.5}}),
+    (PackConfig, "phi", 1.5, ["pack", "-n", "100", "--phi", "1.5", "-o", "F"],
+     {"packing": {"phi": 1.5}}),
+    (PackConfig, "min_contacts", -1, ["pack", "-n", "100", "--min-contacts=-1", "-o", "F"],
+     {"packing": {"min_contacts": -1}}),
+    (ModesConfig, "tol", 2.0, ["modes", "F", "--tol", "2"], {"modes": {"tol": 2.0}}),
+]
+
+
+def _problem(message, name):
+    """The message less the name it starts with: what is wrong."""
+    assert message.startswith(name), (message, name)
+    return message[len(name):]
+
+
+@pytest.mark.parametrize("cls, field, value, argv, data", BAD,
+                         ids=[f"{b[0].__name__}.{b[1]}" for b in BAD])
+def test_a_bad_value_is_refused_alike_on_every_path(comm, capsys, shared_tmp, cls, field,
+                                                    value, argv, data):
+    """The spec's check of a field, wherever the config is made: the library names the
+    option, the command line too (exit status 2, nothing written), a job file its key;
+    what is wrong is said in the same words."""
+    from granmpi.cli import main
+
+    p = next(p for p in params.SPEC if p.name == field and params.STAGE_OF[cls.__name__]
+             in p.stages and p.field)
+    with pytest.raises(InputError) as lib:
+        cls(**{field: value})
+    problem = _problem(str(lib.value), p.option)
+    section, key = p.toml.split(".")
+    with pytest.raises(InputError) as job:
+        parse_job(data)
+    assert _problem(str(job.value), f"[{section}] {key}") == problem
+    out = os.path.join(shared_tmp, "never.h5")
+    assert main([out if a == "F" else a for a in argv]) == 2
+    err = capsys.readouterr().err
+    if comm.rank == 0:
+        assert f"error: {p.option}{problem}" in err, err
+    assert not os.path.exists(out)
+
+
+def test_a_config_is_checked_when_it_is_made_and_replaced():
+    with pytest.raises(InputError, match=r"--dt must be positive, got 0\.0"):
+        dataclasses.replace(MDConfig(), dt=0.0)
+    with pytest.raises(InputError, match="--steps must be int, got str '10'"):
+        MDConfig(steps="10")
+    with pytest.raises(InputError, match="--observe lists an entry twice"):
+        MDConfig(observe=("sv", "sv"))
+    with pytest.raises(InputError, match=r"--seed must be in \[0, 2\*\*64\)"):
+        ExactConfig(seed=2**64)
+    with pytest.raises(InputError, match="--model: unknown 'norml' \\(did you mean 'normal'"):
+        MDConfig(model="norml")
+    # what involves several fields is the config's check(), which the stages call
+    MDConfig(steps=10)
+    with pytest.raises(InputError, match="--sv-every must lie in"):
+        MDConfig(steps=10).check()
+
+
+def test_a_job_makes_its_configs_from_the_spec():
+    job = parse_job({"physics": {"B": 2e-4}, "observe": {"quantities": ["energy", "sv"]},
+                     "md": {"dt": 0.01, "petsc_options": {"granmpi_x": 1}},
+                     "exact": {"reduced_tol": 0.2}, "packing": {"n": 300, "phi": 0.7}})
+    md = params.config_from_job(MDConfig, job, model="stokes")
+    assert (md.B, md.observe, md.dt, md.model, md.petsc_options) == (
+        2e-4, ("energy", "sv"), 0.01, "stokes", '{"granmpi_x": 1}')
+    assert md.open_threshold == MDConfig.open_threshold  # no job key: the default
+    ex = params.config_from_job(ExactConfig, job)
+    assert (ex.B, ex.reduced_tol, ex.rtol) == (2e-4, 0.2, ExactConfig.rtol)
+    pk = params.config_from_job(PackConfig, job, seed=3)
+    assert (pk.n, pk.phi, pk.seed, pk.source, pk.box) == (300, 0.7, 3, "", ())
+    imported = parse_job({"packing": {"from": "c.npy", "box": [5, 6, 7]}})
+    pk = params.config_from_job(PackConfig, imported, n=None).check()
+    assert (pk.source, pk.box) == ("c.npy", (5.0, 6.0, 7.0))
+
+
+def test_library_defaults_are_the_spec_defaults():
+    import inspect
+
+    from granmpi import minimize, packing, stages, theory
+
+    def defaults(fn):
+        return {k: v.default for k, v in inspect.signature(fn).parameters.items()}
+
+    for fn in (packing.make_packing, packing.prepare_packing):
+        d = defaults(fn)
+        for name in ("ftol", "min_contacts", "max_iter", "diameter", "mass", "spring_constant"):
+            assert d[name] == getattr(PackConfig, name), (fn, name)
+    assert defaults(minimize.fire)["max_iter"] == PackConfig.max_iter
+    for fn in (theory.kinetic_energy, theory.kinetic_energy_felt, theory.sv_stokes,
+               theory.sv_low_q):
+        assert defaults(fn)["B"] == MDConfig.B == ExactConfig.B
+    for fn in (stages.md, stages.sample):
+        assert defaults(fn)["checkpoint_every"] == params.default("checkpoint_every") == 600.0
+    with pytest.raises(KeyError):
+        params.default("hessian_model", "nowhere")
+
+
+def test_help_of_the_modes_method_is_its_constants():
+    """The help's numbers are the lines of 'auto', the values granmpi.modes decides by
+    (and the dense limit operators.to_dense enforces)."""
+    from granmpi import modes, operators
+
+    assert (modes.DENSE_AUTO, modes.CHEBYSHEV_AUTO_DOFS, modes.BLOCK_AUTO,
+            modes.SINVERT_AUTO) == (params.DENSE_AUTO, params.CHEBYSHEV_AUTO_DOFS,
+                                    params.BLOCK_AUTO, params.SINVERT_AUTO)
+    assert operators.DENSE_LIMIT == params.DENSE_LIMIT
+    text = next(p.help for p in params.SPEC if p.name == "method")
+    for value in (params.DENSE_AUTO, params.BLOCK_AUTO, params.SINVERT_AUTO):
+        assert f"3N <= {value}" in text or f"3N = {value}" in text or f"up to {value}" in text
+    assert f"3N / {params.CHEBYSHEV_AUTO_DOFS}" in text
 
 
 def test_committed_jobs_md_table_is_the_generated_one():
