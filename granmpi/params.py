@@ -334,8 +334,7 @@ def petsc_options_json(options):
 
 
 def default(name, stage=None):
-    """The spec's default of the parameter ``name`` (of ``stage``, where the name is shared):
-    the single source of the library's default arguments."""
+    """The default of ``name`` (of ``stage``) in SPEC: that of the library's arguments too."""
     found = {repr(p.default): p.default for p in SPEC
              if p.name == name and (stage is None or stage in p.stages)}
     if len(found) != 1:
@@ -343,27 +342,17 @@ def default(name, stage=None):
     return next(iter(found.values()))
 
 
-def where(p):
-    """How a message names ``p`` outside job files: its option (or its name)."""
-    if p.flag is None:
-        return p.name
-    return p.option
-
-
 _TYPE_NAME = {int: "int", float: "float", str: "str", bool: "bool", tuple: "a sequence",
               dict: "JSON text of a table", object: "None or a bool"}
 
 
 def _field_typed(p, value):
-    """Whether ``value`` has the type of the config field ``p`` (numbers of any numeric type;
-    None where the default is None; ``nev`` also 'all')."""
-    if value is None and p.default is None or p.name == "nev" and value == "all":
+    """Whether ``value`` has the type of the field ``p`` (None where the default is None)."""
+    if value is None and p.default is None:
         return True
     real = isinstance(value, numbers.Real) and not isinstance(value, bool)
-    if p.type is float:
-        return real
-    if p.type is int:
-        return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+    if p.type in (float, int):
+        return real and (p.type is float or isinstance(value, numbers.Integral))
     if p.type is tuple:
         return isinstance(value, (tuple, list)) and (p.choices is not None or all(
             isinstance(v, numbers.Real) and not isinstance(v, bool) for v in value))
@@ -378,9 +367,8 @@ def _field_typed(p, value):
 
 
 def check_value(p, value, name):
-    """Raise an InputError naming ``name`` unless ``value`` is finite (numbers), one of
-    ``p.choices`` and within ``p.check``: the checks of a value wherever it comes from (a
-    config made by the command line, a job file or a library call)."""
+    """Raise an InputError naming ``name`` unless ``value`` is finite, one of ``p.choices`` and
+    within ``p.check``: wherever it comes from (command line, job file, library call)."""
     if value is None:
         return
     items = value if isinstance(value, (list, tuple)) else [value]
@@ -394,21 +382,22 @@ def check_value(p, value, name):
                                  f"from {', '.join(p.choices)}")
         if isinstance(value, (list, tuple)) and len(set(value)) != len(value):
             raise InputError(f"{name} lists an entry twice: {list(value)}")
-    if p.check is not None and not (p.name == "nev" and value == "all") \
-            and not p.check[0](value):
+    if p.check is not None and not p.check[0](value):
         raise InputError(f"{name} must be {p.check[1]}, got {value!r} ({p.help})")
 
 
 def _check_field(p, value):
+    name = p.name if p.flag is None else p.option  # outside job files: the option
+    if p.name == "nev" and value == "all":
+        return
     if not _field_typed(p, value):
-        raise InputError(f"{where(p)} must be {_TYPE_NAME.get(p.type, p.type.__name__)}, got "
+        raise InputError(f"{name} must be {_TYPE_NAME.get(p.type, p.type.__name__)}, got "
                          f"{type(value).__name__} {value!r}")
-    check_value(p, value, where(p))
+    check_value(p, value, name)
 
 
 def check_fields(stage, values):
-    """Check ``values`` (name -> value) as the fields of ``stage``'s config are checked: for
-    library functions that take a config's fields as arguments."""
+    """Check ``values`` (name -> value) as ``stage``'s config checks its fields."""
     fields = {p.name: p for p in _fields(stage)}
     for name, value in values.items():
         _check_field(fields[name], value)
