@@ -49,7 +49,7 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from . import kernels
-from .params import ETA, MODELS
+from .params import DENSE_LIMIT, ETA, MODELS  # DENSE_LIMIT: to_dense refuses larger operators (a dense 30000 x 30000 copy is 7.2 GB a rank)
 from .contacts import PairList
 from .decomposition import Halo
 from .errors import InputError
@@ -60,9 +60,6 @@ __all__ = ["Destroyable", "contact_geometry", "assemble_hessian", "contact_hessi
            "cg_solver"]
 
 DAMPING_MODELS = MODELS
-# to_dense refuses operators with more rows or columns than this: a dense
-# copy of 30000 x 30000 is 7.2 GB on every rank.
-DENSE_LIMIT = 30000
 
 _Opt = PETSc.Mat.Option
 

@@ -11,11 +11,11 @@ BLOCK_METHODS = ("sinvert-block", "lobpcg-amg")  # granmpi's block LOBPCG (lobpc
 SINVERT_METHODS = ("sinvert", "sinvert-checked", "sinvert-cg")  # (block) Krylov-Schur on (H - sigma I)^-1
 KRYLOV_METHODS = ("sinvert-checked", "chebyshev")  # granmpi's block Krylov-Schur (krylov.py)
 
-# what 'auto' takes (default_method), by 3N = dofs
-DENSE_AUTO = 3000        # dense up to here
-BLOCK_AUTO = 200_000     # sinvert-checked up to here (the stressed K: for every nev)
-SINVERT_AUTO = 600_000   # sinvert up to here, sinvert-cg beyond
-CHEBYSHEV_AUTO_DOFS = 600  # chebyshev for nev <= 3N / this, with the positions
+# what 'auto' takes (default_method), by 3N = dofs: dense up to DENSE_AUTO, chebyshev for
+# nev <= 3N / CHEBYSHEV_AUTO_DOFS (with the positions), sinvert-checked up to BLOCK_AUTO (the
+# stressed K: for every nev), sinvert up to SINVERT_AUTO, sinvert-cg beyond. One source: the
+# parameter spec, whose --method help states them.
+from ..params import BLOCK_AUTO, CHEBYSHEV_AUTO_DOFS, DENSE_AUTO, SINVERT_AUTO  # noqa: F401
 
 # the options prefix of every PETSc and SLEPc object made here
 PREFIX = "granmpi_"
