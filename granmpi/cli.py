@@ -86,7 +86,7 @@ def _damping(args):
 
 
 def _run_md(args, comm, logger):
-    from .md import MDConfig
+    from .dynamics import MDConfig
     from .stages import md
 
     config = config_from_args(MDConfig, args, petsc_options=args.petsc_options,

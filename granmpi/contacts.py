@@ -81,7 +81,7 @@ class PairList:
         if self._scratch is None:
             self._scratch = kernels.pair_scratch(len(self.a)) or ()
         return kernels.pair_forces(x, self.a, self.b, self._shift_t,
-                                   None if kernels.JIT else self.Dt, sigma, k, self.n_own,
+                                   None if kernels.numba_enabled() else self.Dt, sigma, k, self.n_own,
                                    self._scratch or None)
 
     def contacts(self, x, sigma=1.0):

@@ -53,7 +53,7 @@ from .params import (EXIT_INTERRUPTED, EXPECTED_SV, EXPECTED_SV_DEFAULT, HESSIAN
                      STRESSED_METHODS, checkpoint_path as _checkpoint_path, config)
 from .operators import (DAMPING_MODELS, assemble_hessian, cg_solver, damping_operator,
                         require_rigid, to_dense)
-from .runs import Estimate, Run, read_data
+from .dynamics.runs import Estimate, Run, read_data
 from .reduced import ReducedSampler, relative_change
 from .sampling import COMMUTING_MODELS, ExactSampler
 from .theory import kinetic_energy, kinetic_energy_felt, sv_stokes

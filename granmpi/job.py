@@ -37,7 +37,7 @@ except ImportError:  # Python < 3.11: the same parser, from PyPI
 from . import stages
 from .errors import InputError
 from .exact import ExactConfig
-from .md import MDConfig
+from .dynamics import MDConfig
 from .modes import ModesConfig
 from .packing import PackConfig
 from .cost import campaign_core_hours, md_samples, sample_core_seconds

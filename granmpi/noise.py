@@ -55,7 +55,8 @@ import threading
 import numpy as np
 
 from .errors import InputError
-from .kernels import compiled
+from .kernels import box_muller
+from .kernels.noise import ANGLE_BITS, CHUNK, RADIUS_BITS
 
 __all__ = ["philox4x32", "philox4x64", "normal_forces", "NORMAL_BOUND", "RADIUS_BITS",
            "ANGLE_BITS"]
@@ -66,28 +67,11 @@ _M0, _M1 = np.uint64(0xD2511F53), np.uint64(0xCD9E8D57)
 _W0, _W1 = np.uint64(0x9E3779B9), np.uint64(0xBB67AE85)
 ROUNDS = 10
 
-RADIUS_BITS, ANGLE_BITS = 40, 24
 NORMAL_BOUND = math.sqrt(-2.0 * math.log(2.0**-RADIUS_BITS))
 _NORMALS_PER_BLOCK = 8
-_CHUNK = 32768  # words (Box-Muller pairs) per chunk: fastest measured at 32k to 512k particles
 _GAP = 4  # blocks: runs of needed blocks closer than this are generated as one run
 _U64 = 2**64
 _LOCAL = threading.local()  # one numpy Philox per thread, repositioned at every use
-
-_EXPONENT = np.uint64(0x3FF0000000000000)  # the bits of 1.0
-_RADIUS_MASK = np.uint64(2**RADIUS_BITS - 1)
-_ANGLE_SHIFT = np.uint64(RADIUS_BITS)
-# (cos theta, sin theta) for theta = 2 pi b 2**-24, b = 2**12 hi + lo, as the
-# product of two tables of unit complex numbers, exp(2 pi i hi 2**-12) and
-# exp(2 pi i lo 2**-24): the same numbers to an ulp or two, at a fraction of
-# the cost of cos and sin (15 ns a number in numpy without its SIMD versions)
-_SPLIT = ANGLE_BITS // 2
-_LOW_MASK = np.uint64(2**_SPLIT - 1)
-_HIGH_SHIFT = np.uint64(_SPLIT)
-_TURNS_HIGH = np.exp(2j * np.pi * (np.arange(2**_SPLIT) / 2.0**_SPLIT))
-_TURNS_LOW = np.exp(2j * np.pi * (np.arange(2**_SPLIT) / 2.0**ANGLE_BITS))
-# u1 = 1 - a 2**-40 = 4097 - 4096 (1 + a 2**-52): both steps exact (a < 2**40)
-_RADIUS_SCALE = float(2 ** (52 - RADIUS_BITS))
 
 
 def _rounds(c0, c1, c2, c3, k0, k1, rounds=ROUNDS):
@@ -180,65 +164,6 @@ def _check_int(name, value, limit):
     return int(value)
 
 
-def _box_muller_body(words, out, turns_high, turns_low):
-    # the compiled transform, word by word: the operations of _box_muller_numpy
-    # (ln and sqrt may differ from numpy's by an ulp)
-    for q in range(words.shape[0]):
-        w = words[q]
-        u1 = 1.0 - np.float64(w & _RADIUS_MASK) * 2.0**-RADIUS_BITS  # exact
-        r = np.sqrt(-2.0 * np.log(u1))
-        b = w >> _ANGLE_SHIFT
-        e = turns_high[np.intp(b >> _HIGH_SHIFT)] * turns_low[np.intp(b & _LOW_MASK)]
-        out[2 * q] = e.real * r
-        out[2 * q + 1] = e.imag * r
-
-
-_box_muller_jit = compiled(_box_muller_body)
-
-
-def _box_muller(words, out):
-    """Normal pairs of 64-bit ``words`` (m,) into ``out`` (2m,), as the module doc says."""
-    if _box_muller_jit is not None:
-        _box_muller_jit(words, out, _TURNS_HIGH, _TURNS_LOW)
-    else:
-        _box_muller_numpy(words, out)
-
-
-def _box_muller_numpy(words, out):
-    """The numpy twin of the compiled transform.
-
-    Works on chunks of _CHUNK words through scratch arrays that stay in cache.
-    """
-    m = len(words)
-    size = min(m, _CHUNK)
-    radius_bits, angle_bits = np.empty(size, dtype=np.uint64), np.empty(size, dtype=np.uint64)
-    high = np.empty(size, dtype=np.intp)
-    turn, low_turn = np.empty(size, dtype=np.complex128), np.empty(size, dtype=np.complex128)
-    pairs = out.reshape(-1, 2)
-    for start in range(0, m, _CHUNK):
-        stop = min(start + _CHUNK, m)
-        k = stop - start
-        w, rb, ab, hi = words[start:stop], radius_bits[:k], angle_bits[:k], high[:k]
-        e, e_low = turn[:k], low_turn[:k]
-        r = rb.view(np.float64)
-        # radius: 1 + a 2**-52 -> u1 = 4097 - 4096 (1 + a 2**-52) = 1 - a 2**-40
-        np.bitwise_and(w, _RADIUS_MASK, out=rb)
-        rb |= _EXPONENT
-        r *= -_RADIUS_SCALE
-        r += _RADIUS_SCALE + 1.0
-        np.log(r, out=r)
-        r *= -2.0
-        np.sqrt(r, out=r)
-        # angle: b = w >> 40, then its two halves through the tables
-        np.right_shift(w, _ANGLE_SHIFT, out=ab)
-        np.right_shift(ab, _HIGH_SHIFT, out=hi, casting="unsafe")
-        np.take(_TURNS_HIGH, hi, out=e, mode="wrap")  # "raise" would copy
-        np.bitwise_and(ab, _LOW_MASK, out=ab)
-        np.take(_TURNS_LOW, ab.view(np.intp), out=e_low, mode="wrap")
-        e *= e_low
-        np.multiply(e.view(np.float64).reshape(k, 2), r[:, None], out=pairs[start:stop])
-
-
 def _block_range(g0, g1):
     """First block and number of blocks holding the normals of particles [g0, g1)."""
     first = 3 * g0 // _NORMALS_PER_BLOCK
@@ -251,10 +176,10 @@ def _contiguous(bitgen, key, step, g0, n):
     per_block = _NORMALS_PER_BLOCK
     flat = np.empty(per_block * n_blocks)
     _position(bitgen, key, first + (step << 64))
-    per_chunk = _CHUNK // 4  # blocks
+    per_chunk = CHUNK // 4  # blocks
     for b in range(0, n_blocks, per_chunk):  # generate a chunk, transform it while in cache
         k = min(per_chunk, n_blocks - b)
-        _box_muller(bitgen.random_raw(4 * k), flat[per_block * b:per_block * (b + k)])
+        box_muller(bitgen.random_raw(4 * k), flat[per_block * b:per_block * (b + k)])
     skip = 3 * g0 - _NORMALS_PER_BLOCK * first
     return flat[skip:skip + 3 * n].reshape(n, 3)
 
@@ -279,7 +204,7 @@ def _scattered(bitgen, key, step, g):
         words[pos:pos + 4 * length] = bitgen.random_raw(4 * length)
         pos += 4 * length
     normals = np.empty(2 * len(words))
-    _box_muller(words, normals)
+    box_muller(words, normals)
     # index of each needed normal: block's place in the concatenated runs
     run = np.searchsorted(starts, blocks, side="right") - 1
     first_block = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.uint64)

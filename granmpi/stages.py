@@ -177,7 +177,7 @@ def md(comm, path, config, logger, resume=False, force=False, checkpoint=None,
 
     Returns the results, or None when a signal stopped it after its checkpoint.
     """
-    from .md import run_md
+    from .dynamics import run_md
 
     _positive_interval(checkpoint_every)
     with petsc_options(config.petsc_options):

@@ -21,7 +21,7 @@ from granmpi.errors import InputError
 from granmpi.exact import ExactConfig, dense_lyapunov, run_exact
 from granmpi.io import read_packing
 from granmpi.log import get_logger
-from granmpi.md import MDConfig, run_md
+from granmpi.dynamics import MDConfig, run_md
 from granmpi.operators import assemble_hessian, damping_operator, destroying, to_dense
 from granmpi.theory import dpdvv_kinetic_energy
 

@@ -1,20 +1,33 @@
-"""Compiled kernels against their numpy twins and against brute force.
+"""Every compiled kernel against its numpy twin, and the kernels against brute force.
 
-The numpy twin of each kernel is the reference: a packing must be bitwise the
-same with or without numba. The pair list is also checked against an O(N^2)
-search, and the forces against the O(N^2) sum of ``contacts.brute_force``.
+:func:`test_kernel_equals_its_numpy_twin` runs each kernel of the registry
+(``granmpi.kernels.KERNELS``) and its twin on a small input and compares the
+results and every array argument after the call (the in-place outputs) bit
+for bit where the kernel is registered bitwise. One is not: the Box-Muller
+transform (``box_muller``), whose ln and sqrt come from the C library in the
+compiled loop and from numpy's own (on some processors SIMD) loops in the
+twin; it is held to 1e-15 of ``NORMAL_BOUND``. The other tests check the
+kernels against O(N^2) references (pair lists, forces, halo sends, the
+contact Hessian), the three-pass force form against the fused one, and a
+whole packing with and without numba.
 """
 
+import contextlib
+import copy
 import math
+
 import numpy as np
 import pytest
 
 from granmpi import kernels
 from granmpi.contacts import PairList, brute_force
 from granmpi.decomposition import wrap
+from granmpi.kernels import KERNELS, forces, numba_enabled, numpy_twins
+from granmpi.kernels.noise import TURNS_HIGH, TURNS_LOW
+from granmpi.noise import NORMAL_BOUND
 from granmpi.packing import make_packing
 
-jit = pytest.mark.skipif(not kernels.JIT, reason="numba is not installed")
+jit = pytest.mark.skipif(not numba_enabled(), reason="numba is not in use")
 
 
 def _cloud(n, phi, seed, n_own=None, box_aspect=(1.0, 1.1, 0.9)):
@@ -23,6 +36,11 @@ def _cloud(n, phi, seed, n_own=None, box_aspect=(1.0, 1.1, 0.9)):
     x = rng.random((n, 3)) * box
     gid = rng.permutation(n) * 3 + 7  # global indices: not 0..n-1, not sorted
     return x, gid, (n if n_own is None else n_own), box
+
+
+def _loops(compiled):
+    """The compiled loops (as in use), or the numpy twins."""
+    return contextlib.nullcontext() if compiled else numpy_twins()
 
 
 def _brute_pairs(x, gid, n_own, box, cutoff):
@@ -36,9 +54,157 @@ def _brute_pairs(x, gid, n_own, box, cutoff):
     return a[order], b[order]
 
 
-def _numpy_twin(monkeypatch):
-    monkeypatch.setattr(kernels, "JIT", False)
+# ---------------------------------------------------------------- every kernel and its twin
 
+def _pairs(n=300, phi=0.7, cutoff=1.4, n_own=220, seed=3):
+    """Wrapped positions with ghosts, and their pair list (local indices, int64)."""
+    x, gid, n_own, box = _cloud(n, phi, seed, n_own)
+    xw = wrap(x, box)
+    a, b = kernels.pair_list(xw, gid, n_own, box, cutoff)
+    return xw, np.ascontiguousarray(gid, np.int64), n_own, box, cutoff, a, b
+
+
+def _halo_input():
+    from granmpi.decomposition import ownership_range, sfc_order
+
+    n, size, rank, cutoff = 400, 3, 1, 1.4
+    x, _, _, box = _cloud(n, 0.7, 4)
+    x = wrap(x[sfc_order(x, box, np.arange(n))], box)
+    ncell = np.maximum(1, np.floor(box / cutoff)).astype(np.int64)
+    c = np.minimum(np.floor(x / box * ncell).astype(np.int64), ncell - 1)
+    cid = (c[:, 0] * ncell[1] + c[:, 1]) * ncell[2] + c[:, 2]
+    ranges = [ownership_range(n, size, r) for r in range(size)]
+    mines = [np.unique(cid[lo:hi]) for lo, hi in ranges]
+    owner = np.repeat(np.arange(size), [len(m) for m in mines])
+    all_cells = np.concatenate(mines)
+    srt = np.argsort(all_cells, kind="stable")
+    lo, hi = ranges[rank]
+    return (np.ascontiguousarray(cid[lo:hi]), mines[rank], all_cells[srt], owner[srt], ncell,
+            rank, size)
+
+
+def _nonlinear_input(rng, n_own=40, n_ghost=15):
+    """u, v with ghosts, pairs (a, b, c) of which about half are in contact."""
+    n = n_own + n_ghost
+    a = rng.integers(0, n_own, 160)
+    b = rng.integers(0, n, 160)
+    keep = a != b
+    a, b = a[keep].astype(np.int32), b[keep].astype(np.int32)
+    c = rng.normal(size=(len(a), 3))
+    c *= (rng.uniform(0.8, 1.15, len(a)) / np.linalg.norm(c, axis=1))[:, None]
+    u, v = 0.01 * rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    return u, v, a, b, np.ascontiguousarray(c), n_own
+
+
+def _inputs(name):
+    """Arguments of kernel ``name`` on a small input (fresh arrays at every call)."""
+    rng = np.random.default_rng(7)
+    f, v = rng.standard_normal((2, 200, 3))
+    if name in ("pair_list_full", "pair_list_half"):
+        cut = 1.3 if name == "pair_list_half" else 2.2  # >= 3 cells a side, or fewer
+        xw, gid, n_own, box, cutoff, _, _ = _pairs(cutoff=cut)
+        extra = (kernels.pairs._HALF_SHELL,) if name == "pair_list_half" else ()
+        return (np.ascontiguousarray(xw), gid, n_own, box, cutoff) + extra
+    if name == "image_shifts":
+        xw, _, _, box, _, a, b = _pairs()
+        return xw + rng.integers(-2, 3, xw.shape) * box, a, b, box
+    if name == "incidence":
+        _, _, n_own, _, _, a, b = _pairs()
+        return a, b, n_own
+    if name == "halo_sends":
+        return _halo_input()
+    if name == "pair_forces":
+        xw, _, n_own, box, _, a, b = _pairs()
+        x = xw + rng.uniform(-0.05, 0.05, xw.shape)
+        x[a[5]] = x[b[5]]  # coincident: r = 0 contributes nothing
+        return x, a, b, kernels.image_shifts(x, a, b, box), n_own, 1.1, 2.5
+    if name == "fire_terms":
+        return f, v
+    if name == "fire_terms_max":
+        return f, v, np.empty_like(f)
+    if name == "fire_move":
+        return rng.uniform(-0.1, 0.1, (200, 3)), v, f, 0.07, True, 0.9, 0.013, 0.11
+    if name == "column_absmax":
+        return (f * 1e-3,)
+    if name in ("scaled_int_sum", "scaled_int_sum3"):
+        terms, scale = f * 1e-3, np.ldexp(1.0, np.array([0, 40, 47]))  # all below 2**51
+        terms[:3, 0] = [0.5, -2.5, 3.5]  # ties to even
+        extra = (kernels.reductions._ROUNDER_BITS,) if name == "scaled_int_sum3" else ()
+        return (terms, scale) + extra
+    if name == "contact_rows":
+        n_own, n_ghost = 50, 20
+        p = np.repeat(np.arange(n_own), rng.integers(0, 9, n_own))
+        q = rng.integers(0, n_own + n_ghost, len(p))
+        order = np.lexsort((q, p))
+        p, q = p[order], q[order]
+        nrm = rng.normal(size=(len(p), 3))
+        nrm /= np.linalg.norm(nrm, axis=1)[:, None]
+        indptr = np.zeros(n_own + 1, np.int64)
+        np.cumsum(np.bincount(p, minlength=n_own), out=indptr[1:])
+        x = rng.normal(size=(n_own + n_ghost, 3))
+        add = rng.normal(size=(n_own, 3))
+        return (indptr, q.astype(np.int32), nrm, 1.7, rng.normal(size=len(p)), x[:n_own],
+                x[n_own:], add, True, np.arange(n_own)[1::2], np.full((n_own, 3), np.nan))
+    if name in ("contact_pass", "damping_pass"):
+        u, vv, a, b, c, n_own = _nonlinear_input(rng)
+        fc, fd = np.full((n_own, 3), 7.0), np.full((n_own, 3), 7.0)
+        act, nrm = np.zeros(len(a), np.int64), np.zeros((len(a), 3))
+        if name == "contact_pass":
+            return u, vv, a, b, c, n_own, 1.0, 1.3, 0.4, 0.15, True, True, fc, fd, act, nrm
+        count = len(a) // 2
+        act[:count] = np.sort(rng.choice(len(a), count, replace=False))
+        nrm[:count] = rng.normal(size=(count, 3))
+        return vv, a, b, act, nrm, count, n_own, 0.4, 0.15, True, fd
+    if name in ("kick_drift", "kick"):
+        fc, fd, fr, ub = (rng.normal(size=(50, 3)) for _ in range(4))
+        if name == "kick":
+            return rng.normal(size=(50, 3)), fc, fd, fr, 0.0025, False, False
+        return (rng.normal(size=(50, 3)), rng.normal(size=(50, 3)), fc, fd, fr, 0.0025, 0.005,
+                ub, False, False)
+    if name == "box_muller":
+        words = rng.integers(0, 2**64, 70_000, dtype=np.uint64)  # 2 chunks of the twin
+        words[:4] = [0, 2**64 - 1, 2**40 - 1, 2**40]  # u1 = 1 and the smallest u1, b = 0, 1
+        return words, np.empty(2 * len(words)), TURNS_HIGH, TURNS_LOW
+    raise KeyError(f"no test input for kernel {name}: add one to _inputs")
+
+
+def _same(x, y, bitwise):
+    if isinstance(x, tuple):
+        return len(x) == len(y) and all(_same(p, q, bitwise) for p, q in zip(x, y))
+    x, y = np.asarray(x), np.asarray(y)
+    if x.shape != y.shape or x.dtype != y.dtype:
+        return False
+    if bitwise:
+        return x.tobytes() == y.tobytes()  # signed zeros and NaNs too
+    return bool(np.abs(x - y).max(initial=0.0) <= 1e-15 * NORMAL_BOUND)
+
+
+@jit
+@pytest.mark.parametrize("name", sorted(KERNELS))
+def test_kernel_equals_its_numpy_twin(name):
+    """The compiled loop and its twin: the same result and the same arrays after the call."""
+    k = KERNELS[name]
+    args = _inputs(name)
+    runs = []
+    for fn in (k.compiled, k.twin):
+        mine = copy.deepcopy(args)
+        out = fn(*mine)
+        runs.append((out, [a for a in mine if isinstance(a, np.ndarray)]))
+    (out_c, arrays_c), (out_t, arrays_t) = runs
+    if out_c is not None or out_t is not None:
+        assert _same(tuple(out_c) if isinstance(out_c, tuple) else out_c,
+                     tuple(out_t) if isinstance(out_t, tuple) else out_t, k.bitwise), "result"
+    for i, (x, y) in enumerate(zip(arrays_c, arrays_t)):
+        assert _same(x, y, k.bitwise), f"array argument {i}"
+
+
+def test_every_kernel_is_registered_once_with_its_bitwise_flag():
+    assert all(k.twin is not None and k.name == name for name, k in KERNELS.items())
+    assert [name for name, k in KERNELS.items() if not k.bitwise] == ["box_muller"]
+    assert all((k.compiled is None) == (kernels.registry.numba is None) for k in KERNELS.values())
+
+
+# ---------------------------------------------------------------- against brute force
 
 @jit
 @pytest.mark.parametrize("n,phi,cutoff,n_own", [
@@ -47,20 +213,19 @@ def _numpy_twin(monkeypatch):
     (40, 0.6, 1.3, 30),      # fewer than 3 cells per side: full search
     (12, 0.3, 1.5, None),    # a single cell in some direction
 ])
-def test_pair_list_matches_brute_force_and_numpy(monkeypatch, n, phi, cutoff, n_own):
+def test_pair_list_matches_brute_force(n, phi, cutoff, n_own):
     x, gid, n_own, box = _cloud(n, phi, n + 1, n_own)
     xw = wrap(x, box)
-    a, b = kernels.pair_list(xw, gid, n_own, box, cutoff)
     ra, rb = _brute_pairs(xw, gid, n_own, box, cutoff)
-    assert np.array_equal(a, ra) and np.array_equal(b, rb)
-    _numpy_twin(monkeypatch)
-    na, nb = kernels.pair_list(xw, gid, n_own, box, cutoff)
-    assert np.array_equal(a, na) and np.array_equal(b, nb)
+    for compiled in (True, False):
+        with _loops(compiled):
+            a, b = kernels.pair_list(xw, gid, n_own, box, cutoff)
+        assert np.array_equal(a, ra) and np.array_equal(b, rb)
 
 
 @jit
 @pytest.mark.parametrize("n_own", [500, 350])
-def test_incidence_and_forces_equal_numpy_bitwise(monkeypatch, n_own):
+def test_pair_list_forces_equal_numpy_bitwise_and_brute_force(n_own):
     x, gid, n_own, box = _cloud(500, 0.8, 5, n_own)
     x = x + np.random.default_rng(6).uniform(-0.05, 0.05, x.shape)  # not wrapped
     sigma, k = 1.1, 2.5
@@ -68,12 +233,12 @@ def test_incidence_and_forces_equal_numpy_bitwise(monkeypatch, n_own):
     f_jit = pl.forces(x, sigma, k)
     csr_jit = (pl.Dt.indptr.copy(), pl.Dt.indices.copy(), pl.Dt.data.copy())
     shift_jit = pl._shift_t.copy()
-    _numpy_twin(monkeypatch)
-    ref = PairList(x, gid, n_own, box, sigma + 0.3)
-    assert np.array_equal(shift_jit, ref._shift_t)
-    for got, want in zip(csr_jit, (ref.Dt.indptr, ref.Dt.indices, ref.Dt.data)):
-        assert np.array_equal(got, want)
-    assert np.array_equal(f_jit, ref.forces(x, sigma, k))
+    with numpy_twins():  # the twin's forces through its D^T
+        ref = PairList(x, gid, n_own, box, sigma + 0.3)
+        assert np.array_equal(shift_jit, ref._shift_t)
+        for got, want in zip(csr_jit, (ref.Dt.indptr, ref.Dt.indices, ref.Dt.data)):
+            assert np.array_equal(got, want)
+        assert np.array_equal(f_jit, ref.forces(x, sigma, k))
     if n_own == len(x):  # no ghosts: all forces are there, check the physics
         f_bf, _ = brute_force(wrap(x, box), box, sigma, k)
         assert np.abs(f_jit - f_bf).max() < 1e-12 * np.abs(f_bf).max()
@@ -98,44 +263,33 @@ def test_three_pass_forces_equal_the_fused_pass_bitwise(monkeypatch, n_own, k):
                                 kernels.pair_scratch(len(a)))
     assert np.array_equal(fused, three) and np.all(np.isfinite(three))
     assert np.array_equal(pl.forces(x, sigma, k), fused) and pl._scratch  # PairList's form
-    monkeypatch.setattr(kernels, "THREE_PASS_MAX_PAIRS", len(a) - 1)
+    monkeypatch.setattr(forces, "THREE_PASS_MAX_PAIRS", len(a) - 1)
     assert kernels.pair_scratch(len(a)) is None
     above = PairList(x, gid, n_own, box, sigma + 0.3)
     assert np.array_equal(above.forces(x, sigma, k), fused) and above._scratch == ()
 
 
-@jit
-def test_fire_step_kernels_equal_numpy_bitwise(monkeypatch):
+def test_fire_step_kernels_equal_the_formulas():
     rng = np.random.default_rng(11)
     f, v = rng.standard_normal((2, 1000, 3))
     f[3] = 0.0
     u0 = rng.uniform(-0.1, 0.1, (1000, 3))
     terms = rng.standard_normal((1000, 3)) * 1e-3
     scale = np.ldexp(1.0, np.array([50, 52, 47]))
-    results = []
-    for use_jit in (True, False):
-        monkeypatch.setattr(kernels, "JIT", use_jit)
-        out = {"terms": kernels.fire_terms(f, v), "absmax": kernels.column_absmax(terms),
-               "sum": kernels.scaled_int_sum(terms, scale)}
-        for mix in (True, False):
-            u, vv = u0.copy(), v.copy()
-            out[f"moved{mix}"] = kernels.fire_move(u, vv, f, 0.07, mix, 0.9, 0.013, 0.11)
-            out[f"u{mix}"], out[f"v{mix}"] = u, vv
-        results.append(out)
-    for key in results[0]:
-        assert np.array_equal(results[0][key], results[1][key]), key
-    # and against the formulas written out
-    assert np.array_equal(results[0]["absmax"], np.abs(terms).max(axis=0))
-    assert np.array_equal(results[0]["sum"], np.rint(terms * scale).astype(np.int64).sum(axis=0))
-    d = results[0]["uTrue"]
-    assert results[0]["movedTrue"] == np.max((d * d).sum(axis=1))
+    assert np.array_equal(kernels.fire_terms(f, v), np.stack(
+        [(f * v).sum(axis=1), (v * v).sum(axis=1), (f * f).sum(axis=1)], axis=1))
+    assert np.array_equal(kernels.column_absmax(terms), np.abs(terms).max(axis=0))
+    assert np.array_equal(kernels.scaled_int_sum(terms, scale),
+                          np.rint(terms * scale).astype(np.int64).sum(axis=0))
+    u, vv = u0.copy(), v.copy()
+    moved = kernels.fire_move(u, vv, f, 0.07, True, 0.9, 0.013, 0.11)
     w = (v + 0.07 * f) * 0.9 + 0.013 * f
-    assert np.array_equal(results[0]["vTrue"], w)
-    assert np.array_equal(results[0]["uTrue"], u0 + 0.11 * w)
+    assert np.array_equal(vv, w) and np.array_equal(u, u0 + 0.11 * w)
+    assert moved == np.max((u * u).sum(axis=1))
 
 
 @jit
-def test_fused_fire_sums_equal_the_separate_kernels_bitwise(monkeypatch):
+def test_fused_fire_sums_equal_the_separate_kernels_bitwise():
     """fire_terms_max (terms and maxima in one pass, the maxima by bit patterns) and the
     branch-free 3-column scaled_int_sum give exactly the separate kernels' numbers,
     including signed zeros, ties at .5 (rint rounds them to even), and NaN."""
@@ -144,14 +298,13 @@ def test_fused_fire_sums_equal_the_separate_kernels_bitwise(monkeypatch):
     f[7] = -0.0
     v[7] = [np.inf, 0.0, 1.0]  # F.v = -0 * inf: NaN; v.v: inf
     out = np.empty_like(f)
-    for use_jit in (True, False):
-        monkeypatch.setattr(kernels, "JIT", use_jit)
-        terms, top = kernels.fire_terms_max(f, v, out)
-        assert terms is out and np.array_equal(out, kernels.fire_terms(f, v), equal_nan=True)
+    for compiled in (True, False):
+        with _loops(compiled):
+            terms, top = kernels.fire_terms_max(f, v, out)
+            assert terms is out and np.array_equal(out, kernels.fire_terms(f, v), equal_nan=True)
         want = np.abs(out).max(axis=0)  # column 0 has inf*0 = NaN, column 1 an inf
         assert np.isnan(top[0]) and np.isnan(want[0]) and top[1] == want[1] == np.inf
         assert top[2] == want[2]
-    monkeypatch.setattr(kernels, "JIT", True)
     g = np.abs(rng.standard_normal((5000, 3))) * np.array([1e-3, 1.0, 1e5])
     g[:, 0] *= np.sign(rng.standard_normal(5000))
     for terms in (g, np.array([[0.5, 1.5, 2.5], [-0.5, -1.5, -2.5], [3.5, -0.0, -7.5]])):
@@ -176,10 +329,10 @@ def test_column_absmax_propagates_nan():
 
 
 @jit
-def test_packing_is_bitwise_the_same_without_numba(comm, monkeypatch):
+def test_packing_is_bitwise_the_same_without_numba(comm):
     with_jit = make_packing(comm, 250, 0.74, 3)
-    _numpy_twin(monkeypatch)
-    without = make_packing(comm, 250, 0.74, 3)
+    with numpy_twins():
+        without = make_packing(comm, 250, 0.74, 3)
     for attrs in (with_jit.attrs, without.attrs):
         attrs.pop("minimization_seconds")
     assert with_jit.attrs == without.attrs  # iterations, energy, z, max force, ...
@@ -189,7 +342,7 @@ def test_packing_is_bitwise_the_same_without_numba(comm, monkeypatch):
 
 @jit
 @pytest.mark.parametrize("size,n,cutoff", [(4, 800, 1.4), (3, 60, 1.3), (5, 2000, 1.6)])
-def test_halo_sends_equal_numpy_and_cover_every_close_pair(monkeypatch, size, n, cutoff):
+def test_halo_sends_cover_every_close_pair(size, n, cutoff):
     """Simulate ``size`` ranks owning SFC ranges; each ghost set must hold every
     other-rank particle within the cutoff of an own one (O(N^2) check)."""
     from granmpi.decomposition import ownership_range, sfc_order
@@ -207,11 +360,7 @@ def test_halo_sends_equal_numpy_and_cover_every_close_pair(monkeypatch, size, n,
     all_cells, owner = all_cells[srt], owner[srt]
     received = [set() for _ in range(size)]
     for r, (lo, hi) in enumerate(ranges):
-        monkeypatch.setattr(kernels, "JIT", True)
         send, counts = kernels.halo_sends(cid[lo:hi], mines[r], all_cells, owner, ncell, r, size)
-        monkeypatch.setattr(kernels, "JIT", False)
-        ref_send, ref_counts = kernels.halo_sends(cid[lo:hi], mines[r], all_cells, owner, ncell, r, size)
-        assert np.array_equal(send, ref_send) and np.array_equal(counts, ref_counts)
         for dest, part in zip(range(size), np.split(send, np.cumsum(counts)[:-1])):
             received[dest].update((lo + part).tolist())
     d = x[:, None, :] - x[None, :, :]
@@ -225,8 +374,8 @@ def test_halo_sends_equal_numpy_and_cover_every_close_pair(monkeypatch, size, n,
 @jit
 @pytest.mark.parametrize("transverse", [False, True])
 @pytest.mark.parametrize("add", ["none", "other", "same"])
-def test_contact_product_equals_numpy_bitwise_and_dense(monkeypatch, transverse, add):
-    """Rows of H x from incidences, with ghost partners: compiled = twin, = dense blocks."""
+def test_contact_product_equals_the_dense_blocks(transverse, add):
+    """Rows of H x from incidences, with ghost partners, in two passes: the dense blocks."""
     rng = np.random.default_rng(11)
     n_own, n_ghost, k = 50, 20, 1.7
     p = np.repeat(np.arange(n_own), rng.integers(0, 9, n_own))  # rows, some empty
@@ -252,11 +401,11 @@ def test_contact_product_equals_numpy_bitwise_and_dense(monkeypatch, transverse,
     rows_all = np.arange(n_own)
     results = []
     for compiled in (True, False):
-        monkeypatch.setattr(kernels, "JIT", compiled)
         out = w.copy() if add == "same" else np.full((n_own, 3), np.nan)
         extra = {"none": None, "other": w, "same": out}[add]
         for rows in (rows_all[::2], rows_all[1::2]):  # in two passes, as the operator does
-            kernels.contact_product(indptr, partner, nrm, k, b, x[:n_own], x[n_own:],
+            with _loops(compiled):
+                kernels.contact_product(indptr, partner, nrm, k, b, x[:n_own], x[n_own:],
                                     extra, rows, out)
         results.append(out)
     assert np.array_equal(results[0], results[1])

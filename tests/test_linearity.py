@@ -20,7 +20,7 @@ from mpi4py import MPI
 
 from granmpi.io import write_modes, write_packing
 from granmpi.log import get_logger
-from granmpi.md import MDConfig, run_md
+from granmpi.dynamics import MDConfig, run_md
 from granmpi.modes import lowest_modes
 from granmpi.operators import assemble_hessian, destroying
 from granmpi.packing import make_packing

@@ -24,7 +24,7 @@ from mpi4py import MPI
 from granmpi.cli import main
 from granmpi.errors import InputError
 from granmpi.log import get_logger
-from granmpi.md import EXIT_INTERRUPTED, MDConfig, checkpoint_path, run_md
+from granmpi.dynamics import EXIT_INTERRUPTED, MDConfig, checkpoint_path, run_md
 
 from conftest import copy_shared, stored_packing
 

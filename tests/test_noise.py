@@ -3,13 +3,14 @@
 No MPI: every rank computes the same numbers, which is the point.
 """
 
+import contextlib
 import math
 
 import numpy as np
 import pytest
 
-from granmpi import noise
 from granmpi.errors import InputError
+from granmpi.kernels import box_muller, numba_enabled, numpy_twins
 from granmpi.noise import NORMAL_BOUND, normal_forces, philox4x32, philox4x64
 
 # Random123 kat_vectors, philox4x32_10: (counter, key, result)
@@ -144,7 +145,7 @@ def test_box_muller_bounds_and_grid():
     a_max, b = 2**40 - 1, np.array([0, 2**22, 2**23, 2**24 - 1], dtype=np.uint64)
     words = np.concatenate([(b << np.uint64(40)) | np.uint64(a_max), b << np.uint64(40)])
     out = np.empty(2 * len(words))
-    noise._box_muller(words.copy(), out)
+    box_muller(words.copy(), out)
     theta = 2 * np.pi * b.astype(float) / 2**24
     r = math.sqrt(-2 * math.log(2.0**-40))
     assert math.isclose(r, NORMAL_BOUND, rel_tol=1e-15) and NORMAL_BOUND < 16
@@ -154,18 +155,19 @@ def test_box_muller_bounds_and_grid():
     assert np.abs(out).max() <= NORMAL_BOUND
 
 
-def test_box_muller_compiled_and_numpy_twin_agree():
-    """The compiled transform and its numpy twin: the same numbers to 1e-15 NORMAL_BOUND,
-    and both the documented r cos(theta), r sin(theta) (the angle tables) to 1e-14."""
-    if noise._box_muller_jit is None:
-        pytest.skip("numba not available")
+@pytest.mark.parametrize("compiled", [True, False])
+def test_box_muller_is_the_documented_transform(compiled):
+    """The compiled transform and its numpy twin (against each other in
+    tests/test_kernels.py) are both the documented r cos(theta), r sin(theta) (the angle
+    tables) to 1e-14."""
+    if compiled and not numba_enabled():
+        pytest.skip("numba not in use")
     words = np.random.default_rng(5).integers(0, 2**64, 70_000, dtype=np.uint64,
                                               endpoint=False)
     words[:4] = [0, 2**64 - 1, 2**40 - 1, np.uint64(2**23) << np.uint64(40)]
-    out = [np.full(2 * len(words), np.nan) for _ in range(2)]
-    noise._box_muller(words, out[0])
-    noise._box_muller_numpy(words, out[1])
-    assert np.abs(out[0] - out[1]).max() <= 1e-15 * NORMAL_BOUND
+    out = [np.full(2 * len(words), np.nan)]
+    with contextlib.nullcontext() if compiled else numpy_twins():
+        box_muller(words, out[0])
     a = (words & np.uint64(2**40 - 1)).astype(float)
     b = (words >> np.uint64(40)).astype(float)
     r = np.sqrt(-2.0 * np.log(1.0 - a * 2.0**-40))

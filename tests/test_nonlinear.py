@@ -9,6 +9,7 @@ distribution of the velocities under Stokes drag, which holds for any
 potential. Assertions are on gathered values, the same on every rank.
 """
 
+import contextlib
 import os
 
 import h5py
@@ -16,16 +17,14 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from granmpi import kernels
 from granmpi.cli import main
-from granmpi.dynamics import Integrator
+from granmpi.dynamics import Integrator, MDConfig, NonlinearIntegrator, checkpoint_path, run_md
 from granmpi.errors import InputError
 from granmpi.io import write_packing
+from granmpi.kernels import (ActivePairs, contact_forces, kick, kick_drift, numba_enabled,
+                             numpy_twins)
 from granmpi.log import get_logger
-from granmpi.md import MDConfig, checkpoint_path, run_md
 from granmpi.noise import normal_forces
-from granmpi.nonlinear import (ActivePairs, NonlinearIntegrator, contact_forces, kick,
-                                kick_drift)
 from granmpi.operators import contact_hessian, damping_operator, destroying
 from granmpi.packing import Packing, make_packing
 
@@ -151,9 +150,16 @@ def test_small_energy_changes_against_the_stressed_quadratic_form(packing, R, sc
     assert abs(change / expected - 1) < 1e-14 / scale + 2 * scale, (change, expected)
 
 
-def test_compiled_loop_and_numpy_twin_are_bitwise_equal(packing):
-    if not kernels.JIT:
-        pytest.skip("numba not available")
+def _loops(compiled):
+    """The compiled loops (as in use), or the numpy twins."""
+    return contextlib.nullcontext() if compiled else numpy_twins()
+
+
+def test_contact_passes_compiled_and_twin_record_and_reuse_the_contacts(packing):
+    """Whole passes, compiled and twin bit for bit; the damping-only pass over the recorded
+    pairs equals a full pass (every kernel against its twin: tests/test_kernels.py)."""
+    if not numba_enabled():
+        pytest.skip("numba not in use")
     u, v = _random_state(packing.n, 0.03, 0.1, seed=9)
     with NonlinearIntegrator(packing, "tangential", 0.005, 0.0, 0, **ETA) as integ:
         _start(integ, packing, u, v)
@@ -165,17 +171,19 @@ def test_compiled_loop_and_numpy_twin_are_bitwise_equal(packing):
             for jit in (True, False):
                 fc, fd = np.full((integ.n_own, 3), 7.0), np.full((integ.n_own, 3), 7.0)
                 active = ActivePairs(len(integ.a))
-                contact_forces(*args, conservative, damped, fc, fd, active, jit=jit)
+                with _loops(jit):
+                    contact_forces(*args, conservative, damped, fc, fd, active)
                 out.append((fc, fd, active.index[:active.count].copy()))
                 if not conservative:  # the damping-only pass over the recorded pairs
                     vl2 = vl * 1.7 - 0.01
                     fd2 = np.full((integ.n_own, 3), 7.0)
-                    contact_forces(ul, vl2, integ.pairs, integ.n_own, 1.0, 1.3, 0.4, 0.15,
-                                   False, True, fc, fd2, active, jit=jit)
                     full = ActivePairs(len(integ.a))  # the same from a full pass
                     fd3 = np.full((integ.n_own, 3), 7.0)
-                    contact_forces(ul, vl2, integ.pairs, integ.n_own, 1.0, 1.3, 0.4, 0.15,
-                                   False, True, np.zeros_like(fc), fd3, full, jit=jit)
+                    with _loops(jit):
+                        contact_forces(ul, vl2, integ.pairs, integ.n_own, 1.0, 1.3, 0.4, 0.15,
+                                       False, True, fc, fd2, active)
+                        contact_forces(ul, vl2, integ.pairs, integ.n_own, 1.0, 1.3, 0.4, 0.15,
+                                       False, True, np.zeros_like(fc), fd3, full)
                     assert np.array_equal(fd2, fd3) and np.abs(fd2 - fd).max() > 0
             assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
             if damped:  # the pairs in contact are recorded for the damping-only pass
@@ -189,16 +197,17 @@ def test_compiled_loop_and_numpy_twin_are_bitwise_equal(packing):
         assert np.abs(k - np.rint(k)).max() < 1e-12 and np.abs(c).max() < 1.3
 
 
-def test_kick_drift_compiled_and_twin_bitwise_equal():
-    if not kernels.JIT:
-        pytest.skip("numba not available")
+def test_kicks_leave_out_zero_terms_and_flag_non_finite_velocities():
+    if not numba_enabled():
+        pytest.skip("numba not in use")
     rng = np.random.default_rng(3)
     fc, fd, fr, ub = (rng.normal(size=(50, 3)) for _ in range(4))
     out = []
     for jit in (True, False):
         u, v = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
         u[:], v[:] = 0.5, -0.25
-        top = kick_drift(u, v, fc, fd, fr, 0.0025, 0.005, ub, jit=jit)
+        with _loops(jit):
+            top = kick_drift(u, v, fc, fd, fr, 0.0025, 0.005, ub)
         out.append((u, v, top))
     assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
     assert out[0][2][2] and out[1][2][2]
@@ -207,7 +216,8 @@ def test_kick_drift_compiled_and_twin_bitwise_equal():
     vs = []
     for jit in (True, False):  # DPD-VV's second half-kick
         v = np.full((50, 3), 0.3)
-        kick(v, fc, fd, fr, 0.0025, jit=jit)
+        with _loops(jit):
+            kick(v, fc, fd, fr, 0.0025)
         vs.append(v)
     assert np.array_equal(vs[0], vs[1])
     assert np.array_equal(vs[0], 0.3 + 0.0025 * ((fc + fd) + fr))
@@ -219,8 +229,9 @@ def test_kick_drift_compiled_and_twin_bitwise_equal():
         for flags in ((False, False), (zero_fd, zero_fr)):
             for jit in (True, False):
                 u, v, w = np.full((50, 3), 0.5), np.full((50, 3), -0.25), np.full((50, 3), 0.3)
-                top = kick_drift(u, v, fc, d, r, 0.0025, 0.005, ub, *flags, jit=jit)
-                kick(w, fc, d, r, 0.0025, *flags, jit=jit)
+                with _loops(jit):
+                    top = kick_drift(u, v, fc, d, r, 0.0025, 0.005, ub, *flags)
+                    kick(w, fc, d, r, 0.0025, *flags)
                 ref.append((u, v, w, top))
         for u, v, w, top in ref[1:]:
             assert np.array_equal(u, ref[0][0]) and np.array_equal(v, ref[0][1])

@@ -17,7 +17,7 @@ from granmpi.errors import InputError
 from granmpi.exact import ExactConfig
 from granmpi.job import parse_job, run_job
 from granmpi.log import get_logger
-from granmpi.md import MDConfig
+from granmpi.dynamics import MDConfig
 from granmpi.modes import ModesConfig
 from granmpi.packing import PackConfig
 
@@ -204,7 +204,8 @@ def test_stage_options_are_in_petsc_only_while_the_stage_runs():
 
 
 def test_exit_statuses_and_checkpoint_name_have_one_source():
-    from granmpi import exact, md
+    from granmpi import exact
+    from granmpi.dynamics import md
 
     assert md.EXIT_INTERRUPTED is params.EXIT_INTERRUPTED is exact.EXIT_INTERRUPTED
     assert md.checkpoint_path is params.checkpoint_path

@@ -17,7 +17,7 @@ from granmpi.errors import InputError
 from granmpi.exact import ExactConfig, run_exact
 from granmpi.io import write_packing
 from granmpi.log import get_logger
-from granmpi.md import MDConfig, run_md
+from granmpi.dynamics import MDConfig, run_md
 from granmpi.modes import FloppyError, lowest_modes
 from granmpi.operators import (assemble_hessian, damping_operator, destroying, floppiness,
                                to_dense)

@@ -1,4 +1,4 @@
-"""The run skeleton (granmpi.runs) and the observable protocol (granmpi.observables).
+"""The run skeleton (granmpi.dynamics.runs) and the observable protocol (granmpi.observables).
 
 References written here: a toy run whose state is a counter (its checkpoints,
 its stops and its resumes are checked against the tick arithmetic of the
@@ -22,9 +22,9 @@ from mpi4py import MPI
 from granmpi.errors import InputError
 from granmpi.exact import ExactConfig, run_exact
 from granmpi.log import get_logger
-from granmpi.md import MDConfig, run_md
+from granmpi.dynamics import MDConfig, run_md
 from granmpi.observables import OBSERVABLES, BlockAverage, Observable
-from granmpi.runs import Estimate, Run, Signals, datasets, read_data
+from granmpi.dynamics.runs import Estimate, Run, Signals, datasets, read_data
 
 from conftest import assert_same_run, copy_shared, stored_packing
 from loglines import LogLines

@@ -21,7 +21,7 @@ from granmpi.dynamics import Integrator
 from granmpi.errors import InputError
 from granmpi.io import write_modes, write_packing
 from granmpi.log import get_logger
-from granmpi.md import MDConfig, run_md
+from granmpi.dynamics import MDConfig, run_md
 from granmpi.modes import lowest_modes
 from granmpi.noise import normal_forces
 from granmpi.observables import ModeProjection

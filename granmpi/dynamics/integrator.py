@@ -103,11 +103,11 @@ import numpy as np
 from mpi4py import MPI
 from numpy.polynomial import Polynomial
 
-from .errors import ConvergenceError, InputError, check_integer, check_number
-from .log import Progress
-from .noise import normal_forces
-from .parallel import row_means
-from .operators import Destroyable
+from ..errors import ConvergenceError, InputError, check_integer, check_number
+from ..log import Progress
+from ..noise import normal_forces
+from ..operators import Destroyable
+from ..parallel import row_means
 
 __all__ = ["Integrator", "stability_limit", "limit_from_spectrum", "mode_stable",
            "mode_stability_limit", "largest_eigenvalue"]

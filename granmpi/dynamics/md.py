@@ -46,19 +46,19 @@ from dataclasses import asdict
 
 import numpy as np
 
-from .dynamics import Integrator, largest_eigenvalue, limit_from_spectrum
-from .errors import InputError
-from .io import (atomic_h5, check_checkpoint, check_group_free, check_same_config, h5_open,
-                 read_modes_for, read_modes_hessian, read_packing, snapshot_attrs, write_group)
-from .params import (DYNAMICS, EXIT_INTERRUPTED, HESSIAN_MODELS, HESSIANS, checkpoint_path,
-                     config, snapshot_path)
-from .observables import OBSERVABLES, Observers
-from .operators import (DAMPING_MODELS, assemble_hessian, contact_hessian, damping_operator,
-                        require_rigid)
+from ..errors import InputError
+from ..io import (atomic_h5, check_checkpoint, check_group_free, check_same_config, h5_open,
+                  read_modes_for, read_modes_hessian, read_packing, snapshot_attrs, write_group)
+from ..params import (DYNAMICS, EXIT_INTERRUPTED, HESSIAN_MODELS, HESSIANS, checkpoint_path,
+                      config, snapshot_path)
+from ..observables import OBSERVABLES, Observers
+from ..operators import (DAMPING_MODELS, assemble_hessian, contact_hessian, damping_operator,
+                         require_rigid)
+from ..theory import relaxation_time
+from .integrator import Integrator, largest_eigenvalue, limit_from_spectrum
 from .runs import Run, put_rows, read_data
-from .theory import relaxation_time
 
-__all__ = ["MDConfig", "MDRun", "run_md", "OBSERVABLES", "HESSIANS", "HESSIAN_MODELS",
+__all__ = ["MDConfig", "MDRun", "OBSERVABLES", "HESSIANS", "HESSIAN_MODELS",
            "DYNAMICS", "EXIT_INTERRUPTED", "checkpoint_path", "snapshot_path"]
 
 CHECK_EVERY = 100          # steps between collective checks for signals and checkpoint time
@@ -397,20 +397,3 @@ class MDRun(Run):
                 f.attrs["n_written"] = self.n_snap
         self.remove_checkpoint()
         return dict(data=data, attrs=attrs)
-
-
-def run_md(comm, path, config, logger, resume=False, force=False, checkpoint=None,
-           snapshots=None, checkpoint_every=600.0, command=None, stop_at=None,
-           extra_observables=()):
-    """Run (or resume) md on ``path``; returns the results, or None if interrupted.
-
-    ``stop_at``: behave as if SIGTERM arrived at that step (for tests);
-    ``extra_observables``: see :class:`MDRun`.
-    """
-    if config.dynamics == "nonlinear":
-        from .nonlinear import NonlinearRun as run_class
-    else:
-        run_class = MDRun
-    run = run_class(comm, path, config, logger, resume, force, checkpoint, snapshots, command,
-                    extra_observables)
-    return run.drive(checkpoint_every, stop_at)

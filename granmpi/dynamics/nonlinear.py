@@ -35,11 +35,12 @@ pair and u only, not on when the list was built, so a run continues bitwise
 after a restore; forces are summed per particle in pair order (the order of
 the partners' global indices), so they are bitwise the same on any number of
 ranks. The trajectory differs between rank counts only by the rounding of
-the mean removal (see :mod:`granmpi.dynamics`).
+the mean removal (see :mod:`granmpi.dynamics.integrator`).
 
-The pair loop (:func:`contact_forces`) is compiled with numba when available,
-with a numpy twin performing the same floating-point operations in the same
-order (``GRANMPI_JIT=0`` forces it; ``tests/test_nonlinear.py`` checks both).
+The passes over the pairs and the kicks are the kernels of
+:mod:`granmpi.kernels.nonlinear` (compiled loops with bitwise numpy twins).
+The run itself is :class:`NonlinearRun`, md's run
+(:class:`granmpi.dynamics.md.MDRun`) with this integrator and its observers.
 
 Stability. dt is checked against the DPD-VV limit of the linearisation
 (computed by the md set-up from lambda_max of H and the damping); contacts
@@ -54,277 +55,24 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from . import kernels
-from .decomposition import Halo, wrap
-from .errors import InputError, check_integer, check_number
+from ..decomposition import Halo, wrap
+from ..errors import InputError, check_integer, check_number
+from ..kernels import ActivePairs, contact_forces, kick, kick_drift, pair_list
+from ..noise import normal_forces
+from ..observables import BlockAverage, Observable, Observers
+from ..operators import Destroyable
+from ..parallel import allreduce_sum_int, exact_sum, global_max, row_means
+from ..params import ETA, MODELS
 from .md import MDRun
-from .noise import normal_forces
-from .observables import BlockAverage, Observable, Observers
-from .operators import Destroyable
-from .parallel import allreduce_sum_int, exact_sum, global_max, row_means
-from .params import ETA, MODELS
 
-__all__ = ["NonlinearIntegrator", "NonlinearObservers", "NonlinearRun", "contact_forces",
-           "kick_drift", "kick", "ActivePairs", "NonlinearContacts", "NonlinearEnergy", "CurrentPsi",
-           "Quench", "current_psi",
+__all__ = ["NonlinearIntegrator", "NonlinearObservers", "NonlinearRun", "NonlinearContacts",
+           "NonlinearEnergy", "CurrentPsi", "Quench", "current_psi", "quench",
            "SKIN", "MAX_STEP_MOVE", "REARRANGED"]
 
 SKIN = 0.2            # sigma: pair-list skin; rebuilt after a move of half of it
 MAX_STEP_MOVE = 0.05  # sigma: a larger move in one step means the run is unstable
 REARRANGED = 1e-4     # sigma: a quench farther than this from R is a rearrangement
 QUENCH_FTOL = 1e-12   # k sigma: FIRE tolerance of the final quench
-
-
-# ---------------------------------------------------------------- the pair loop
-#
-# A pass over the listed pairs streams per pair the local indices (int32)
-# and the reference separation ``c = (R_a - R_b) + shift`` (float64 rows,
-# fixed at the build): measured at N = 64000, streaming c is about 1.4 times
-# faster than forming it from the reference positions and an int8 image
-# (``docs/benchmarks/nonlinear.md``). When the pairs are damped, the pairs in
-# contact and their normals are recorded, so the damping-only pass of
-# DPD-VV (step 5, at the same u) visits only them, with the same normals.
-
-class ActivePairs:
-    """The pairs in contact at the last full pass, and their normals (capacity: the list)."""
-
-    def __init__(self, capacity):
-        self.index = np.zeros(capacity, dtype=np.int64)
-        self.normal = np.zeros((capacity, 3))
-        self.count = -1  # no pass yet
-
-
-def _forces_py(u, v, a, b, c, n_own, sigma, k, eta_n, eta_t, conservative, damped,
-               fc, fd, act, nrm):
-    d = c + (u[a] - u[b])
-    r2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
-    sigma2 = (sigma * (1.0 + 1e-14)) ** 2
-    keep = np.flatnonzero(r2 < sigma2)
-    r = np.sqrt(r2[keep])
-    inside = r < sigma
-    keep, r = keep[inside], r[inside]
-    d = d[keep]
-    inv = 1.0 / r
-    if damped:
-        act[:len(keep)] = keep
-        nrm[:len(keep)] = d * inv[:, None]
-    fc[:] = 0.0
-    if conservative:
-        g = k * (sigma - r) * inv
-        _scatter(a[keep], b[keep], n_own, d * g[:, None], fc)
-    _damping_py(v, a, b, act, nrm, len(keep), n_own, eta_n, eta_t, damped, fd)
-    return len(keep)
-
-
-def _scatter(pa, pb, n_own, w, out):
-    """out[a] += w, out[b] -= w in pair order (x - w == x + (-w) exactly)."""
-    idx = np.empty(2 * len(pa), dtype=np.int64)
-    idx[0::2], idx[1::2] = pa, pb
-    use = idx < n_own
-    vals = np.empty((2 * len(pa), 3))
-    vals[0::2], vals[1::2] = w, -w
-    np.add.at(out, idx[use], vals[use])
-
-
-def _damping_py(v, a, b, act, nrm, count, n_own, eta_n, eta_t, damped, fd):
-    fd[:] = 0.0
-    if not damped:
-        return
-    keep, normal = act[:count], nrm[:count]
-    pa, pb = a[keep], b[keep]
-    e = v[pa] - v[pb]
-    t = normal[:, 0] * e[:, 0] + normal[:, 1] * e[:, 1] + normal[:, 2] * e[:, 2]
-    g = (eta_n * t)[:, None] * normal
-    if eta_t != 0.0:
-        g = g + eta_t * (e - normal * t[:, None])
-    _scatter(pa, pb, n_own, -g, fd)
-
-
-def _forces_body(u, v, a, b, c, n_own, sigma, k, eta_n, eta_t, conservative, damped,
-                 fc, fd, act, nrm):
-    sigma2 = (sigma * (1.0 + 1e-14)) ** 2
-    fc[:, :] = 0.0
-    count = 0
-    for p in range(a.shape[0]):
-        i, j = a[p], b[p]
-        d0 = c[p, 0] + (u[i, 0] - u[j, 0])
-        d1 = c[p, 1] + (u[i, 1] - u[j, 1])
-        d2 = c[p, 2] + (u[i, 2] - u[j, 2])
-        r2 = d0 * d0 + d1 * d1 + d2 * d2
-        if r2 >= sigma2:
-            continue
-        r = np.sqrt(r2)
-        if r >= sigma:
-            continue
-        inv = 1.0 / r
-        if damped:
-            act[count] = p
-            nrm[count, 0] = d0 * inv
-            nrm[count, 1] = d1 * inv
-            nrm[count, 2] = d2 * inv
-        count += 1
-        if conservative:
-            g = k * (sigma - r) * inv
-            w0, w1, w2 = d0 * g, d1 * g, d2 * g
-            if i < n_own:
-                fc[i, 0] += w0
-                fc[i, 1] += w1
-                fc[i, 2] += w2
-            if j < n_own:
-                fc[j, 0] -= w0
-                fc[j, 1] -= w1
-                fc[j, 2] -= w2
-    _damping_body(v, a, b, act, nrm, count, n_own, eta_n, eta_t, damped, fd)
-    return count
-
-
-def _damping_body(v, a, b, act, nrm, count, n_own, eta_n, eta_t, damped, fd):
-    fd[:, :] = 0.0
-    if not damped:
-        return
-    for q in range(count):
-        p = act[q]
-        i, j = a[p], b[p]
-        n0, n1, n2 = nrm[q, 0], nrm[q, 1], nrm[q, 2]
-        e0, e1, e2 = v[i, 0] - v[j, 0], v[i, 1] - v[j, 1], v[i, 2] - v[j, 2]
-        t = n0 * e0 + n1 * e1 + n2 * e2
-        et = eta_n * t
-        g0, g1, g2 = et * n0, et * n1, et * n2
-        if eta_t != 0.0:
-            g0 = g0 + eta_t * (e0 - n0 * t)
-            g1 = g1 + eta_t * (e1 - n1 * t)
-            g2 = g2 + eta_t * (e2 - n2 * t)
-        if i < n_own:
-            fd[i, 0] -= g0
-            fd[i, 1] -= g1
-            fd[i, 2] -= g2
-        if j < n_own:
-            fd[j, 0] += g0
-            fd[j, 1] += g1
-            fd[j, 2] += g2
-
-
-if kernels.JIT:
-    _damping_body = kernels.compiled(_damping_body)
-_forces_jit = kernels.compiled(_forces_body)
-
-
-def contact_forces(u, v, pairs, n_own, sigma, k, eta_n, eta_t, conservative, damped, fc, fd,
-                   active, jit=None):
-    """Contact forces on the owned particles into fc and the contact damping into fd.
-
-    ``u``, ``v`` (n_local, 3): displacements and velocities, own rows then
-    ghosts; ``pairs`` = (a, b, c): the pairs' local indices and reference
-    separations (P, 3), so that ``d = c + (u_a - u_b)``; only pairs with ``|d| < sigma``
-    act: ``fc_a += k (sigma - r) n``, ``fd_a -= eta_n n (n . (v_a - v_b)) +
-    eta_t (I - n n^T)(v_a - v_b)``, the opposite on b, for the partners that
-    are owned (index < n_own). ``conservative``: a full pass over the pairs,
-    forces and damping, recording (when ``damped``) the pairs in contact and
-    their normals in ``active`` (:class:`ActivePairs`); otherwise only fd, over the recorded
-    pairs (the same u as the last full pass: DPD-VV's step 5), or over all
-    pairs if none is recorded. ``damped`` False leaves fd at zero; fc is
-    zero after a damping-only call. ``jit``: None uses the compiled loop when
-    numba is there; False the twin (the same operations in the same order).
-    """
-    a, b, c = pairs
-    compiled = (kernels.JIT if jit is None else jit) and kernels.JIT
-    if conservative or active.count < 0:
-        f = _forces_jit if compiled else _forces_py
-        active.count = int(f(u, v, a, b, c, int(n_own), float(sigma), float(k),
-                             float(eta_n), float(eta_t), bool(conservative), bool(damped), fc,
-                             fd, active.index, active.normal))
-    else:
-        fc[:] = 0.0
-        f = _damping_body if compiled else _damping_py
-        f(v, a, b, active.index, active.normal, active.count, int(n_own), float(eta_n),
-          float(eta_t), bool(damped), fd)
-
-
-def _total(fc, fd, fr, zero_fd, zero_fr):
-    """fc + fd + fr in that order, leaving out the terms known to be zero."""
-    if zero_fd:
-        return fc if zero_fr else fc + fr
-    return fc + fd if zero_fr else (fc + fd) + fr
-
-
-def _kick_drift_py(u, v, fc, fd, fr, h, dt, u_built, zero_fd, zero_fr):
-    v += h * _total(fc, fd, fr, zero_fd, zero_fr)
-    u += dt * v
-    moved = u - u_built
-    m2 = float(np.max((moved * moved).sum(axis=1), initial=0.0))
-    v2 = float(np.max((v * v).sum(axis=1), initial=0.0))
-    return m2, v2, bool(np.all(np.isfinite(v)))
-
-
-def _force_body(fc, fd, fr, i, x, zero_fd, zero_fr):
-    """fc + fd + fr at (i, x), the order of :func:`_total`."""
-    if zero_fd:
-        return fc[i, x] if zero_fr else fc[i, x] + fr[i, x]
-    return fc[i, x] + fd[i, x] if zero_fr else (fc[i, x] + fd[i, x]) + fr[i, x]
-
-
-_force_jit = kernels.compiled(_force_body)
-
-
-def _kick_drift_body(u, v, fc, fd, fr, h, dt, u_built, zero_fd, zero_fr):
-    # the update in a loop of its own, the maxima in another: without the
-    # branches of the checks the update loop vectorises (2.5 times faster at
-    # N = 64000); the sum of the |v|^2 flags a non-finite v, then looked for
-    n = u.shape[0]
-    for i in range(n):
-        for x in range(3):
-            v[i, x] += h * _force_jit(fc, fd, fr, i, x, zero_fd, zero_fr)
-            u[i, x] += dt * v[i, x]
-    m2, v2, total = 0.0, 0.0, 0.0
-    for i in range(n):
-        w = v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1] + v[i, 2] * v[i, 2]
-        total += w
-        v2 = max(v2, w)
-        m0, m1, mm2 = u[i, 0] - u_built[i, 0], u[i, 1] - u_built[i, 1], u[i, 2] - u_built[i, 2]
-        m2 = max(m2, m0 * m0 + m1 * m1 + mm2 * mm2)
-    finite = True
-    if not np.isfinite(total):  # an overflow of finite terms, or a non-finite v
-        for i in range(n):
-            for x in range(3):
-                if not np.isfinite(v[i, x]):
-                    finite = False
-    return m2, v2, finite
-
-
-_kick_drift_jit = kernels.compiled(_kick_drift_body)
-
-
-def _kick_body(v, fc, fd, fr, h, zero_fd, zero_fr):
-    for i in range(v.shape[0]):
-        for x in range(3):
-            v[i, x] += h * _force_jit(fc, fd, fr, i, x, zero_fd, zero_fr)
-
-
-_kick_jit = kernels.compiled(_kick_body)
-
-
-def kick(v, fc, fd, fr, h, zero_fd=False, zero_fr=False, jit=None):
-    """DPD-VV step 4 on the owned rows: v += h (fc + fd + fr), the terms known to be zero
-    left out (bitwise the same either way)."""
-    if (kernels.JIT if jit is None else jit) and kernels.JIT:
-        _kick_jit(v, fc, fd, fr, float(h), bool(zero_fd), bool(zero_fr))
-    else:
-        v += h * _total(fc, fd, fr, zero_fd, zero_fr)
-
-
-def kick_drift(u, v, fc, fd, fr, h, dt, u_built, zero_fd=False, zero_fr=False, jit=None):
-    """DPD-VV steps 1 and 2 on the owned rows: v += h (fc + fd + fr); u += dt v.
-
-    ``zero_fd``, ``zero_fr``: fd or fr is known to be zero (no damping, no
-    noise) and is not read. Returns (max |u - u_built|^2, max |v|^2, whether
-    every v is finite), for the rebuild and stability checks; u and v are
-    bitwise the same either way.
-    """
-    if (kernels.JIT if jit is None else jit) and kernels.JIT:
-        m2, v2, finite = _kick_drift_jit(u, v, fc, fd, fr, float(h), float(dt), u_built,
-                                         bool(zero_fd), bool(zero_fr))
-        return float(m2), float(v2), bool(finite)
-    return _kick_drift_py(u, v, fc, fd, fr, h, dt, u_built, zero_fd, zero_fr)
 
 
 # ---------------------------------------------------------------- the integrator
@@ -412,7 +160,7 @@ class NonlinearIntegrator(Destroyable):
         gid_l = np.concatenate([self.gid, self.halo.exchange(self.gid)])
         xl = np.concatenate([x, self.halo.exchange(x)])
         Rl = np.concatenate([self.R, self.halo.exchange(self.R)])
-        a, b = kernels.pair_list(wrap(xl, box), gid_l, n_own, box, cutoff)
+        a, b = pair_list(wrap(xl, box), gid_l, n_own, box, cutoff)
         image = np.rint((xl[a] - xl[b]) / box)
         if len(a) and np.abs(image).max() > 127:
             raise InputError("a pair lies more than 127 periodic images apart: wrap the packing")
@@ -814,7 +562,7 @@ def quench(integ, ftol=QUENCH_FTOL):
     rearranged): displacements (minimum image, less their mean) of the
     quenched positions from R, and whether the largest exceeds ``REARRANGED``.
     """
-    from .minimize import fire
+    from ..minimize import fire
 
     p = integ.packing
     x = integ.R + integ.u_a

@@ -41,9 +41,9 @@ import time
 import numpy as np
 from mpi4py import MPI
 
-from .log import LONG_SECONDS, Estimate, Progress, WarningRecorder  # noqa: F401 (re-exported)
-from .operators import Destroyable
-from .parallel import inject_fault
+from ..log import LONG_SECONDS, Estimate, Progress, WarningRecorder  # noqa: F401 (re-exported)
+from ..operators import Destroyable
+from ..parallel import inject_fault
 
 __all__ = ["Signals", "Run", "Estimate", "datasets", "read_data",
            "put_rows", "remove_checkpoint", "LONG_SECONDS"]
