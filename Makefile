@@ -1,6 +1,7 @@
 # make demo   -- set up (if needed) and run the built-in default job
 # make test   -- set up (if needed) and run the whole suite on 1, 2 and 3 ranks
 # make test-fast -- the suite without the tests marked slow, serially (development; about 2 min)
+# make test-nojit -- the whole suite serially with numba off (GRANMPI_JIT=0: every kernel's numpy twin)
 # make docs   -- regenerate docs/options.md, the tables of docs/jobs.md and docs/campaign-cost.md,
 #                jobs/campaign-*.sh from the code (scripts/gen_docs.py)
 # make mini-campaign -- the paper's protocol at N = 1000..64000 on one machine, figures
@@ -13,7 +14,7 @@ export OMP_NUM_THREADS := 1
 MPIRUN  := mpirun --oversubscribe
 DEMO_RANKS ?= 2
 
-.PHONY: setup demo test test-fast test-serial test-mpi2 test-mpi3 bench clean mini-campaign stressed-campaign docs
+.PHONY: setup demo test test-fast test-nojit test-serial test-mpi2 test-mpi3 bench clean mini-campaign stressed-campaign docs
 
 setup:
 	@bash scripts/setup.sh
@@ -36,6 +37,9 @@ test-serial:
 
 test-fast: setup
 	$(PYTEST) -m "not slow" tests
+
+test-nojit: setup
+	GRANMPI_JIT=0 $(PYTEST) tests
 
 test-mpi2:
 	$(MPIRUN) -n 2 $(RANK0) $(PYTEST) tests

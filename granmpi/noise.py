@@ -34,18 +34,14 @@ cos and sin (a few ulp). 40 bits for the radius bound every normal number:
 beyond it has probability 1e-13. 24 bits of angle put a pair on one of 2**24
 rays (2 pi / 2**24 = 3.7e-7 rad apart); over that uniform grid of angles every
 moment of (cos, sin) of order below 2**24 is that of the continuous circle.
-(The previous mapping, two Philox4x32-10 blocks per particle and 53-bit
-uniforms, cost 4.4 to 5 times as much: ``docs/benchmarks/md.md``.)
 
 Speed. numpy's Philox fills the words of a contiguous range of counters at C
 speed, so a contiguous range of particles (what a rank owns) costs one
-generator set-up. The Box-Muller transform is a compiled loop when numba is
-there (its numpy twin otherwise, in chunks that stay in cache), and cos and
-sin of the 2**24 angles are the product of two 4096-entry tables of unit
-complex numbers: without numpy's AVX-512 versions of cos and sin (this 2-core
-machine has AVX2 only) they cost 15 ns a number, and the draw at N = 64000
-went from 8.0 to 2.8 ms (``benchmarks/bench_noise.py``). Any other set of particles is served from the runs
-of blocks it needs.
+generator set-up, and its words are transformed chunk by chunk while in
+cache by the Box-Muller kernel (:mod:`granmpi.kernels.noise`: a compiled
+loop, cos and sin from two tables). Any other set of particles is served
+from the runs of blocks it needs. Measurements of the draw and of the
+previous mapping: ``docs/benchmarks/md.md``.
 """
 
 import math

@@ -64,23 +64,28 @@ def _pairs(n=300, phi=0.7, cutoff=1.4, n_own=220, seed=3):
     return xw, np.ascontiguousarray(gid, np.int64), n_own, box, cutoff, a, b
 
 
-def _halo_input():
+def _sfc_ranks(n, size, cutoff, seed):
+    """``size`` simulated ranks owning SFC ranges of a cloud: (x, box, ncell, cid, ranges,
+    each rank's cells, every rank's cells sorted and their owners)."""
     from granmpi.decomposition import ownership_range, sfc_order
 
-    n, size, rank, cutoff = 400, 3, 1, 1.4
-    x, _, _, box = _cloud(n, 0.7, 4)
+    x, _, _, box = _cloud(n, 0.7, seed)
     x = wrap(x[sfc_order(x, box, np.arange(n))], box)
     ncell = np.maximum(1, np.floor(box / cutoff)).astype(np.int64)
     c = np.minimum(np.floor(x / box * ncell).astype(np.int64), ncell - 1)
     cid = (c[:, 0] * ncell[1] + c[:, 1]) * ncell[2] + c[:, 2]
     ranges = [ownership_range(n, size, r) for r in range(size)]
     mines = [np.unique(cid[lo:hi]) for lo, hi in ranges]
-    owner = np.repeat(np.arange(size), [len(m) for m in mines])
     all_cells = np.concatenate(mines)
+    owner = np.repeat(np.arange(size), [len(m) for m in mines])
     srt = np.argsort(all_cells, kind="stable")
+    return x, box, ncell, cid, ranges, mines, all_cells[srt], owner[srt]
+
+
+def _halo_input(size=3, rank=1):
+    _, _, ncell, cid, ranges, mines, all_cells, owner = _sfc_ranks(400, size, 1.4, 4)
     lo, hi = ranges[rank]
-    return (np.ascontiguousarray(cid[lo:hi]), mines[rank], all_cells[srt], owner[srt], ncell,
-            rank, size)
+    return np.ascontiguousarray(cid[lo:hi]), mines[rank], all_cells, owner, ncell, rank, size
 
 
 def _nonlinear_input(rng, n_own=40, n_ghost=15):
@@ -206,7 +211,6 @@ def test_every_kernel_is_registered_once_with_its_bitwise_flag():
 
 # ---------------------------------------------------------------- against brute force
 
-@jit
 @pytest.mark.parametrize("n,phi,cutoff,n_own", [
     (600, 0.7, 1.3, None),   # at least 3 cells per side: half-shell search
     (600, 0.7, 1.6, 400),    # with 200 ghosts: no ghost-ghost pairs
@@ -288,7 +292,6 @@ def test_fire_step_kernels_equal_the_formulas():
     assert moved == np.max((u * u).sum(axis=1))
 
 
-@jit
 def test_fused_fire_sums_equal_the_separate_kernels_bitwise():
     """fire_terms_max (terms and maxima in one pass, the maxima by bit patterns) and the
     branch-free 3-column scaled_int_sum give exactly the separate kernels' numbers,
@@ -320,7 +323,6 @@ def test_fused_fire_sums_equal_the_separate_kernels_bitwise():
                           np.array([2 ** 52 + 3, 2, 2]))
 
 
-@jit
 def test_column_absmax_propagates_nan():
     terms = np.ones((5, 2))
     terms[2, 1] = np.nan
@@ -340,24 +342,11 @@ def test_packing_is_bitwise_the_same_without_numba(comm):
     assert np.array_equal(with_jit.contacts, without.contacts)
 
 
-@jit
 @pytest.mark.parametrize("size,n,cutoff", [(4, 800, 1.4), (3, 60, 1.3), (5, 2000, 1.6)])
 def test_halo_sends_cover_every_close_pair(size, n, cutoff):
     """Simulate ``size`` ranks owning SFC ranges; each ghost set must hold every
     other-rank particle within the cutoff of an own one (O(N^2) check)."""
-    from granmpi.decomposition import ownership_range, sfc_order
-
-    x, _, _, box = _cloud(n, 0.7, size)
-    x = wrap(x[sfc_order(x, box, np.arange(n))], box)
-    ncell = np.maximum(1, np.floor(box / cutoff)).astype(np.int64)
-    c = np.minimum(np.floor(x / box * ncell).astype(np.int64), ncell - 1)
-    cid = (c[:, 0] * ncell[1] + c[:, 1]) * ncell[2] + c[:, 2]
-    ranges = [ownership_range(n, size, r) for r in range(size)]
-    mines = [np.unique(cid[lo:hi]) for lo, hi in ranges]
-    all_cells = np.concatenate(mines)
-    owner = np.repeat(np.arange(size), [len(m) for m in mines])
-    srt = np.argsort(all_cells, kind="stable")
-    all_cells, owner = all_cells[srt], owner[srt]
+    x, box, ncell, cid, ranges, mines, all_cells, owner = _sfc_ranks(n, size, cutoff, size)
     received = [set() for _ in range(size)]
     for r, (lo, hi) in enumerate(ranges):
         send, counts = kernels.halo_sends(cid[lo:hi], mines[r], all_cells, owner, ncell, r, size)
@@ -371,7 +360,6 @@ def test_halo_sends_cover_every_close_pair(size, n, cutoff):
         assert needed <= received[s]
 
 
-@jit
 @pytest.mark.parametrize("transverse", [False, True])
 @pytest.mark.parametrize("add", ["none", "other", "same"])
 def test_contact_product_equals_the_dense_blocks(transverse, add):

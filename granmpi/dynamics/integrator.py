@@ -30,8 +30,8 @@ floating-point sum per rank (numpy's pairwise summation) and an Allreduce: the
 same on every rank and on every run with the same rank count (so a resumed
 run continues bitwise), different between rank counts only by rounding,
 about 1e-16 of the random force. (An exactly rounded fixed-point sum would
-make it rank-independent too, at 0.3 products with H per step at N = 64000:
-more than the rounding it removes is worth.) ``remove_mean_force=True`` does the same in 'stokes'
+make it rank-independent too, at a cost, a fraction of a product with H per
+step, more than the rounding it removes is worth.) ``remove_mean_force=True`` does the same in 'stokes'
 and 'mixed'; ``remove_mean_force=False`` keeps the raw noise: in an undamped
 model the total momentum then performs a random walk (the centre-of-mass
 kinetic energy grows linearly in time, the position as t^(3/2)), which is the
@@ -55,11 +55,8 @@ dashpot matrix) per step:
   next step: its G v_n feeds the first half-kick, which the next G v must
   follow.
 
-MatMultAdd rather than MatMult: it saves the vector pass that would add -F^R;
-besides, with Debian's PETSc 3.18 (seqaij/mpiaij) ``MatMultAdd`` took 0.69 to
-0.77 of the time of ``MatMult`` for the same product in the benchmark's
-interleaved rounds, though not when the two were timed alone in a loop
-(docs/benchmarks/md.md).
+MatMultAdd rather than MatMult: it saves the vector pass that would add -F^R
+(and with this PETSc it is the faster of the two: ``docs/benchmarks/md.md``).
 ``Integrator.products_per_step`` holds the number. Step 5 and ``restore``
 compute the forces by the same operations, so a restored run continues
 bitwise.

@@ -17,7 +17,7 @@ slowest relaxation time of the stored modes (:func:`granmpi.theory.relaxation_ti
 three says so in its log and in its results (``equilibrated`` = False).
 
 Checkpoints (the loop, the vote, the signals and resume are
-:class:`granmpi.runs.Run`'s; a tick is one step). Every ``checkpoint_every``
+:class:`granmpi.dynamics.runs.Run`'s; a tick is one step). Every ``checkpoint_every``
 seconds of wall time, on SIGTERM or
 SIGUSR1 (checked every ``CHECK_EVERY`` steps, collectively), the state (u, v,
 the random force, step, every accumulator, the contact-opening record, the
@@ -36,8 +36,9 @@ Results: ``/results/<model>/md/`` of the packing file (see ``docs/schema.md``).
 Model choices (``docs/nonlinear.md``): ``hessian_model="stressed"`` time-steps
 with the full Hessian K (prestress kept; normal dashpots then a separate
 matrix), and ``dynamics="nonlinear"`` runs eq. 1 itself through
-:class:`granmpi.nonlinear.NonlinearRun` (this class with another integrator
-and observers; results in ``/results/<model>/nonlinear/``).
+:class:`granmpi.dynamics.nonlinear.NonlinearRun` (this class with another
+integrator and observers; results in ``/results/<model>/nonlinear/``);
+:func:`granmpi.dynamics.run_md` picks the one ``dynamics`` names.
 """
 
 import math
@@ -65,9 +66,9 @@ CHECK_EVERY = 100          # steps between collective checks for signals and che
 EQUIL_TAUS, WARN_TAUS = 5.0, 3.0
 INACCURATE_OMEGA_DT = 0.5  # warn above this omega_max dt
 # HESSIANS: "contacts" is operators.contact_hessian, products straight from the
-# contacts (2.0 to 2.7 times faster per product than the assembled matrix,
-# docs/benchmarks/md.md); "assembled" the aij matrix of operators.assemble_hessian.
-# DYNAMICS: "nonlinear" is eq. 1 itself (granmpi.nonlinear).
+# contacts (faster per product than the assembled matrix: docs/benchmarks/md.md);
+# "assembled" the aij matrix of operators.assemble_hessian.
+# DYNAMICS: "nonlinear" is eq. 1 itself (granmpi.dynamics.nonlinear).
 
 
 @config
@@ -162,7 +163,7 @@ class MDRun(Run):
     """One md run on one file: set-up, the loop, checkpoints, results (collective).
 
     The tick is one DPD-VV step; the loop, checkpoint vote, signals and
-    resume are :class:`granmpi.runs.Run`'s. ``extra_observables``: callables
+    resume are :class:`granmpi.dynamics.runs.Run`'s. ``extra_observables``: callables
     of a :class:`granmpi.observables.Setup` returning more observables
     (:class:`granmpi.observables.Observable`), sampled, checkpointed and
     written with the built-in ones.
@@ -275,7 +276,7 @@ class MDRun(Run):
                          potential=self.H if c.hessian_model == "stressed" else None,
                          extra=self.extra_observables)
 
-    # -- the loop (granmpi.runs.Run.loop)
+    # -- the loop (granmpi.dynamics.runs.Run.loop)
 
     def position(self):
         return self.integ.step_count

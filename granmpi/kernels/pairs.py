@@ -251,7 +251,7 @@ def _pair_list_half(xw, gid, n_own, box, cutoff, half_shell):
                     k += d0 * d0 + d1 * d1 + d2 * d2 <= c2
     # orient by global index, then order by (gid[a], gid[b]): a radix sort of
     # two stable counting sorts on the ranks of the gids, b's first, then a's
-    # (an insertion sort of b within each a's segment took 3 times as long)
+    # (faster than an insertion sort of b within each a's segment)
     rank = np.empty(n, np.int64)
     by_gid = np.argsort(gid)
     for t in range(n):
@@ -266,8 +266,7 @@ def _pair_list_half(xw, gid, n_own, box, cutoff, half_shell):
     for t in range(n):
         count_a[t + 1] += count_a[t]
         count_b[t + 1] += count_b[t]
-    # the two scatters are written out: as one compiled helper called twice the
-    # ordering took 10 ms instead of 8 at N = 16000
+    # the two scatters are written out (faster than one compiled helper called twice)
     ta = np.empty(k, np.int64)
     tb = np.empty(k, np.int64)
     for p in range(k):
