@@ -1,7 +1,10 @@
 # make demo   -- set up (if needed) and run the built-in default job
 # make test   -- set up (if needed) and run the whole suite on 1, 2 and 3 ranks
 # make test-fast -- the suite without the tests marked slow, serially (development; about 2 min)
-# make test-nojit -- the whole suite serially with numba off (GRANMPI_JIT=0: every kernel's numpy twin)
+# make test-nojit -- the whole suite serially with numba off (GRANMPI_JIT=0: every kernel's numpy twin;
+#                about 40 min, so not in make test)
+# make test-nojit-subset -- the kernels' tests and those of their direct users with numba off
+#                (about 3 min; part of make test)
 # make docs   -- regenerate docs/options.md, the tables of docs/jobs.md and docs/campaign-cost.md,
 #                jobs/campaign-*.sh from the code (scripts/gen_docs.py)
 # make mini-campaign -- the paper's protocol at N = 1000..64000 on one machine, figures
@@ -14,7 +17,7 @@ export OMP_NUM_THREADS := 1
 MPIRUN  := mpirun --oversubscribe
 DEMO_RANKS ?= 2
 
-.PHONY: setup demo test test-fast test-nojit test-serial test-mpi2 test-mpi3 bench clean mini-campaign stressed-campaign docs
+.PHONY: setup demo test test-fast test-nojit test-nojit-subset test-serial test-mpi2 test-mpi3 bench clean mini-campaign stressed-campaign docs
 
 setup:
 	@bash scripts/setup.sh
@@ -27,7 +30,7 @@ demo: setup
 	$(PY) analysis/paper_figures.py out/demo.h5 --out out/figures
 
 test: setup
-	$(MAKE) --no-print-directory test-serial test-mpi2 test-mpi3
+	$(MAKE) --no-print-directory test-serial test-mpi2 test-mpi3 test-nojit-subset
 
 PYTEST  := $(PY) -m pytest -q --color=no -p no:cacheprovider
 RANK0   := scripts/rank0-output.sh
@@ -38,8 +41,14 @@ test-serial:
 test-fast: setup
 	$(PYTEST) -m "not slow" tests
 
+NOJIT_SUBSET := tests/test_kernels.py tests/test_noise.py tests/test_contacts.py \
+                tests/test_parallel.py tests/test_nonlinear.py tests/test_packing.py
+
 test-nojit: setup
 	GRANMPI_JIT=0 $(PYTEST) tests
+
+test-nojit-subset:
+	GRANMPI_JIT=0 $(PYTEST) $(NOJIT_SUBSET)
 
 test-mpi2:
 	$(MPIRUN) -n 2 $(RANK0) $(PYTEST) tests
