@@ -31,7 +31,7 @@ for small N (``DENSE_LYAPUNOV_N``) on the complement of the translations; the
 samples are then drawn from it (a Cholesky factor) and the expected values are
 read from it. That is the ground truth the dynamics must reproduce.
 
-The run is a :class:`granmpi.runs.Run` whose tick is one sample:
+The run is a :class:`granmpi.dynamics.runs.Run` whose tick is one sample:
 checkpoints (sample index and every accumulator) are written atomically
 every ``checkpoint_every`` seconds and on SIGTERM/SIGUSR1; ``resume=True``
 continues, bitwise on the same rank count.
@@ -54,7 +54,7 @@ from .params import (EXIT_INTERRUPTED, EXPECTED_SV, EXPECTED_SV_DEFAULT,
                      checkpoint_path as _checkpoint_path)
 from .operators import (assemble_hessian, cg_solver, damping_operator,
                         require_rigid, to_dense)
-from .runs import Estimate, Run, read_data
+from .dynamics.runs import Estimate, Run, read_data
 from .reduced import ReducedSampler, relative_change
 from .sampling import COMMUTING_MODELS, ExactSampler
 from .theory import kinetic_energy, kinetic_energy_felt, sv_stokes
@@ -233,8 +233,8 @@ class ExactRun(Run):
     """One exact-sampling run on one file (collective).
 
     The tick is one sample; the loop, checkpoint vote, signals and resume
-    are :class:`granmpi.runs.Run`'s; ``extra_observables`` as in
-    :class:`granmpi.md.MDRun`.
+    are :class:`granmpi.dynamics.runs.Run`'s; ``extra_observables`` as in
+    :class:`granmpi.dynamics.md.MDRun`.
     """
 
     OWNED = ("obs", "sampler", "damping", "H")
@@ -364,7 +364,7 @@ class ExactRun(Run):
         m = self._n_check_modes
         return np.concatenate([values[:m], [values[m:].sum()]])
 
-    # -- the loop (granmpi.runs.Run.loop)
+    # -- the loop (granmpi.dynamics.runs.Run.loop)
 
     def position(self):
         return self.next

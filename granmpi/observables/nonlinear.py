@@ -1,6 +1,6 @@
 """What only the nonlinear run observes: the state of the contacts at the current positions.
 
-The full equation of motion (:mod:`granmpi.nonlinear`) lets contacts open
+The full equation of motion (:mod:`granmpi.dynamics.nonlinear`) lets contacts open
 and form, so besides md's observables on its state (K_l, S_v and Psi_i over
 the reference contacts) the nonlinear run measures what the linear model
 leaves out:
@@ -12,9 +12,9 @@ leaves out:
 - :class:`CurrentPsi`: Psi_i over the contacts at the current positions
   (:func:`current_psi`; with 'psi').
 
-Each reads the run's :class:`~granmpi.nonlinear.NonlinearIntegrator`
+Each reads the run's :class:`~granmpi.dynamics.nonlinear.NonlinearIntegrator`
 (``setup.integ``); the final quench and the set of the run's observables
-are in :mod:`granmpi.nonlinear`.
+are in :mod:`granmpi.dynamics.nonlinear`.
 """
 
 import math
@@ -163,7 +163,7 @@ class CurrentPsi(Observable):
 
 def current_psi(it):
     """Psi_i over the contacts at the current positions of a
-    :class:`~granmpi.nonlinear.NonlinearIntegrator` (n_own,)."""
+    :class:`~granmpi.dynamics.nonlinear.NonlinearIntegrator` (n_own,)."""
     r, _ = it.pair_geometry()
     vl = it.ghost_velocities()
     norm = np.sqrt((vl * vl).sum(axis=1))

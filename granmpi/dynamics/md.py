@@ -17,7 +17,7 @@ slowest relaxation time of the stored modes (:func:`granmpi.theory.relaxation_ti
 three says so in its log and in its results (``equilibrated`` = False).
 
 Checkpoints (the loop, the vote, the signals and resume are
-:class:`granmpi.runs.Run`'s; a tick is one step). Every ``checkpoint_every``
+:class:`granmpi.dynamics.runs.Run`'s; a tick is one step). Every ``checkpoint_every``
 seconds of wall time, on SIGTERM or
 SIGUSR1 (checked every ``CHECK_EVERY`` steps, collectively), the state (u, v,
 the random force, step, every accumulator, the contact-opening record, the
@@ -36,8 +36,9 @@ Results: ``/results/<model>/md/`` of the packing file (see ``docs/schema.md``).
 Model choices (``docs/nonlinear.md``): ``hessian_model="stressed"`` time-steps
 with the full Hessian K (prestress kept; normal dashpots then a separate
 matrix), and ``dynamics="nonlinear"`` runs eq. 1 itself through
-:class:`granmpi.nonlinear.NonlinearRun` (this class with another integrator
-and observers; results in ``/results/<model>/nonlinear/``).
+:class:`granmpi.dynamics.nonlinear.NonlinearRun` (this class with another
+integrator and observers; results in ``/results/<model>/nonlinear/``);
+:func:`granmpi.dynamics.run_md` picks the one ``dynamics`` names.
 """
 
 import math
@@ -46,29 +47,28 @@ from dataclasses import asdict
 
 import numpy as np
 
-from .dynamics import Integrator, largest_eigenvalue, limit_from_spectrum
-from .errors import InputError
-from .io import (atomic_h5, check_checkpoint, check_group_free, check_same_config, h5_open,
-                 read_modes_for, read_modes_hessian, read_packing, snapshot_attrs, write_group)
-from .config import MDConfig
-from .params import (DYNAMICS, EXIT_INTERRUPTED, HESSIAN_MODELS, HESSIANS, checkpoint_path,
-                     snapshot_path)
-from .observables import OBSERVABLES, Observers
-from .operators import (assemble_hessian, contact_hessian, damping_operator,
-                        require_rigid)
+from ..config import MDConfig
+from ..errors import InputError
+from ..io import (atomic_h5, check_checkpoint, check_group_free, check_same_config, h5_open,
+                  read_modes_for, read_modes_hessian, read_packing, snapshot_attrs, write_group)
+from ..params import (DYNAMICS, EXIT_INTERRUPTED, HESSIAN_MODELS, HESSIANS, checkpoint_path,
+                      snapshot_path)
+from ..observables import OBSERVABLES, Observers
+from ..operators import assemble_hessian, contact_hessian, damping_operator, require_rigid
+from ..theory import relaxation_time
+from .integrator import Integrator, largest_eigenvalue, limit_from_spectrum
 from .runs import Run, put_rows, read_data
-from .theory import relaxation_time
 
-__all__ = ["MDConfig", "MDRun", "run_md", "OBSERVABLES", "HESSIANS", "HESSIAN_MODELS",
+__all__ = ["MDConfig", "MDRun", "OBSERVABLES", "HESSIANS", "HESSIAN_MODELS",
            "DYNAMICS", "EXIT_INTERRUPTED", "checkpoint_path", "snapshot_path"]
 
 CHECK_EVERY = 100          # steps between collective checks for signals and checkpoint time
 EQUIL_TAUS, WARN_TAUS = 5.0, 3.0
 INACCURATE_OMEGA_DT = 0.5  # warn above this omega_max dt
 # HESSIANS: "contacts" is operators.contact_hessian, products straight from the
-# contacts (2.0 to 2.7 times faster per product than the assembled matrix,
-# docs/benchmarks/md.md); "assembled" the aij matrix of operators.assemble_hessian.
-# DYNAMICS: "nonlinear" is eq. 1 itself (granmpi.nonlinear).
+# contacts (faster per product than the assembled matrix: docs/benchmarks/md.md);
+# "assembled" the aij matrix of operators.assemble_hessian.
+# DYNAMICS: "nonlinear" is eq. 1 itself (granmpi.dynamics.nonlinear).
 
 
 def _slowest_time(comm, config, packing, eigenvalues, vectors, damping, H, logger):
@@ -111,7 +111,7 @@ class MDRun(Run):
     """One md run on one file: set-up, the loop, checkpoints, results (collective).
 
     The tick is one DPD-VV step; the loop, checkpoint vote, signals and
-    resume are :class:`granmpi.runs.Run`'s. ``extra_observables``: callables
+    resume are :class:`granmpi.dynamics.runs.Run`'s. ``extra_observables``: callables
     of a :class:`granmpi.observables.Setup` returning more observables
     (:class:`granmpi.observables.Observable`), sampled, checkpointed and
     written with the built-in ones.
@@ -224,7 +224,7 @@ class MDRun(Run):
                          potential=self.H if c.hessian_model == "stressed" else None,
                          extra=self.extra_observables)
 
-    # -- the loop (granmpi.runs.Run.loop)
+    # -- the loop (granmpi.dynamics.runs.Run.loop)
 
     def position(self):
         return self.integ.step_count
@@ -346,20 +346,3 @@ class MDRun(Run):
                 f.attrs["n_written"] = self.n_snap
         self.remove_checkpoint()
         return dict(data=data, attrs=attrs)
-
-
-def run_md(comm, path, config, logger, resume=False, force=False, checkpoint=None,
-           snapshots=None, checkpoint_every=600.0, command=None, stop_at=None,
-           extra_observables=()):
-    """Run (or resume) md on ``path``; returns the results, or None if interrupted.
-
-    ``stop_at``: behave as if SIGTERM arrived at that step (for tests);
-    ``extra_observables``: see :class:`MDRun`.
-    """
-    if config.dynamics == "nonlinear":
-        from .nonlinear import NonlinearRun as run_class
-    else:
-        run_class = MDRun
-    run = run_class(comm, path, config, logger, resume, force, checkpoint, snapshots, command,
-                    extra_observables)
-    return run.drive(checkpoint_every, stop_at)
