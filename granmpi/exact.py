@@ -50,7 +50,7 @@ from .log import Progress
 from .noise import normal_forces
 from .config import ExactConfig
 from .observables import Observers
-from .params import (EXIT_INTERRUPTED, EXPECTED_SV, EXPECTED_SV_DEFAULT,
+from .params import (EXIT_INTERRUPTED, EXPECTED_SV, EXPECTED_SV_DEFAULT, default,
                      checkpoint_path as _checkpoint_path)
 from .operators import (assemble_hessian, cg_solver, damping_operator,
                         require_rigid, to_dense)
@@ -99,7 +99,7 @@ def _wave_columns(positions, box, n_vec):
     return out
 
 
-def expected_sv(packing, H, damping, B, waves, groups, rtol=1e-10, logger=None):
+def expected_sv(packing, H, damping, B, waves, groups, rtol=default("rtol"), logger=None):
     """Exact S_v of each group in ``groups`` (others nan), commuting models (collective)."""
     m, k, n = packing.attrs["mass"], packing.attrs["spring_constant"], packing.n
     out = np.full(len(waves.q), np.nan)
@@ -502,7 +502,8 @@ class ExactRun(Run):
 
 
 def run_exact(comm, path, config, logger, resume=False, force=False, checkpoint=None,
-              checkpoint_every=600.0, command=None, stop_at=None, extra_observables=()):
+              checkpoint_every=default("checkpoint_every"), command=None, stop_at=None,
+              extra_observables=()):
     """Run (or resume) exact sampling on ``path``; the results, or None if interrupted."""
     run = ExactRun(comm, path, config, logger, resume, force, checkpoint, command,
                    extra_observables)

@@ -55,6 +55,7 @@ from .errors import ConvergenceError, InputError
 from .modes import not_at_minimum
 from .noise import normal_forces
 from .operators import Destroyable, cg_solver, damping_factor
+from .params import default
 from .sampling import mean_free
 
 __all__ = ["ReducedSampler", "reduced_lyapunov", "PREFIX"]
@@ -114,7 +115,7 @@ class ReducedSampler(Destroyable):
     OWNED = ("_integ", "_ksp", "_gamma_copy", "C", "u", "v", "_x", "_y", "_z", "_z_k")
 
     def __init__(self, packing, K, damping, kappa, vectors, B, seed, eta_n, eta_t=0.0,
-                 rtol=1e-10, need_u=True, relax_time=0.0, relax_dt=RELAX_DT):
+                 rtol=default("rtol"), need_u=True, relax_time=0.0, relax_dt=RELAX_DT):
         if not K.getAttr("granmpi_stressed"):
             raise InputError("the reduced Lyapunov sampler is for the stressed Hessian K")
         if damping.model == "stokes":

@@ -47,6 +47,7 @@ import numpy as np
 from .errors import ConvergenceError, InputError
 from .noise import normal_forces
 from .operators import Destroyable, cg_solver, compatibility_matrix
+from .params import default
 
 __all__ = ["ExactSampler", "COMMUTING_MODELS", "PREFIX", "inverse_sqrt", "mean_free"]
 
@@ -64,7 +65,7 @@ class ExactSampler(Destroyable):
 
     OWNED = ("_hksp", "_gksp", "_gamma", "A", "u", "v", "_x", "_y", "_z")
 
-    def __init__(self, packing, H, damping, B, seed, rtol=1e-10):
+    def __init__(self, packing, H, damping, B, seed, rtol=default("rtol")):
         if damping.model not in COMMUTING_MODELS:
             raise InputError(f"exact sampling needs Gamma to commute with H (models "
                              f"{', '.join(COMMUTING_MODELS)}); the {damping.model} model "

@@ -18,6 +18,7 @@ from .integrator import (Integrator, largest_eigenvalue, limit_from_spectrum, mo
                          mode_stable, stability_limit)
 from .md import EXIT_INTERRUPTED, MDConfig, MDRun, checkpoint_path, snapshot_path
 from .nonlinear import NonlinearIntegrator, NonlinearRun
+from ..params import default
 
 __all__ = ["Integrator", "stability_limit", "limit_from_spectrum", "mode_stable",
            "mode_stability_limit", "largest_eigenvalue", "MDConfig", "MDRun",
@@ -26,8 +27,8 @@ __all__ = ["Integrator", "stability_limit", "limit_from_spectrum", "mode_stable"
 
 
 def run_md(comm, path, config, logger, resume=False, force=False, checkpoint=None,
-           snapshots=None, checkpoint_every=600.0, command=None, stop_at=None,
-           extra_observables=()):
+           snapshots=None, checkpoint_every=default("checkpoint_every"), command=None,
+           stop_at=None, extra_observables=()):
     """Run (or resume) md on ``path``; returns the results, or None if interrupted.
 
     ``config.dynamics`` picks :class:`MDRun` (linear) or :class:`NonlinearRun`;

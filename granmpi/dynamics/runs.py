@@ -44,6 +44,7 @@ from mpi4py import MPI
 from ..log import LONG_SECONDS, Estimate, Progress, WarningRecorder  # noqa: F401 (re-exported)
 from ..operators import Destroyable
 from ..parallel import inject_fault
+from ..params import default
 
 __all__ = ["Signals", "Run", "Estimate", "datasets", "read_data",
            "put_rows", "remove_checkpoint", "LONG_SECONDS"]
@@ -88,7 +89,7 @@ class Run(Destroyable):
     CHECK_EVERY = 1       # ticks between collective votes on signals and checkpoints
     FAULT_POINT = None    # a granmpi.parallel.inject_fault point at every vote
     PROGRESS = None       # the progress label (default "LABEL TICKS")
-    checkpoint_every = 600.0
+    checkpoint_every = default("checkpoint_every")
 
     # -- what a subclass defines
 
