@@ -35,7 +35,10 @@ if how == "catch":
         stages.md(comm, path, bad, log, force=True)
     except InputError as exc:
         caught = exc  # kept alive to the end, with its traceback
-        print("caught:", exc)
+        # every rank caught it; one line (two ranks printing at once may share a line)
+        ranks = comm.allreduce(1)
+        if comm.rank == 0:
+            print(f"caught on {ranks} ranks:", exc, flush=True)
 else:
     stages.md(comm, path, bad, log, force=True)
 """
@@ -55,7 +58,7 @@ def test_a_failing_stage_in_a_script_ends_cleanly(tmp_path, ranks, how):
     for crash in ("Segmentation", "SEGV", "signal 11", "Caught signal", "PETSC ERROR"):
         assert crash not in out, out
     if how == "catch":
-        assert r.stdout.count("caught: dt = 50 is above the stability limit") == ranks
+        assert f"caught on {ranks} ranks: dt = 50 is above the stability limit" in r.stdout, out
     else:
         assert "InputError: dt = 50 is above the stability limit" in r.stderr
     # a warning from global values once, by rank 0; a rank-local one by each rank, named
