@@ -73,7 +73,7 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-from records import shown  # noqa: E402 (benchmarks/ is the script's folder)
+from harness import shown  # noqa: E402 (benchmarks/ is the script's folder)
 
 
 ETA, B, DT, MASS, SEED = 0.158, 1e-4, 0.005, 1.0, 2024

@@ -48,7 +48,7 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-from records import shown  # noqa: E402 (benchmarks/ is the script's folder)
+from harness import shown  # noqa: E402 (benchmarks/ is the script's folder)
 
 
 ENV = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",

@@ -32,7 +32,7 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-from records import shown  # noqa: E402 (benchmarks/ is the script's folder)
+from harness import shown  # noqa: E402 (benchmarks/ is the script's folder)
 
 
 
