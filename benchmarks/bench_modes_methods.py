@@ -13,7 +13,10 @@ block methods the exact count of products with H and of preconditioner
 applications (columns); from PETSc's log, for every method, the event
 counts (MatMult, MatMatMult, MatSolve, MatMatSolve, PCApply, KSPSolve).
 
-The anchors are what a user would write with scipy: LOBPCG
+The anchors are what a user would write with scipy: ``scipy-eigsh``,
+``scipy.sparse.linalg.eigsh`` in shift-and-invert mode (SuperLU; sigma
+slightly below zero, K + 3 modes to step over the three translations, tol
+1e-10; needs nothing beyond scipy); LOBPCG
 (``scipy.sparse.linalg.lobpcg``) preconditioned by one pyamg smoothed-
 aggregation V-cycle (near-null space and constraints: the translations),
 from a random block of K + 10 columns, and PRIMME (``primme.eigsh``, its
@@ -27,32 +30,23 @@ to its own eigenvalue. pyamg and PRIMME come from PyPI with --no-deps
 
 Times are wall times of the whole process (start-up, reading, assembly,
 set-up, solve, residuals, output); the ratios are of those, all measured in
-this one run.
+this one run. ``--smoke``: K = 4, ``sinvert:1`` and the ``scipy-eigsh``
+anchor only (seconds on a packing of a few hundred particles).
 """
 
-import argparse
-import datetime
 import json
 import os
-import shlex
 import re
+import shlex
 import shutil
-import signal
-import subprocess
 import sys
 import tempfile
-import time
 
 import numpy as np
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+import harness  # benchmarks/ is the script's folder
+from harness import shown
 
-
-from harness import shown  # noqa: E402 (benchmarks/ is the script's folder)
-
-
-ENV = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
-           OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", H5PY_ALWAYS_USE_MPI="1")
 EVENTS = ("MatMult", "MatMatMultNum", "MatSolve", "MatMatSolve", "PCApply", "KSPSolve",
           "MatCholFctrNum")
 
@@ -89,6 +83,17 @@ if stressed:  # K = A^T diag(k + t) A - L_t (x) I, t = k (sigma - r) / r: the pr
     L_t = (sign.T @ inc).tocsr()  # sum_c t_c (e_i - e_j)(e_i - e_j)^T
     H = (A.T @ sp.diags(k + t) @ A - sp.kron(L_t, sp.eye(3))).tocsr()
 T = np.kron(np.ones((N, 1)), np.eye(3)) / np.sqrt(N)
+if which == "scipy-eigsh":  # shift-and-invert (SuperLU) a little below the translations' 0
+    shift = -1e-6 * abs(H.diagonal()).max()
+    t1 = time.perf_counter()
+    w, v = sla.eigsh(H, k=nev + 3, sigma=shift, which="LM", tol=1e-10)
+    t2 = time.perf_counter()
+    o = np.argsort(w)
+    w, v = w[o][3:], v[:, o][:, 3:]
+    res = np.linalg.norm(H @ v - v * w, axis=0)
+    print(json.dumps(dict(setup=t1 - t0, solve=t2 - t1, products=None, applications=None,
+                          iterations=None, eigenvalues=w.tolist(), residuals=res.tolist())))
+    sys.exit(0)
 import pyamg
 ml = pyamg.smoothed_aggregation_solver(H, B=T, symmetry="symmetric")
 vcycle = ml.aspreconditioner(cycle="V")
@@ -125,13 +130,6 @@ print(json.dumps(dict(setup=t1 - t0, solve=t2 - t1, products=count["H"], applica
 """
 
 
-def peak_mib(rss_file):
-    if not os.path.exists(rss_file):
-        return float("nan")
-    vals = [int(line.split()[1]) for line in open(rss_file) if line.startswith("MAXRSS")]
-    return max(vals) / 1024.0 if vals else float("nan")
-
-
 def log_counts(path):
     """Event counts (max over ranks, column 2) from a -log_view text file."""
     counts = {}
@@ -152,22 +150,20 @@ def run_granmpi(work, packing, nev, method, ranks, tol, extra, package="",
     copy = os.path.join(work, f"{tag}.h5")
     shutil.copyfile(packing, copy)
     rss, log = os.path.join(work, f"{tag}.rss"), os.path.join(work, f"{tag}.log")
-    py = os.path.join(ROOT, ".venv", "bin", "python")
-    cmd = ["mpirun", "--oversubscribe", "-n", str(ranks), "/usr/bin/time", "-a", "-o", rss,
-           "-f", "MAXRSS %M", py, "-m", "granmpi", "modes", copy, "--nev", str(nev),
+    cmd = harness.mpirun(ranks) + harness.time_prefix(rss) + [
+           harness.python(), "-m", "granmpi", "modes", copy, "--nev", str(nev),
            "--method", method, "--no-elastic", "--force", "--hessian-model", hessian,
            "-log_view", f":{log}"]
     if tol:
         cmd += ["--tol", repr(tol)]
     cmd += extra
     print("[bench]", " ".join(cmd), flush=True)
-    start = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV)
-    wall = time.perf_counter() - start
-    row = dict(name=f"granmpi {method}{' (' + package + ')' if package else ''}", ranks=ranks, wall=wall, mem=peak_mib(rss),
-               ok=proc.returncode == 0, events=log_counts(log))
+    proc = harness.run(cmd)
+    row = dict(name=f"granmpi {method}{' (' + package + ')' if package else ''}", ranks=ranks,
+               wall=proc["wall"], mem=harness.peak_mib(rss), ok=proc["rc"] == 0,
+               events=log_counts(log))
     if not row["ok"]:
-        print(proc.stderr[-3000:], file=sys.stderr)
+        print(proc["stderr"][-3000:], file=sys.stderr)
         return row
     import h5py
 
@@ -193,7 +189,7 @@ def run_granmpi(work, packing, nev, method, ranks, tol, extra, package="",
     if check:  # sinvert-checked: the missed-copy check's work, and any fall-back
         row["detail"] += (f"; check {check['solves']} solves in {check['steps']} blocks, "
                           f"missed {check['missed']}, fall-back {check['fallback']}")
-    print(f"[bench]   -> {wall:.1f} s", flush=True)
+    print(f"[bench]   -> {row['wall']:.1f} s", flush=True)
     return row
 
 
@@ -202,35 +198,27 @@ def run_anchor(work, packing, nev, which, tol_abs, timeout, hessian="unstressed"
     with open(child, "w") as f:
         f.write(ANCHOR_CHILD)
     rss = os.path.join(work, f"{which}.rss")
-    py = os.path.join(ROOT, ".venv", "bin", "python")
-    cmd = ["/usr/bin/time", "-a", "-o", rss, "-f", "MAXRSS %M", py, child, packing, str(nev),
-           which, repr(tol_abs), hessian]
+    cmd = harness.time_prefix(rss) + [harness.python(), child, packing, str(nev), which,
+                                      repr(tol_abs), hessian]
     print("[bench]", " ".join(cmd), flush=True)
-    start = time.perf_counter()
-    # its own process group, killed whole at the timeout: killing /usr/bin/time alone
+    # the whole process group is stopped at the timeout: killing /usr/bin/time alone
     # left the solver running on a core through the runs that followed
-    child_proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                  text=True, env=ENV, start_new_session=True)
-    try:
-        out, err = child_proc.communicate(timeout=timeout)
-        proc = subprocess.CompletedProcess(cmd, child_proc.returncode, out, err)
-        ok = proc.returncode == 0
-    except subprocess.TimeoutExpired:
-        os.killpg(child_proc.pid, signal.SIGKILL)
-        child_proc.communicate()
-        proc, ok = None, False
-    wall = time.perf_counter() - start
-    row = dict(name=which, ranks=1, wall=wall, mem=peak_mib(rss), ok=ok, events={})
+    proc = harness.run(cmd, timeout=timeout)
+    ok = proc["rc"] == 0
+    row = dict(name=which, ranks=1, wall=proc["wall"], mem=harness.peak_mib(rss), ok=ok,
+               events={})
     if not ok:
-        row["status"] = "stopped" if proc is None else "failed"
-        if proc is not None:
-            print(proc.stderr[-3000:], file=sys.stderr)
+        row["status"] = "stopped" if proc["timed_out"] else "failed"
+        if not proc["timed_out"]:
+            print(proc["stderr"][-3000:], file=sys.stderr)
         return row
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    out = json.loads(proc["stdout"].strip().splitlines()[-1])
     row.update(values=np.array(out["eigenvalues"]), residuals=np.array(out["residuals"]),
                solve=out["solve"], iterations=out["iterations"], products=out["products"],
-               applications=out["applications"], detail="pyamg SA V-cycle")
-    print(f"[bench]   -> {wall:.1f} s", flush=True)
+               applications=out["applications"],
+               detail="SuperLU shift-and-invert" if which == "scipy-eigsh"
+               else "pyamg SA V-cycle")
+    print(f"[bench]   -> {row['wall']:.1f} s", flush=True)
     return row
 
 
@@ -238,14 +226,18 @@ def fmt(v, spec):
     return "—" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, spec)
 
 
+ANCHORS = ("scipy-eigsh", "scipy-lobpcg-pyamg", "primme")
+
+
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = harness.parser(__doc__.splitlines()[0], out=True)
     ap.add_argument("packing")
     ap.add_argument("--nev", type=int, default=50)
     ap.add_argument("--runs", nargs="+", default=["sinvert:1", "sinvert-block:1"],
                     help="METHOD:RANKS[:PACKAGE] of granmpi runs, in this order (PACKAGE: "
                     "the factorisation of the shift-and-invert methods, e.g. mumps)")
-    ap.add_argument("--anchors", nargs="*", default=["scipy-lobpcg-pyamg", "primme"])
+    ap.add_argument("--anchors", nargs="*", default=None, choices=ANCHORS,
+                    help="default scipy-lobpcg-pyamg primme (with --smoke: scipy-eigsh)")
     ap.add_argument("--tol", type=float, default=None, help="granmpi --tol (method default)")
     ap.add_argument("--hessian-model", default="unstressed", choices=("unstressed", "stressed"),
                     help="the paper's H or the stressed K (prestress kept), for every solver")
@@ -255,13 +247,17 @@ def main():
     ap.add_argument("--reference", default=None,
                     help="METHOD:RANKS whose time the ratio column divides (default: the first)")
     ap.add_argument("--note", default="", help="a sentence for the results file")
-    ap.add_argument("--out", required=True)
     args = ap.parse_args()
+    if args.smoke:
+        args.nev, args.runs = 4, ["sinvert:1"]
+        args.anchors = ["scipy-eigsh"] if args.anchors is None else args.anchors
+    elif args.anchors is None:
+        args.anchors = ["scipy-lobpcg-pyamg", "primme"]
     import h5py
 
     with h5py.File(args.packing, "r") as f:
         n = f["packing/positions"].shape[0]
-    load_before = open("/proc/loadavg").read().split()[:3]
+    load_before = harness.loadavg()
     work = tempfile.mkdtemp(prefix="granmpi-bench-methods-")
     rows = []
     for spec in args.runs:
@@ -274,7 +270,7 @@ def main():
             break
         rows.append(run_anchor(work, args.packing, args.nev, which, args.anchor_tol * lam1,
                                args.anchor_timeout, args.hessian_model))
-    load_after = open("/proc/loadavg").read().split()[:3]
+    load_after = harness.loadavg()
     ref_name = args.reference or args.runs[0]
     ref = next(r for r in rows if f"{r['name'].removeprefix('granmpi ')}:{r['ranks']}" == ref_name
                or r["name"] == ref_name)
@@ -292,10 +288,10 @@ def main():
                    + [shown(a) for a in sys.argv[1:]]),
         "```",
         "",
-        f"- date: {datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds')}; "
+        f"- date: {harness.now()}; revision {harness.revision()}; "
         f"`nproc` {os.cpu_count()}; N = {n} (3N = {3 * n})",
-        f"- load average (1, 5, 15 min) before the runs {' '.join(load_before)}, after "
-        f"{' '.join(load_after)} (2 cores: above 2 the machine was shared)",
+        f"- load average (1, 5, 15 min) before the runs {' '.join(f'{x:.2f}' for x in load_before)}, "
+        f"after {' '.join(f'{x:.2f}' for x in load_after)} (2 cores: above 2 the machine was shared)",
         "- wall: the whole process; solve: the modes stage alone (granmpi's own timer, the "
         "anchors' solver call)",
         "- products: columns multiplied by H by the eigensolver; PC: columns through the "

@@ -72,7 +72,10 @@ under 2 GB)::
     .venv/bin/python benchmarks/bench_speed_error.py report speed-error/speed-error.json
 
 ``measure`` (run by the above under ``mpirun``) can be used alone:
-``mpirun -n 2 .venv/bin/python benchmarks/bench_speed_error.py measure P.h5 --json out.json``.
+``mpirun -n 2 .venv/bin/python benchmarks/bench_speed_error.py measure P.h5 --json out.json``;
+``measure --smoke`` times one round of a few steps and samples, with short
+quadratures (seconds on a packing of a few hundred particles with 10 stored
+modes).
 """
 
 import argparse
@@ -88,7 +91,9 @@ import time
 
 import numpy as np
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+import harness  # benchmarks/ is the script's folder
+
+ROOT = harness.ROOT
 ETA, B, MASS, K_SPRING = 0.158, 1e-4, 1.0, 1.0
 DTS = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.4)
 PAPER_DT = 0.005
@@ -101,7 +106,8 @@ CHECK_TOLS = (1e-13, 1e-12, 1e-11)  # tight CG tolerances for the systematic-err
 
 
 def loadavg():
-    return "%.2f %.2f %.2f" % os.getloadavg()
+    """The load averages as this benchmark's records hold them: one string."""
+    return " ".join(f"{x:.2f}" for x in harness.loadavg())
 
 
 # ------------------------------------------------------------------ DPD-VV theory
@@ -145,14 +151,11 @@ def tau_sampled(tau_int, delta):
 
 # ------------------------------------------------------------------ measure (under mpirun)
 
-def _vec_mean_free(comm, arr, n):
-    rows = arr.reshape(-1, 3)
-    rows -= np.array(comm.allreduce(rows.sum(axis=0))) / n
-
-
 def lanczos(comm, H, start, n, steps):
     """Gauss quadrature nodes and weights of x^T f(H) x, x = ``start`` (mean-free, local rows)."""
     from scipy.linalg import eigh_tridiagonal
+
+    from granmpi.sampling import mean_free
 
     q, w = H.createVecs()
     prev = q.duplicate()
@@ -168,7 +171,7 @@ def lanczos(comm, H, start, n, steps):
         a = w.dot(q)
         w.axpy(-a, q)
         arr = w.getArray()
-        _vec_mean_free(comm, arr, n)   # keep the translations out (rounding)
+        mean_free(comm, arr, n)   # keep the translations out (rounding)
         alpha.append(a)
         b = w.norm()
         if b <= 1e-13 * abs(a) or j == steps - 1:
@@ -182,14 +185,6 @@ def lanczos(comm, H, start, n, steps):
     return theta, nrm2 * vecs[0] ** 2
 
 
-def _timed(comm, fn):
-    comm.Barrier()
-    t = time.perf_counter()
-    fn()
-    comm.Barrier()
-    return time.perf_counter() - t
-
-
 def measure(args):
     from mpi4py import MPI
 
@@ -199,9 +194,11 @@ def measure(args):
     from granmpi.io import read_mode_vectors, read_packing
     from granmpi.observables import Observers
     from granmpi.operators import assemble_hessian, damping_operator
-    from granmpi.sampling import ExactSampler
+    from granmpi.sampling import ExactSampler, mean_free
 
     comm = MPI.COMM_WORLD
+    lanczos_steps, slq_vectors, slq_steps, equilibration = (
+        (20, 2, 20, 20) if args.smoke else (LANCZOS_STEPS, SLQ_VECTORS, SLQ_STEPS, 2000))
     rank = comm.Get_rank()
     out = dict(packing=shown(os.path.abspath(args.packing)), n_ranks=comm.Get_size(),
                load_before=loadavg(), rounds=args.rounds)
@@ -265,7 +262,7 @@ def measure(args):
                sv_n1=int(waves.counts[0]))
 
     # equilibrate a little so that the observed states are typical (cost is state-independent)
-    integ.run(2000)
+    integ.run(equilibration)
     tick = [0]
     index = [0]
 
@@ -279,7 +276,8 @@ def measure(args):
             tick[0] += 1
             obs_md.sample(integ.u, integ.v, tick[0])
 
-    first = _timed(comm, lambda: (sampler.sample(0), obs_ex.sample(sampler.u, sampler.v, 1)))
+    first = harness.timed(lambda: (sampler.sample(0), obs_ex.sample(sampler.u, sampler.v, 1)),
+                          comm=comm)
     index[0] = 1
     per_round = int(min(20, max(2, math.ceil(args.exact_seconds / max(first, 1e-3)))))
     per_round = comm.bcast(per_round, root=0)
@@ -295,15 +293,17 @@ def measure(args):
             sampler.sample(index[0])
             index[0] += 1
 
-    ops = [("step_bare", bare, args.cycle), ("step_observed", observed, args.cycle),
-           ("exact_sample_observed", exact, per_round), ("exact_sample_bare", exact_bare,
-                                                         per_round)]
-    times = {name: [] for name, _, _ in ops}
-    for r in range(args.rounds):
-        for name, fn, count in ops[r % len(ops):] + ops[:r % len(ops)]:
-            times[name].append(_timed(comm, fn) / count)
+    ops = dict(step_bare=bare, step_observed=observed, exact_sample_observed=exact,
+               exact_sample_bare=exact_bare)
+    count = dict(step_bare=args.cycle, step_observed=args.cycle,
+                 exact_sample_observed=per_round, exact_sample_bare=per_round)
+
+    def progress(r, times):
         say(f"round {r + 1}/{args.rounds}: " + ", ".join(
-            f"{k_} {v[-1] * 1e3:.3f} ms" for k_, v in times.items()))
+            f"{k_} {v[-1] / count[k_] * 1e3:.3f} ms" for k_, v in times.items()))
+
+    times = harness.interleaved(ops, args.rounds, comm=comm, progress=progress)
+    times = {k_: [x / count[k_] for x in v] for k_, v in times.items()}
     out["unit_seconds"] = {k_: float(np.median(v)) for k_, v in times.items()}
     out["unit_seconds_all"] = times
     out["exact_first_sample_seconds"] = first
@@ -352,8 +352,8 @@ def measure(args):
                 w = np.zeros((n_own, 3))
                 w[:, a] = part
                 w = w.ravel()
-                _vec_mean_free(comm, w, n)
-                nodes.append(lanczos(comm, H, w, n, LANCZOS_STEPS))
+                mean_free(comm, w, n)
+                nodes.append(lanczos(comm, H, w, n, lanczos_steps))
     scale = 2.0 / (m * n * waves.counts[0])
     sv0_lanczos = scale * sum(float(wt @ (B / (2 * c * th))) for th, wt in nodes)
     bias = {}
@@ -361,7 +361,7 @@ def measure(args):
         if str(dt) in refused:
             continue
         bias[str(dt)] = scale * sum(float(wt @ kinetic_bias(th, c, m, dt)) for th, wt in nodes)
-    out["sv_lanczos"] = dict(steps=LANCZOS_STEPS, sv0=sv0_lanczos,
+    out["sv_lanczos"] = dict(steps=lanczos_steps, sv0=sv0_lanczos,
                              sv0_vs_cg=sv0_lanczos / sv_exp - 1,
                              bias={k_: v / sv_exp for k_, v in bias.items()},
                              seconds=time.perf_counter() - t)
@@ -369,10 +369,10 @@ def measure(args):
     # kinetic energy per particle: stochastic Lanczos quadrature of tr (K_dt - K_0) / tr K_0
     rng = np.random.default_rng(12345)
     ratios = {str(dt): [] for dt in DTS if str(dt) not in refused}
-    for _ in range(SLQ_VECTORS):
+    for _ in range(slq_vectors):
         z = rng.choice([-1.0, 1.0], size=3 * n)[3 * lo:3 * (lo + n_own)].copy()
-        _vec_mean_free(comm, z, n)
-        th, wt = lanczos(comm, H, z, n, SLQ_STEPS)
+        mean_free(comm, z, n)
+        th, wt = lanczos(comm, H, z, n, slq_steps)
         k0 = float(wt @ (B / (2 * c * th)))
         for dt in ratios:
             ratios[dt].append(float(wt @ kinetic_bias(th, c, m, float(dt))) / k0)
@@ -500,7 +500,7 @@ def run_all(args):
                       shlex.quote(shown(a, args.work)) for a in [
                           sys.executable if sys.executable.startswith(ROOT + os.sep) else "python",
                           script] + sys.argv[1:]),
-                  commit=_git_commit(), dirty=_git_dirty())
+                  commit=harness.revision(), dirty=harness.dirty())
     if args.exact_samples is None:
         samples = {N: 800 if N <= 2000 else 200 for N in args.sizes}
     elif min(args.exact_samples) < 64:
@@ -574,22 +574,6 @@ def run_all(args):
         json.dump(record, f, indent=1, default=float)
     print(f"wrote {args.json_out}")
     report(record, args.out, args.figure)
-
-
-def _git_dirty():
-    try:
-        return bool(subprocess.run(["git", "-C", ROOT, "status", "--porcelain", "--untracked-files=no"],
-                                   capture_output=True, text=True).stdout.strip())
-    except OSError:
-        return False
-
-
-def _git_commit():
-    try:
-        return subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"],
-                              capture_output=True, text=True).stdout.strip()
-    except OSError:
-        return ""
 
 
 # ------------------------------------------------------------------ analysis
@@ -1170,7 +1154,10 @@ def main(argv=None):
                        help="exact samples per timing: enough for about this long")
         p.add_argument("--cg-check", type=int, default=4,
                        help="samples compared between CG tolerances 1e-10 and 1e-13")
+        harness.add_common(p)
         args = p.parse_args(argv[1:])
+        if args.smoke:
+            args.rounds, args.cycle, args.exact_seconds, args.cg_check = 1, 10, 0.0, 1
         sys.path.insert(0, ROOT)
         return measure(args)
     if argv and argv[0] == "report":

@@ -15,37 +15,23 @@
 
 Inputs: ``granmpi pack -n 16000 --seed 1 -o p16000.h5`` (and 64000). Every record
 is one JSON line appended to ``--out``: the git revision, the load average
-before and after, the times.
+before and after, the times. ``--smoke``: 8 modes, one round, a short relaxation
+(``sample``); one rank, 4 modes, 2 samples (``path``).
 """
 
-import argparse
 import json
 import os
 import shutil
-import subprocess
 import sys
 import tempfile
 import time
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def _revision():
-    try:
-        return subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"],
-                              capture_output=True, text=True).stdout.strip()
-    except OSError:
-        return "unknown"
+import harness  # benchmarks/ is the script's folder
 
 
 def _load():
-    with open("/proc/loadavg") as f:
-        return f.read().split()[:3]
-
-
-def _append(path, record):
-    with open(path, "a") as f:
-        f.write(json.dumps(record) + "\n")
+    """The load averages as the records hold them: three strings."""
+    return [f"{x:.2f}" for x in harness.loadavg()]
 
 
 def sample_cost(args):
@@ -59,6 +45,8 @@ def sample_cost(args):
     from granmpi.sampling import ExactSampler
 
     comm = MPI.COMM_WORLD
+    if args.smoke:
+        args.modes, args.rounds, args.relax = 8, 1, 1.0
     load_before = _load()
     p = read_packing(comm, args.packing)
     H, K = assemble_hessian(p), assemble_hessian(p, stressed=True)
@@ -76,17 +64,21 @@ def sample_cost(args):
                                               ("stressed_relaxed", True, args.relax))}
         t_setup = (time.perf_counter() - t) / len(reduced)
         samplers = dict(unstressed=plain, **reduced)
-        times = {name: [] for name in samplers}
-        for r in range(args.rounds):  # interleaved: each round samples with each, in turn
-            for name, s in samplers.items():
-                comm.Barrier()
-                t = time.perf_counter()
-                s.sample(r)
-                comm.Barrier()
-                times[name].append(time.perf_counter() - t)
+
+        def sampling(s):
+            index = [0]  # each sampler's own sample counter
+
+            def one():
+                s.sample(index[0])
+                index[0] += 1
+            return one
+
+        # interleaved: each round samples with each, in turn
+        times = harness.interleaved({name: sampling(s) for name, s in samplers.items()},
+                                    args.rounds, comm=comm)
         for s in samplers.values():
             s.destroy()
-    record = dict(kind="sample", revision=_revision(), n=p.n, ranks=comm.Get_size(),
+    record = dict(kind="sample", revision=harness.revision(), n=p.n, ranks=comm.Get_size(),
                   modes=args.modes, modes_method=modes.method, modes_seconds=t_modes,
                   reduced_setup_seconds=t_setup, rounds=args.rounds,
                   seconds={k: float(np.median(v)) for k, v in times.items()},
@@ -98,38 +90,35 @@ def sample_cost(args):
                                / record["seconds"]["unstressed"])
     if comm.Get_rank() == 0:
         print(json.dumps(record, indent=1))
-        if args.out:
-            _append(args.out, record)
+        harness.append_record(args.out, record)
 
 
-def _timed(cmd, env):
+def _timed(cmd):
     print("[bench]", " ".join(cmd), flush=True)
-    t = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
-    wall = time.perf_counter() - t
-    if proc.returncode != 0:
-        print(proc.stderr[-3000:], file=sys.stderr)
+    proc = harness.run(cmd)
+    if proc["rc"] != 0:
+        print(proc["stderr"][-3000:], file=sys.stderr)
         raise SystemExit(f"failed: {' '.join(cmd)}")
-    return wall
+    return proc["wall"]
 
 
 def path_cost(args):
-    env = dict(os.environ, OMP_NUM_THREADS="1", OMPI_ALLOW_RUN_AS_ROOT="1",
-               OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
+    if args.smoke:
+        args.ranks, args.nev, args.samples = 1, 4, 2
     work = tempfile.mkdtemp(prefix="granmpi-bench-stressed-")
-    granmpi = ["mpirun", "--oversubscribe", "-n", str(args.ranks), sys.executable, "-m",
-               "granmpi"]
+    granmpi = harness.mpirun(args.ranks) + [sys.executable, "-m", "granmpi"]
     load_before = _load()
     out = {}
     for hessian in ("unstressed", "stressed"):
         copy = os.path.join(work, f"{hessian}.h5")
         shutil.copyfile(args.packing, copy)
         modes = _timed(granmpi + ["modes", copy, "--nev", str(args.nev), "--store-vectors",
-                                  "--hessian-model", hessian], env)
+                                  "--force",
+                                  "--hessian-model", hessian])
         sample = _timed(granmpi + ["sample", copy, "--model", "normal", "--samples",
                                    str(args.samples), "--hessian-model", hessian]
                         + (["--reduced-tol", str(args.reduced_tol), "--reduced-relax",
-                            str(args.reduced_relax)] if hessian == "stressed" else []), env)
+                            str(args.reduced_relax)] if hessian == "stressed" else []))
         import h5py
 
         with h5py.File(copy, "r") as f:
@@ -138,33 +127,29 @@ def path_cost(args):
                      for k in ("reduced_n", "reduced_error_estimate") if k in a}
         out[hessian] = dict(modes=modes, sample=sample, total=modes + sample, **extra)
     shutil.rmtree(work, ignore_errors=True)
-    record = dict(kind="path", revision=_revision(), packing=os.path.basename(args.packing),
+    record = dict(kind="path", revision=harness.revision(), packing=os.path.basename(args.packing),
                   ranks=args.ranks, nev=args.nev, samples=args.samples,
                   reduced_tol=args.reduced_tol, reduced_relax=args.reduced_relax, seconds=out,
                   ratio=out["stressed"]["total"] / out["unstressed"]["total"],
                   load_before=load_before, load_after=_load())
     print(json.dumps(record, indent=1))
-    if args.out:
-        _append(args.out, record)
+    harness.append_record(args.out, record)
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = harness.parser(__doc__.splitlines()[0], smoke=False)
     sub = ap.add_subparsers(dest="what", required=True)
-    a = sub.add_parser("sample")
+    a = harness.add_common(sub.add_parser("sample"), out="", rounds=5)
     a.add_argument("packing")
     a.add_argument("--modes", type=int, default=128)
-    a.add_argument("--rounds", type=int, default=5)
     a.add_argument("--relax", type=float, default=30.0, help="the relaxed sampler's time")
-    a.add_argument("--out")
-    b = sub.add_parser("path")
+    b = harness.add_common(sub.add_parser("path"), out="")
     b.add_argument("packing")
     b.add_argument("--ranks", type=int, default=2)
     b.add_argument("--nev", type=int, default=50)
     b.add_argument("--samples", type=int, default=100)
     b.add_argument("--reduced-tol", type=float, default=0.01)
     b.add_argument("--reduced-relax", type=float, default=30.0)
-    b.add_argument("--out")
     args = ap.parse_args()
     (sample_cost if args.what == "sample" else path_cost)(args)
 

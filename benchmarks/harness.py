@@ -13,7 +13,7 @@ command line; what is not the benchmark itself lives here, once:
   (wall time, optional timeout that stops the command's whole process group);
 - timing in one process: :func:`interleaved` (A/B side by side: every round
   times each operation once, the order rotating, barriers between, the
-  largest time over the ranks) and :func:`batch_sizes`;
+  largest time over the ranks), :func:`timed` and :func:`batch_sizes`;
 - records: :func:`append_record` (one JSON object a line, the format of
   ``docs/benchmarks/*.jsonl``), :func:`read_records`, and :func:`shown` (no
   machine's paths in a record);
@@ -220,12 +220,14 @@ def batch_sizes(ops, least=1, target=0.02, most=1000, comm=None):
     each, the largest time over the ranks), at least ``least``, at most ``most``."""
     out = {}
     for name, fn in ops.items():
-        t = _timed(fn, 1, comm)
+        t = timed(fn, 1, comm)
         out[name] = int(min(most, max(least, math.ceil(target / max(t, 1e-6)))))
     return out
 
 
-def _timed(fn, count, comm):
+def timed(fn, count=1, comm=None):
+    """Seconds per call of ``count`` calls of fn, between barriers when ``comm`` is given
+    (then the largest over the ranks)."""
     if comm is not None:
         comm.Barrier()
     t = time.perf_counter()
@@ -255,7 +257,7 @@ def interleaved(ops, rounds, batch=None, comm=None, progress=None):
     for r in range(rounds):
         k = r % len(names)
         for name in names[k:] + names[:k]:
-            times[name].append(_timed(ops[name], batch.get(name, 1), comm))
+            times[name].append(timed(ops[name], batch.get(name, 1), comm))
         if progress:
             progress(r, times)
     return times
@@ -287,8 +289,10 @@ def add_common(ap, out=None, rounds=None, seeds=None, smoke=True):
     """Add the common options to an existing (sub)parser."""
     if out is True:
         ap.add_argument("--out", required=True, help="the results file")
-    elif out is not None:
+    elif out:
         ap.add_argument("--out", default=out, help=f"the results file (default {shown(out)})")
+    elif out is not None:
+        ap.add_argument("--out", default=None, help="append the record (a JSON line) to this file")
     if rounds is not None:
         ap.add_argument("--rounds", type=int, default=rounds,
                         help=f"interleaved rounds (default {rounds})")
