@@ -18,10 +18,10 @@ results in ``docs/benchmarks/md.md``)::
 ``run`` reads the packing, assembles H (PETSc, as ``granmpi`` does), builds one
 :class:`granmpi.dynamics.Integrator` per damping model ('stokes', 'normal';
 the paper's eta = 0.158, B = 1e-4, dt = 0.005, mass 1) and times, side by
-side in one process, in ``--reps`` interleaved rounds (the order of the
-operations rotates every round), ``--batch`` or more calls per timing (enough
+side in one process, in ``--rounds`` interleaved rounds (the order of the
+operations rotating every round), ``--batch`` or more calls per timing (enough
 for 20 ms) between barriers, the largest time over the ranks; medians are
-reported:
+reported. Everything goes through granmpi's public API:
 
 - ``hmult``: one bare ``H.mult``; ``hmultadd``: one bare ``H.multAdd(x, 0, y)``
   (the same product, faster with this PETSc);
@@ -29,39 +29,37 @@ reported:
 - ``cmult``, ``cmultadd``, ``cstep_stokes``, ``cstep_normal``: the same with
   the matrix-free ``operators.contact_hessian`` (what ``granmpi md`` uses by
   default) in place of the assembled H;
-- ``parts_stokes``, ``parts_normal``: the same step, the integrator's own
-  methods called in the order of ``step()`` on a twin integrator, with a clock
-  between them and timers around ``H.mult``, ``normal_forces`` and the mean
-  (checked bitwise against ``Integrator.step``): where the time goes;
-- ``noise``: ``noise.normal_forces`` for this rank's particles, and
-  ``noise_before``, an older implementation loaded from ``--noise-before FILE``;
+- ``noise``: ``noise.normal_forces`` for this rank's particles;
   ``words_philox``, ``words_pcg64dxsm``: the raw words it needs from numpy's
   Philox and, for comparison, from PCG64DXSM;
 - the operations of a step alone, hot in cache, on Vecs of the same layout:
-  ``axpby`` (a kick), ``maxpy`` (the previous kick), ``axpy``, ``waxpy``, ``draw_*`` (the integrator's whole random
-  force draw) and its pieces ``mean`` (the integrator's mean removal) and
+  ``axpby`` (a kick), ``maxpy`` (the kick of an older integrator), ``axpy``,
+  ``waxpy``, ``draw_*`` (the integrator's random-force draw, rebuilt from the
+  public ``noise.normal_forces`` and ``parallel.row_means``: the integrator's
+  own draw is not public) and its pieces ``mean`` (``parallel.row_means``) and
   ``write`` (amplitude times the numbers into the Vec);
-- with ``--variants``: ``variant_<model>_<name>``, one step of prototype
-  variants of the integrator (``prototype_integrators``: suggested changes to
-  granmpi/dynamics.py, measured here, not adopted there);
 - on one rank only (skip with ``--no-scipy``): ``scipy_step_stokes``,
   ``scipy_step_normal`` (the same DPD-VV step in serial numpy/scipy.sparse,
   class ScipyDPDVV below, with H as a scipy CSR matrix from
   ``H.getValuesCSR()`` and the same normal numbers) and ``scipy_matvec``.
   Before timing, 20 steps of both implementations from rest are compared.
 
+The records of ``docs/benchmarks/md.md`` also hold a step timed operation by
+operation inside ``Integrator.step`` (``parts_ms``) and prototype integrators
+(``variant_*``, ``noise_before``): those timed the integrator's private
+methods and were removed after commit 8d0656c; ``report`` still shows them
+where a record has them. A step's cost is now the public ``step`` timed whole.
+
 On two ranks ``report`` compares with the serial scipy time of the one-rank
 run of the same N nearest in time. Cost of one ``run``: 15 s at N = 64000,
 about 2 minutes and 4 GB at N = 512000 on one rank (most of it assembling H
 and the stability limit). The 1-minute load average before and after is
-recorded: on a loaded machine the timings mean little.
+recorded: on a loaded machine the timings mean little. ``run --smoke``: two
+rounds, one call per timing (seconds on a packing of a few hundred particles).
 """
 
-import argparse
 import datetime
-import importlib.util
 import itertools
-import json
 import math
 import os
 import platform
@@ -70,10 +68,8 @@ import time
 
 import numpy as np
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-from harness import shown  # noqa: E402 (benchmarks/ is the script's folder)
+import harness  # benchmarks/ is the script's folder
+from harness import shown
 
 
 ETA, B, DT, MASS, SEED = 0.158, 1e-4, 0.005, 1.0, 2024
@@ -146,183 +142,6 @@ class ScipyDPDVV:
         self._forces(new_u=False)                   # 5
 
 
-# ------------------------------------------------------------------- a step in parts
-
-class _TimedMat:
-    """A Mat stand-in that forwards everything and times ``mult``, ``multAdd`` (for the breakdown)."""
-
-    def __init__(self, mat, clock):
-        self._mat, self._clock, self.seconds = mat, clock, 0.0
-
-    def mult(self, x, y):
-        t = self._clock()
-        self._mat.mult(x, y)
-        self.seconds += self._clock() - t
-
-    def multAdd(self, x, b, y):
-        t = self._clock()
-        self._mat.multAdd(x, b, y)
-        self.seconds += self._clock() - t
-
-    def __getattr__(self, name):
-        return getattr(self._mat, name)
-
-
-class _Timed:
-    """A function wrapper that adds up the seconds spent in it."""
-
-    def __init__(self, function, clock):
-        self.function, self._clock, self.seconds = function, clock, 0.0
-
-    def __call__(self, *args, **kwargs):
-        t = self._clock()
-        try:
-            return self.function(*args, **kwargs)
-        finally:
-            self.seconds += self._clock() - t
-
-
-def instrumented_step(integ, acc, timers):
-    """Integrator.step, operation by operation, with a clock between them.
-
-    Calls the integrator's own private methods in the order of ``step()``;
-    ``timers`` are the _Timed/_TimedMat wrappers put into granmpi.dynamics
-    (normal_forces, the mean) and into the integrator (H), so their time is
-    known inside ``_draw`` and ``_forces``. ``check_instrumented`` makes sure
-    the result is bitwise that of Integrator.step. ``acc`` collects seconds
-    per part: kick (both axpby/axpy), axpy, noise, mean, write (the rest of
-    the draw), hmult (all products with H, MatMultAdd), forces (the rest of
-    _forces: the waxpy of the normal model).
-    """
-    clock = time.perf_counter
-    for t in timers.values():
-        t.seconds = 0.0
-    t0 = clock()
-    integ._kick()                               # 1
-    t1 = clock()
-    integ.u.axpy(integ.dt, integ.v)             # 2
-    t2 = clock()
-    integ.step_count += 1                       # 3
-    integ._draw(integ.step_count)
-    t3 = clock()
-    integ._forces(new_u=True)
-    t4 = clock()
-    integ._kick()                               # 4
-    t5 = clock()
-    integ._forces(new_u=False)                  # 5
-    t6 = clock()
-    noise, mean, hmult = (timers[k].seconds if k in timers else 0.0
-                          for k in ("noise", "mean", "hmult"))
-    for name, value in (("kick", (t1 - t0) + (t5 - t4)), ("axpy", t2 - t1), ("noise", noise),
-                        ("mean", mean), ("write", (t3 - t2) - noise - mean), ("hmult", hmult),
-                        ("forces", (t4 - t3) + (t6 - t5) - hmult), ("total", t6 - t0)):
-        acc.setdefault(name, []).append(value)
-
-
-def install_timers(dynamics, integ):
-    """Wrap dynamics.normal_forces, dynamics' mean function and integ.H with timers."""
-    clock = time.perf_counter
-    timers = {"noise": _Timed(dynamics.normal_forces, clock)}
-    dynamics.normal_forces = timers["noise"]
-    for name in ("row_means", "_mean_rows", "_exact_mean"):  # whichever the integrator uses
-        if hasattr(dynamics, name):
-            timers["mean"] = _Timed(getattr(dynamics, name), clock)
-            setattr(dynamics, name, timers["mean"])
-    timers["hmult"] = integ.H = _TimedMat(integ.H, clock)
-    return timers
-
-
-def remove_timers(dynamics, timers):
-    dynamics.normal_forces = timers["noise"].function
-    for name in ("row_means", "_mean_rows", "_exact_mean"):
-        if "mean" in timers and hasattr(dynamics, name):
-            setattr(dynamics, name, timers["mean"].function)
-
-
-def check_instrumented(dynamics, make, n_steps=3):
-    """Bitwise: instrumented_step == Integrator.step on two fresh integrators."""
-    a, b = make(), make()
-    try:
-        timers = install_timers(dynamics, b)
-        try:
-            for _ in range(n_steps):
-                a.step()
-                instrumented_step(b, {}, timers)
-        finally:
-            remove_timers(dynamics, timers)
-        same = all(np.array_equal(x.getArray(), y.getArray())
-                   for x, y in ((a.u, b.u), (a.v, b.v), (a._d, b._d), (a._nfr, b._nfr)))
-        return bool(a.comm.allreduce(int(same), op=__import__("mpi4py").MPI.MIN))
-    finally:
-        a.destroy()
-        b.destroy()
-
-
-# ------------------------------------------------------------------- prototypes
-
-def prototype_integrators(dynamics, noise):
-    """Variants of Integrator for ``run --variants`` (measured, not adopted).
-
-    ``previous``: the integrator before the fused step (commit 8f2337c): +F^R
-    in its Vec, g = H u + Gamma v with MatMult (plus a waxpy), kicks
-    ``v += h (F^R - g)`` with maxpy; ``fused_pcg``: the current integrator with
-    the noise's words from PCG64DXSM (seeded ad hoc: timing only, not a usable
-    mapping).
-    """
-
-    def noise_pcg(seed, step, gid):
-        g0, n = int(gid[0]), len(gid)
-        bitgen = np.random.PCG64DXSM(seed + 7919 * step)
-        w0 = 3 * g0 // 2
-        bitgen.advance(w0)
-        m = (3 * (g0 + n) + 1) // 2 - w0
-        out = np.empty(2 * m)
-        noise._box_muller(bitgen.random_raw(m), out)
-        skip = 3 * g0 - 2 * w0
-        return out[skip:skip + 3 * n].reshape(n, 3)
-
-    class Previous(dynamics.Integrator):
-        def _draw(self, step):
-            z = noise.normal_forces(self.seed, step, self._gid)
-            if self.remove_mean_force:
-                z -= dynamics.row_means(self.comm, z, self.n_total)
-            with self._nfr as out:  # +F^R here
-                np.multiply(z.reshape(-1), self._amplitude, out=out)
-
-        def _forces(self, new_u):  # _d holds g = H u + Gamma v
-            d, u, v, g, w = self.damping, self.u, self.v, self._d, self._w
-            if self._path == "fused":
-                w.waxpy(d.hessian_factor, v, u)
-                self.H.mult(w, g)
-                if d.scale:
-                    g.axpy(d.scale, v)
-                return
-            if not hasattr(self, "_hu"):
-                self._hu = self.u.duplicate()
-            if new_u:
-                self.H.mult(u, self._hu)
-            g.waxpy(d.scale, v, self._hu)
-
-        def _kick(self):
-            self.v.maxpy([self._h, -self._h], [self._nfr, self._d])
-
-        def destroy(self):
-            if hasattr(self, "_hu"):
-                self._hu.destroy()
-            super().destroy()
-
-    class FusedPCG(dynamics.Integrator):
-        def _draw(self, step):
-            saved = dynamics.normal_forces
-            dynamics.normal_forces = noise_pcg
-            try:
-                super()._draw(step)
-            finally:
-                dynamics.normal_forces = saved
-
-    return {"previous": Previous, "fused_pcg": FusedPCG}
-
-
 # ------------------------------------------------------------------- tile
 
 def cmd_tile(args):
@@ -345,13 +164,6 @@ def cmd_tile(args):
 
 # ------------------------------------------------------------------- run
 
-def _load_function(path, name):
-    spec = importlib.util.spec_from_file_location("granmpi._noise_before", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)  # relative imports resolve inside granmpi
-    return getattr(module, name)
-
-
 def cmd_run(args):
     import petsc4py
 
@@ -363,10 +175,13 @@ def cmd_run(args):
     from granmpi.io import read_packing
     from granmpi.noise import normal_forces
     from granmpi.operators import assemble_hessian, contact_hessian, damping_operator
+    from granmpi.parallel import row_means
 
     comm = MPI.COMM_WORLD
     rank, size = comm.Get_rank(), comm.Get_size()
-    load_before = os.getloadavg()
+    if args.smoke:
+        args.reps, args.batch = 2, 1
+    load_before = harness.loadavg()
     say = (lambda *a: print("[bench_md]", *a, flush=True)) if rank == 0 else (lambda *a: None)
 
     t0 = time.perf_counter()
@@ -391,7 +206,7 @@ def cmd_run(args):
     gid = packing.gid
     n_total = packing.n
 
-    # Vecs of the integrator's layout for the parts of a step
+    # Vecs of the integrator's layout for the operations of a step
     x, y = H.createVecs()
     fr, g, q, v = (x.duplicate() for _ in range(4))
     z0 = normal_forces(7, 0, gid)
@@ -400,11 +215,17 @@ def cmd_run(args):
     amplitude, h = math.sqrt(2.0 * B / DT), DT / (2.0 * MASS)
     step_index = itertools.count(1)
 
-    mean_function = getattr(dynamics, "row_means", None) or getattr(dynamics, "_mean_rows")
-
-    def write():  # what the integrator does with the numbers (at the time of writing)
+    def write(z=z0):  # -amplitude times the numbers into the Vec, as the integrator does
         with fr as out:
-            np.multiply(z0.reshape(-1), -amplitude, out=out)
+            np.multiply(z.reshape(-1), -amplitude, out=out)
+
+    def draw(remove_mean):  # the integrator's random-force draw, from its public pieces
+        z = normal_forces(SEED, next(step_index), gid)
+        if remove_mean:
+            mean = row_means(comm, z, n_total)
+            for a in range(3):
+                z[:, a] -= mean[a]
+        write(z)
 
     zero = x.duplicate()
     zero.set(0.0)
@@ -422,9 +243,9 @@ def cmd_run(args):
         "axpby": lambda: v.axpby(-h, 1.0 - h * ETA, g),
         "axpy": lambda: x.axpy(DT, v),
         "waxpy": lambda: g.waxpy(ETA, v, q),
-        "draw_stokes": lambda: integs["stokes"]._draw(next(step_index)),
-        "draw_normal": lambda: integs["normal"]._draw(next(step_index)),
-        "mean": lambda: mean_function(comm, z0, n_total),
+        "draw_stokes": lambda: draw(integs["stokes"].remove_mean_force),
+        "draw_normal": lambda: draw(integs["normal"].remove_mean_force),
+        "mean": lambda: row_means(comm, z0, n_total),
         "write": write,
     }
     # the raw 64-bit words the noise needs (1.5 per particle), from numpy's Philox (used)
@@ -433,61 +254,6 @@ def cmd_run(args):
     philox, dxsm = np.random.Philox(1), np.random.PCG64DXSM(1)
     ops["words_philox"] = lambda: philox.random_raw(n_words)
     ops["words_pcg64dxsm"] = lambda: dxsm.random_raw(n_words)
-    if args.noise_before:
-        before = _load_function(args.noise_before, "normal_forces")
-        ops["noise_before"] = lambda: before(SEED, next(step_index), gid)
-    # the steps operation by operation, on twins of the integrators
-    parts = {m: {} for m in MODELS}
-    twins, instrumented_ok, timers = {}, {}, {}
-    for model in MODELS:
-        def make(model=model):
-            return dynamics.Integrator(H, dampings[model], MASS, DT, B, SEED, packing.offset,
-                                       len(packing.positions), limit=limits[model])
-        instrumented_ok[model] = check_instrumented(dynamics, make)
-        if instrumented_ok[model]:
-            twins[model] = make()
-        else:
-            say(f"{model}: the instrumented step no longer matches Integrator.step: "
-                "no breakdown (update instrumented_step)")
-
-    def parts_op(model):
-        def op():
-            t = timers[model] = install_timers(dynamics, twins[model])
-            try:
-                instrumented_step(twins[model], parts[model], t)
-            finally:
-                remove_timers(dynamics, t)
-                twins[model].H = H
-        return op
-
-    for model in twins:
-        ops["parts_" + model] = parts_op(model)
-
-    variants, variant_diff = {}, {}
-    if args.variants:
-        from granmpi import noise as noise_module
-
-        classes = prototype_integrators(dynamics, noise_module)
-        for model in MODELS:
-            ref = dynamics.Integrator(H, dampings[model], MASS, DT, B, SEED, packing.offset,
-                                      len(packing.positions), limit=limits[model])
-            for name, cls in classes.items():
-                it = variants[f"{model}_{name}"] = cls(
-                    H, dampings[model], MASS, DT, B, SEED, packing.offset,
-                    len(packing.positions), limit=limits[model])
-                ops[f"variant_{model}_{name}"] = it.step
-            for _ in range(20):
-                ref.step()
-                for name in classes:
-                    variants[f"{model}_{name}"].step()
-            for name in ("previous",):
-                d = comm.allreduce(float(np.abs(variants[f"{model}_{name}"].u.getArray()
-                                                - ref.u.getArray()).max()), op=MPI.MAX)
-                scale = comm.allreduce(float(np.abs(ref.u.getArray()).max()), op=MPI.MAX)
-                variant_diff[f"{model}_{name}"] = d / scale
-            ref.destroy()
-        say("variants against Integrator after 20 steps (relative difference of u): " +
-            ", ".join(f"{k} {v:.1e}" for k, v in variant_diff.items()))
 
     validation = {}
     scipy_ok = size == 1 and not args.no_scipy
@@ -499,6 +265,7 @@ def cmd_run(args):
         Hs = sp.csr_matrix((vals, cols, indptr), shape=H.getSize())
         say(f"scipy CSR from H.getValuesCSR(): {Hs.nnz} nonzeros, {time.perf_counter() - t1:.1f} s")
         ref = {m: ScipyDPDVV(Hs, m, ETA, MASS, DT, B, SEED, k) for m in MODELS}
+
         def differs(integ, r):  # largest relative difference of u and v
             return max(np.abs(integ.u.getArray() - r.u).max() / np.abs(r.u).max(),
                        np.abs(integ.v.getArray() - r.v).max() / np.abs(r.v).max())
@@ -519,37 +286,17 @@ def cmd_run(args):
 
     # batch sizes from one warm-up call each (the largest time over the ranks)
     names = list(ops)
-    batch = {}
-    for name in names:
-        comm.Barrier()
-        t = time.perf_counter()
-        ops[name]()
-        t = comm.allreduce(time.perf_counter() - t, op=MPI.MAX)
-        batch[name] = int(min(1000, max(args.batch, math.ceil(TARGET_SECONDS / max(t, 1e-6)))))
-    times = {name: [] for name in names}
+    batch = harness.batch_sizes(ops, least=args.batch,
+                                target=0.0 if args.smoke else TARGET_SECONDS, comm=comm)
     t_loop = time.perf_counter()
-    for rep in range(args.reps):
-        order = names[rep % len(names):] + names[:rep % len(names)]
-        for name in order:
-            f, m = ops[name], batch[name]
-            comm.Barrier()
-            t = time.perf_counter()
-            for _ in range(m):
-                f()
-            comm.Barrier()
-            times[name].append((time.perf_counter() - t) / m)
+    times = harness.interleaved(ops, args.reps, batch=batch, comm=comm)
     say(f"{args.reps} interleaved rounds in {time.perf_counter() - t_loop:.1f} s")
-    # largest over ranks, per round (barriers make them nearly equal)
-    local = np.array([times[n] for n in names])
-    worst = np.empty_like(local)
-    comm.Allreduce(local, worst, op=MPI.MAX)
-    # the local noise time alone (no barrier spread): median over rounds, max over ranks
+    worst = [times[n] for n in names]  # the largest over the ranks, per round
     result = dict(
         packing=shown(os.path.abspath(args.packing)), label=args.label, n=int(packing.n), ranks=size,
         n_own_max=comm.allreduce(len(gid), op=MPI.MAX),
-        date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        host=platform.node(), cpus=os.cpu_count(), load_before=load_before,
-        load_after=os.getloadavg(), reps=args.reps, batch=batch,
+        date=harness.now(), host=platform.node(), cpus=os.cpu_count(), load_before=load_before,
+        load_after=harness.loadavg(), reps=args.reps, batch=batch,
         median_ms={n: float(np.median(worst[i])) * 1e3 for i, n in enumerate(names)},
         q1_ms={n: float(np.percentile(worst[i], 25)) * 1e3 for i, n in enumerate(names)},
         q3_ms={n: float(np.percentile(worst[i], 75)) * 1e3 for i, n in enumerate(names)},
@@ -557,23 +304,9 @@ def cmd_run(args):
         stability_limit=limits, lambda_max=lam, validation=validation,
         petsc=".".join(map(str, PETSc.Sys.getVersion())), numpy=np.__version__,
         mat_type=H.getType(), hessian_nnz=int(H.getInfo()["nz_used"]) if size == 1 else None,
-        noise_before=args.noise_before)
-    parts_ms = {}
-    for m in MODELS:
-        names_m = sorted(parts[m])  # the same on every rank
-        local = np.array([np.median(parts[m][p]) if parts[m][p] else 0.0 for p in names_m])
-        worst_m = np.empty_like(local)
-        comm.Allreduce(local, worst_m, op=MPI.MAX)
-        parts_ms[m] = {p: float(t) * 1e3 for p, t in zip(names_m, worst_m)}
-    result["parts_ms"] = parts_ms
-    result["variant_difference"] = variant_diff
-    for it in variants.values():
-        it.destroy()
+        revision=harness.revision())
     zero.destroy()
-    result["instrumented_matches_step"] = instrumented_ok
     for m in MODELS:
-        if m in twins:
-            twins[m].destroy()
         for obj in (integs[m], dampings[m], cintegs[m], cdampings[m]):
             obj.destroy()
     C.destroy()
@@ -586,12 +319,8 @@ def cmd_run(args):
             say(f"  {name:18s} {med[name]:9.3f} ms   (x{batch[name]} per timing)")
         for m in MODELS:
             say(f"  step_{m} / hmult = {med['step_' + m] / med['hmult']:.3f}")
-            if parts_ms.get(m):
-                say(f"  {m} step in parts (ms): " +
-                    ", ".join(f"{p} {t:.3f}" for p, t in parts_ms[m].items()))
         if args.json:
-            with open(args.json, "a") as f:
-                f.write(json.dumps(result) + "\n")
+            harness.append_record(args.json, result)
             say(f"appended to {args.json}")
 
 
@@ -602,7 +331,7 @@ def _fmt(x, digits=2):
 
 
 def cmd_report(args):
-    runs = [json.loads(line) for line in open(args.jsonl) if line.strip()]
+    runs = harness.read_records(args.jsonl)
     if args.last:
         runs = runs[-args.last:]
     def when(r):
@@ -766,20 +495,17 @@ def cmd_report(args):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = harness.parser(__doc__.splitlines()[0], smoke=False)
     sub = ap.add_subparsers(dest="cmd", required=True)
-    p = sub.add_parser("run", help="measure (under mpirun)")
+    p = harness.add_common(sub.add_parser("run", help="measure (under mpirun)"))
     p.add_argument("packing")
-    p.add_argument("--reps", type=int, default=15, help="interleaved rounds (default 15)")
+    p.add_argument("--rounds", "--reps", dest="reps", type=int, default=15,
+                   help="interleaved rounds (default 15)")
     p.add_argument("--batch", type=int, default=3,
                    help="least calls per timing (default 3; more for fast operations)")
     p.add_argument("--json", help="append the results as one JSON line to this file")
     p.add_argument("--label", help="label of the packing in the report")
     p.add_argument("--no-scipy", action="store_true", help="skip the scipy reference")
-    p.add_argument("--noise-before", metavar="FILE",
-                   help="also time normal_forces from this older noise.py")
-    p.add_argument("--variants", action="store_true",
-                   help="also time prototype variants of the integrator (suggested changes)")
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("tile", help="tile a cubic packing m x m x m into a .npy")
     p.add_argument("packing")
