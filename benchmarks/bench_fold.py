@@ -22,46 +22,43 @@ the fold's time, the command's wall time, their ratio, the sampling loop's
 own time (the run's ``wall_seconds``), the load average before and after, and
 what is left beside the file (nothing: no generation file, no checkpoint).
 Fewer samples are the harder test: the fold costs the same, the command less.
+``--smoke``: one rank, 2 samples, S_v up to |q| = 2 (the lowest shell of a small box).
 """
 
-import argparse
-import json
 import os
 import re
-import subprocess
 import sys
 import time
 
 import h5py
+
+import harness  # benchmarks/ is the script's folder
 
 FOLD = re.compile(r"self-contained \((\d+) generation files? folded in, (\d+) removed; "
                   r"([\d.]+) MiB in ([\d.eE+-]+) s\)")
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = harness.parser(__doc__.splitlines()[0])
     parser.add_argument("file", help="a packing with /modes/eigenvectors")
     parser.add_argument("--ranks", type=int, default=2)
     parser.add_argument("--samples", type=int, default=10)
     parser.add_argument("--q-max", default="0.3", help="S_v up to this |q| (default 0.3)")
     parser.add_argument("--json", help="append the result line to this file")
     args = parser.parse_args(argv)
+    if args.smoke:
+        args.ranks, args.samples, args.q_max = 1, 2, "2.0"  # a tiny box: |q| >= 1.4
     with h5py.File(args.file, "r") as f:
         n = f["packing/positions"].shape[0]
         modes = f["modes/eigenvectors"].shape[0]
-    command = ["mpirun", "--oversubscribe", "-n", str(args.ranks), sys.executable, "-m",
-               "granmpi", "sample", args.file, "--model", "normal", "--samples",
+    command = harness.mpirun(args.ranks) + [sys.executable, "-m", "granmpi", "sample", args.file, "--model", "normal", "--samples",
                str(args.samples), "--observe", "modes,energy,sv,psi", "--q-max", args.q_max,
                "--expected-sv", "none", "--force"]
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    load_before = os.getloadavg()
-    start = time.perf_counter()
-    run = subprocess.run(command, capture_output=True, text=True, env=env)
-    wall = time.perf_counter() - start
-    load_after = os.getloadavg()
-    log = run.stdout + run.stderr
-    if run.returncode != 0:
-        sys.exit(f"bench_fold: the command failed ({run.returncode}):\n{log}")
+    run = harness.run(command)
+    wall, (load_before, load_after) = run["wall"], run["load"]
+    log = run["stdout"] + run["stderr"]
+    if run["rc"] != 0:
+        sys.exit(f"bench_fold: the command failed ({run['rc']}):\n{log}")
     found = FOLD.search(log)
     if not found:
         sys.exit(f"bench_fold: no fold line in the log:\n{log}")
@@ -79,12 +76,8 @@ def main(argv=None):
                load_after=[round(x, 2) for x in load_after],
                command=" ".join(["granmpi", "sample", os.path.basename(args.file)]
                                 + command[command.index("sample") + 2:]),
-               date=time.strftime("%Y-%m-%d"))
-    line = json.dumps(row, sort_keys=True)
-    print(line)
-    if args.json:
-        with open(args.json, "a") as f:
-            f.write(line + "\n")
+               date=time.strftime("%Y-%m-%d"), revision=harness.revision())
+    print(harness.append_record(args.json, row, sort_keys=True))
     return 0
 
 

@@ -13,15 +13,16 @@ velocities at T = B / eta: ``nve`` (no damping: the system of a LAMMPS
 LAMMPS's ``gran/hooke``); warms each up, then times ``--batch`` steps of
 each in ``--reps`` interleaved rounds (order rotating), the largest time over
 the ranks between barriers; prints medians per step and the ratios
-nonlinear / linear, and appends one JSON line to ``--json``.
+nonlinear / linear, and appends one JSON line to ``--json``. ``--smoke``:
+one round of two steps each.
 """
 
-import argparse
-import json
 import time
 
 import numpy as np
 from mpi4py import MPI
+
+import harness  # benchmarks/ is the script's folder
 
 from granmpi.dynamics import Integrator
 from granmpi.io import read_packing
@@ -30,12 +31,15 @@ from granmpi.operators import contact_hessian, damping_operator
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = harness.parser(__doc__.splitlines()[0])
     ap.add_argument("packing")
-    ap.add_argument("--reps", type=int, default=7)
-    ap.add_argument("--batch", type=int, default=20)
-    ap.add_argument("--json")
+    ap.add_argument("--rounds", "--reps", dest="reps", type=int, default=7,
+                    help="interleaved rounds (default 7)")
+    ap.add_argument("--batch", type=int, default=20, help="steps per timing (default 20)")
+    ap.add_argument("--json", help="append the record (a JSON line) to this file")
     args = ap.parse_args()
+    if args.smoke:
+        args.reps, args.batch = 1, 2
     comm = MPI.COMM_WORLD
     p = read_packing(comm, args.packing)
     H = contact_hessian(p)
@@ -60,31 +64,22 @@ def main():
     for r in runners.values():
         for _ in range(args.batch):
             r.step()
-    times = {k: [] for k in runners}
-    names = list(runners)
-    for rep in range(args.reps):
-        for k in names[rep % len(names):] + names[:rep % len(names)]:
-            comm.Barrier()
-            t = time.perf_counter()
-            for _ in range(args.batch):
-                runners[k].step()
-            dt = (time.perf_counter() - t) / args.batch
-            times[k].append(comm.allreduce(dt, op=MPI.MAX))
+    times = harness.interleaved({k: r.step for k, r in runners.items()}, args.reps,
+                                batch={k: args.batch for k in runners}, comm=comm)
     med = {k: float(np.median(v)) for k, v in times.items()}
     rec = dict(N=p.n, ranks=comm.Get_size(), reps=args.reps, batch=args.batch,
                seconds=med, ratio_normal=med["nonlinear_normal"] / med["linear_normal"],
                ratio_stokes=med["nonlinear_stokes"] / med["linear_stokes"],
                ratio_nve_vs_normal=med["nonlinear_nve"] / med["nonlinear_normal"],
                rebuilds={k: runners[k].rebuilds for k in runners if k.startswith("non")},
-               date=time.strftime("%Y-%m-%d %H:%M"))
+               date=time.strftime("%Y-%m-%d %H:%M"), revision=harness.revision(),
+               load=harness.loadavg())
     if comm.Get_rank() == 0:
         print(f"N = {p.n}, {comm.Get_size()} ranks: " + ", ".join(
             f"{k} {1e3 * v:.3f} ms" for k, v in med.items())
             + f"; nonlinear / linear: normal {rec['ratio_normal']:.2f}, "
               f"stokes {rec['ratio_stokes']:.2f}")
-        if args.json:
-            with open(args.json, "a") as f:
-                f.write(json.dumps(rec) + "\n")
+        harness.append_record(args.json, rec)
     for o in reversed(objs):
         o.destroy()
     H.destroy()

@@ -26,12 +26,11 @@ Prints the ratios per rank count (medians over the rounds): the same systems,
 granmpi's noiseless NVE step / LAMMPS table NVE and granmpi's noiseless normal
 step / LAMMPS gran/hooke, and granmpi's full nonlinear normal step (with the
 noise draw) / both and appends one JSON line per (round, ranks) to ``--json``.
+``--smoke``: one round on one rank, a few steps each (needs ``lmp``).
 """
 
-import argparse
 import json
 import math
-import os
 import re
 import shutil
 import subprocess
@@ -43,15 +42,11 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+import harness  # benchmarks/ is the script's folder
+from harness import child_env
+
 HERE = Path(__file__).resolve().parent
 B, ETA, DT = 1e-4, 0.158, 0.005
-
-
-def child_env():
-    env = dict(os.environ, OMP_NUM_THREADS="1", OMPI_ALLOW_RUN_AS_ROOT="1",
-               OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
-    env["PYTHONPATH"] = str(HERE.parent) + os.pathsep + env.get("PYTHONPATH", "")
-    return env
 
 
 def write_data(path, pos, box, sphere):
@@ -113,7 +108,7 @@ run {steps}
 def run_lammps(args, work, kind, p):
     inp = work / f"in.{kind}"
     inp.write_text(lammps_input(kind, args.lammps_steps, args.lammps_warm, args.seed))
-    cmd = ["mpirun", "--oversubscribe", "-n", str(p), args.lmp, "-nocite", "-in", inp.name,
+    cmd = harness.mpirun(p) + [args.lmp, "-nocite", "-in", inp.name,
            "-log", "none", "-screen", f"log.{kind}"]
     subprocess.run(cmd, cwd=work, env=child_env(), check=True, stdout=subprocess.DEVNULL)
     text = (work / f"log.{kind}").read_text()
@@ -126,26 +121,28 @@ def run_lammps(args, work, kind, p):
 def run_granmpi(args, work, p):
     out = work / "granmpi.jsonl"
     out.unlink(missing_ok=True)
-    cmd = ["mpirun", "--oversubscribe", "-n", str(p), sys.executable,
-           str(HERE / "bench_nonlinear.py"), args.packing, "--reps", str(args.reps),
-           "--batch", str(args.batch), "--json", str(out)]
+    cmd = harness.mpirun(p) + [sys.executable, str(HERE / "bench_nonlinear.py"), args.packing,
+                               "--rounds", str(args.reps), "--batch", str(args.batch),
+                               "--json", str(out)]
     subprocess.run(cmd, env=child_env(), check=True, stdout=subprocess.DEVNULL)
     return json.loads(out.read_text().splitlines()[-1])
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = harness.parser(__doc__.splitlines()[0], rounds=3)
     ap.add_argument("packing")
     ap.add_argument("--ranks", type=int, nargs="+", default=[1, 2])
-    ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--reps", type=int, default=7)
+    ap.add_argument("--reps", type=int, default=7, help="bench_nonlinear.py's rounds")
     ap.add_argument("--batch", type=int, default=20)
     ap.add_argument("--lammps-steps", type=int, default=400)
     ap.add_argument("--lammps-warm", type=int, default=50)
     ap.add_argument("--seed", type=int, default=4928)
     ap.add_argument("--lmp", default=shutil.which("lmp") or "lmp")
-    ap.add_argument("--json")
+    ap.add_argument("--json", help="append the records (JSON lines) to this file")
     args = ap.parse_args()
+    if args.smoke:
+        args.ranks, args.rounds, args.reps, args.batch = [1], 1, 1, 2
+        args.lammps_steps, args.lammps_warm = 10, 5
     if not shutil.which(args.lmp):
         sys.exit(f"error: LAMMPS executable {args.lmp!r} not found (apt-get install lammps)")
     with h5py.File(args.packing, "r") as f:
@@ -176,7 +173,8 @@ def main():
                            ratio_noiseless_normal_vs_hooke=(
                                g["seconds"]["nonlinear_normal_noiseless"] / lh),
                            ratio_nonlinear_vs_linear_normal=g["ratio_normal"],
-                           loadavg=os.getloadavg()[0], date=time.strftime("%Y-%m-%d %H:%M"))
+                           loadavg=harness.loadavg()[0], date=time.strftime("%Y-%m-%d %H:%M"),
+                           revision=harness.revision())
                 rows.append(rec)
                 print(f"round {rnd} P={p}: granmpi linear normal "
                       f"{1e3 * g['seconds']['linear_normal']:.2f} ms, nonlinear normal "
@@ -186,9 +184,7 @@ def main():
                       f"{1e3 * g['seconds']['nonlinear_normal_noiseless']:.2f} ms; LAMMPS table "
                       f"{1e3 * lt:.2f} ms, gran/hooke {1e3 * lh:.2f} ms; load "
                       f"{rec['loadavg']:.2f}", flush=True)
-                if args.json:
-                    with open(args.json, "a") as f:
-                        f.write(json.dumps(rec) + "\n")
+                harness.append_record(args.json, rec)
     for p in args.ranks:
         sel = [r for r in rows if r["ranks"] == p]
         med = lambda k: float(np.median([r[k] for r in sel]))  # noqa: E731

@@ -22,6 +22,10 @@ not individual packings.
 Example (from the repository root)::
 
     .venv/bin/python benchmarks/bench_packing.py --sizes 8000 64000 --ranks 1 2
+
+``--json FILE`` also appends the rows as one JSON line. ``--smoke``: N = 64 on
+one rank to a force of 1e-10 (LAMMPS only if ``lmp`` is found), a tiny run
+that only checks the script.
 """
 
 from __future__ import annotations
@@ -34,17 +38,17 @@ import platform
 import re
 import shlex
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+import harness  # benchmarks/ is the script's folder
+from harness import GNU_TIME, child_env
+
+REPO = Path(harness.ROOT)
 DEFAULT_PYTHON = REPO / ".venv" / "bin" / "python"
 DEFAULT_OUT = REPO / "docs" / "benchmarks" / "packing.md"
-GNU_TIME = "/usr/bin/time"
 # granmpi's FIRE starts at dt = 0.05 sqrt(m/k) and caps dt at 10x that;
 # LAMMPS's FIRE caps dt at tmax = 10x its timestep, so this timestep makes
 # the two FIRE schedules match (LAMMPS's own lj default would be 0.005)
@@ -66,21 +70,6 @@ def log(msg: str) -> None:
 def box_side(n: int, phi: float) -> float:
     """Side of the cube holding n spheres of diameter 1 at packing fraction phi."""
     return (n * math.pi / (6.0 * phi)) ** (1.0 / 3.0)
-
-
-def child_env() -> dict:
-    """Environment for every benchmarked process: one thread per MPI rank."""
-    env = dict(os.environ)
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-                "NUMEXPR_NUM_THREADS"):
-        env[var] = "1"
-    if hasattr(os, "geteuid") and os.geteuid() == 0:
-        env["OMPI_ALLOW_RUN_AS_ROOT"] = "1"
-        env["OMPI_ALLOW_RUN_AS_ROOT_CONFIRM"] = "1"
-    # let `python -m granmpi` find the package even if it is not installed
-    env["PYTHONPATH"] = os.pathsep.join(
-        [str(REPO)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
-    return env
 
 
 def shown(path) -> str:
@@ -115,67 +104,25 @@ SHOWN: dict = {}
 
 
 def mpirun_prefix(args, nranks: int, rss_file: Path | None) -> list[str]:
-    cmd = [args.mpirun, "--oversubscribe", "-n", str(nranks)]
-    if rss_file is not None:
-        # one line "MAXRSS <kB>" per rank, appended to rss_file (short
-        # O_APPEND writes do not interleave, unlike the ranks' stderr)
-        cmd += [GNU_TIME, "-a", "-o", str(rss_file), "-f", "MAXRSS %M"]
-    return cmd
+    """mpirun -n P, with /usr/bin/time around every rank when rss_file is given."""
+    return harness.mpirun(nranks, args.mpirun) + harness.time_prefix(rss_file)
 
 
 def run_timed(cmd: list[str], cwd: Path, stdout_path: Path,
               stderr_path: Path, timeout: float | None) -> dict:
-    """Run cmd, return rc, wall time [s] and whether it timed out."""
-    load_before = loadavg()
-    with open(stdout_path, "wb") as out, open(stderr_path, "wb") as err:
-        t0 = time.perf_counter()
-        try:
-            proc = subprocess.Popen(cmd, cwd=cwd, env=child_env(), stdout=out,
-                                    stderr=err, start_new_session=True)
-        except OSError as exc:
-            err.write(f"cannot start {cmd[0]}: {exc}\n".encode())
-            return {"rc": None, "wall": None, "timed_out": False,
-                    "load": f"{load_before} / {loadavg()}"}
-        timed_out = False
-        try:
-            rc = proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            timed_out = True
-            # the child leads its own process group (start_new_session): stop exactly that group
-            for sig in (signal.SIGTERM, signal.SIGKILL):
-                try:
-                    os.killpg(proc.pid, sig)
-                except ProcessLookupError:
-                    break
-                try:
-                    proc.wait(timeout=10)
-                    break
-                except subprocess.TimeoutExpired:
-                    continue
-            rc = proc.returncode
-        wall = time.perf_counter() - t0
-    return {"rc": rc, "wall": wall, "timed_out": timed_out,
-            "load": f"{load_before} / {loadavg()}"}
+    """Run cmd (output to the two files): rc, wall time [s], timed out, load before / after."""
+    with open(stdout_path, "w") as out, open(stderr_path, "w") as err:
+        res = harness.run(cmd, timeout=timeout, stdout=out, stderr=err, cwd=cwd)
+    if res["rc"] is None and not res["timed_out"]:  # could not start
+        stderr_path.write_text(res["stderr"] + "\n")
+    res["load"] = " / ".join(f"{x[0]:.2f}" for x in res["load"])
+    return res
 
 
 def read_rss_mib(rss_file: Path) -> tuple[float | None, int]:
     """Largest 'MAXRSS <kB>' value in rss_file, in MiB, and the line count."""
-    try:
-        text = rss_file.read_text(errors="replace")
-    except OSError:
-        return None, 0
-    values = [int(m) for m in re.findall(r"MAXRSS\s+(\d+)", text)]
-    if not values:
-        return None, 0
-    return max(values) / 1024.0, len(values)
-
-
-def loadavg() -> str:
-    """1-minute load average: shows whether something else used the CPUs."""
-    try:
-        return Path("/proc/loadavg").read_text().split()[0]
-    except (OSError, IndexError):
-        return "?"
+    mib = harness.peak_mib(rss_file)
+    return (None, 0) if math.isnan(mib) else (mib, harness.rss_lines(rss_file))
 
 
 def tail(path: Path, n: int = STDERR_TAIL_LINES) -> str:
@@ -678,11 +625,16 @@ def build_parser() -> argparse.ArgumentParser:
                     "recorded as failed (default: 7200)")
     ap.add_argument("--no-rss", dest="rss", action="store_false",
                     help="do not wrap the ranks in /usr/bin/time")
+    ap.add_argument("--json", help="also append the rows as one JSON line to this file")
+    harness.add_common(ap)
     return ap
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if args.smoke:
+        args.sizes, args.ranks, args.ftol, args.timeout = [64], [1], 1e-10, 300.0
+        args.skip_lammps = args.skip_lammps or not shutil.which(args.lmp)
     if args.skip_lammps and args.skip_granmpi:
         log("nothing to do: both --skip-lammps and --skip-granmpi given")
         return 2
@@ -736,6 +688,10 @@ def main(argv=None) -> int:
     out.write_text(report + "\n")
     print(markdown_table(rows))
     log(f"results written to {out}")
+    kept = {k: v for k, v in meta.items() if k != "workdir"}  # no machine's paths
+    harness.append_record(args.json, dict(kept, revision=harness.revision(), rows=[
+        {k: v for k, v in r.items() if k != "detail"} for r in rows],
+        command=reproduce_command(args)))
 
     if temporary and not args.keep_workdir:
         shutil.rmtree(workdir, ignore_errors=True)

@@ -15,18 +15,18 @@ from ``--samples`` samples of the sampler and of the reference (its
 Cholesky factor), the estimate the sampler records (the larger of twice
 the change from n/2 to n and the complement's share), the set-up time
 (n CG solves with Gamma) and the time per sample.
-Inputs: ``granmpi pack -n 1000 --seed 2 -o p1000.h5``.
+S_v's plane waves are those of the lowest shell, |n|^2 = 1
+(:func:`granmpi.planewaves.plane_wave_block`). Inputs: ``granmpi pack -n 1000
+--seed 2 -o p1000.h5``. ``--smoke``: n = 8 and 16, 4 modes, 3 samples.
 """
 
-import argparse
-import json
 import os
-import subprocess
 import time
 
 import numpy as np
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+import harness  # benchmarks/ is the script's folder
+
 B, ETA = 1e-4, 0.158
 
 
@@ -51,7 +51,7 @@ def reference(K, damping, cache):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = harness.parser(__doc__.splitlines()[0], out=True)
     ap.add_argument("packing")
     ap.add_argument("--ns", type=int, nargs="+", default=[16, 32, 64, 128, 256])
     ap.add_argument("--modes", type=int, default=20, help="K_l of the lowest this many modes")
@@ -59,16 +59,18 @@ def main():
     ap.add_argument("--relax", type=float, nargs="+", default=[0.0],
                     help="relaxation times of the sampler (0: none), each with every n")
     ap.add_argument("--cache", default=None)
-    ap.add_argument("--out", required=True)
     args = ap.parse_args()
+    if args.smoke:
+        args.ns, args.modes, args.samples = [8, 16], 4, 3
 
     from mpi4py import MPI
 
-    from granmpi.exact import ESTIMATE_FACTOR, _wave_columns
+    from granmpi.exact import ESTIMATE_FACTOR
     from granmpi.io import read_packing
     from granmpi.noise import normal_forces
     from granmpi.observables import Alignment
     from granmpi.operators import assemble_hessian, damping_operator
+    from granmpi.planewaves import plane_wave_block
     from granmpi.reduced import ReducedSampler, relative_change
 
     comm = MPI.COMM_SELF
@@ -79,7 +81,7 @@ def main():
     r = len(kap)
     cvv = E @ S[r:, r:] @ E.T
     m = args.modes
-    waves = np.hstack([_wave_columns(p.positions, p.box, nv) for nv in np.eye(3)])
+    waves = plane_wave_block(p.positions, p.box, 18)  # the lowest shell: 3 vectors x 6
     waves_mf = waves.reshape(-1, 3, waves.shape[1]) - waves.reshape(-1, 3, waves.shape[1]).mean(0)
     waves_mf = waves_mf.reshape(waves.shape)
     exact_kl = 0.5 * np.einsum("al,ab,bl->l", E[:, :m], cvv, E[:, :m])
@@ -94,8 +96,7 @@ def main():
     L = np.linalg.cholesky(S[r:, r:] + 1e-14 * np.abs(S).max() * np.eye(r))
     psi_ref = np.mean([psi_of(E @ (L @ normal_forces(99, s, np.arange(-(-r // 3))).ravel()[:r]))
                        for s in range(args.samples)])
-    rev = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"],
-                         capture_output=True, text=True).stdout.strip()
+    rev = harness.revision()
     rows = []
     for n, relax in ((n, relax) for n in args.ns for relax in args.relax):
         t = time.perf_counter()
@@ -123,12 +124,11 @@ def main():
                                                                          np.append(kl_h, sv_h))),
                    setup_seconds=setup, seconds_per_sample=per_sample)
         rows.append(row)
-        print(json.dumps(row), flush=True)
+        print(harness.append_record(None, row), flush=True)
     record = dict(revision=rev, packing=os.path.basename(args.packing), n_particles=p.n,
                   modes=m, samples=args.samples, reference_seconds=ref_seconds,
                   exact_kl=exact_kl.tolist(), exact_sv=float(exact_sv), rows=rows)
-    with open(args.out, "a") as f:
-        f.write(json.dumps(record) + "\n")
+    harness.append_record(args.out, record)
 
 
 if __name__ == "__main__":

@@ -14,18 +14,18 @@ averaged over the lowest, middle and highest third of the stored modes, S_v
 at the lowest shell and Psi, each with its blocking error; its K_l carry
 DPD-VV's time-step bias (below 3e-4 at omega_max dt = 0.26). For each n
 (at most the stored modes) the reduced sampler gives the same averages of
-its expected K_l and S_v, and Psi from ``--samples`` samples.
+its expected K_l and S_v, and Psi from ``--samples`` samples. S_v's plane
+waves are those of the lowest shell, |n|^2 = 1
+(:func:`granmpi.planewaves.plane_wave_block`). ``--smoke``: the smallest n
+given (at most 8), no relaxation, 2 samples.
 """
 
-import argparse
-import json
 import os
-import subprocess
 import time
 
 import numpy as np
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+import harness  # benchmarks/ is the script's folder
 
 
 def thirds(values):
@@ -33,22 +33,23 @@ def thirds(values):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = harness.parser(__doc__.splitlines()[0], out=True)
     ap.add_argument("file")
     ap.add_argument("--ns", type=int, nargs="+", default=[64, 128, 300])
     ap.add_argument("--samples", type=int, default=100)
     ap.add_argument("--relax", type=float, nargs="+", default=[0.0, 30.0],
                     help="relaxation times of the sampler, each with every n")
-    ap.add_argument("--out", required=True)
     args = ap.parse_args()
+    if args.smoke:
+        args.ns, args.relax, args.samples = [min(8, *args.ns)], [0.0], 2
 
     import h5py
     from mpi4py import MPI
 
-    from granmpi.exact import _wave_columns
     from granmpi.io import read_mode_vectors, read_packing
     from granmpi.observables import Alignment
     from granmpi.operators import assemble_hessian, damping_operator
+    from granmpi.planewaves import plane_wave_block
 
     comm = MPI.COMM_WORLD
     with h5py.File(args.file, "r") as f:
@@ -67,7 +68,7 @@ def main():
     kappa, vectors = read_mode_vectors(comm, args.file, lo, lo + len(p.positions))
     K = assemble_hessian(p, stressed=True)
     damping = damping_operator("normal", K, p, eta_n=float(a["eta_n"]))
-    waves = np.hstack([_wave_columns(p.positions, p.box, nv) for nv in np.eye(3)])
+    waves = plane_wave_block(p.positions, p.box, 18)  # the lowest shell: 3 vectors x 6
     align = Alignment(p)
 
     from granmpi.reduced import ReducedSampler
@@ -97,14 +98,12 @@ def main():
                    setup_seconds=setup, seconds_per_sample=per)
         rows.append(row)
         if comm.Get_rank() == 0:
-            print(json.dumps(row), flush=True)
+            print(harness.append_record(None, row), flush=True)
     if comm.Get_rank() == 0:
-        rev = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"],
-                             capture_output=True, text=True).stdout.strip()
-        with open(args.out, "a") as f:
-            f.write(json.dumps(dict(revision=rev, file=os.path.basename(args.file), n=p.n,
-                                    modes=len(kappa), md=md, rows=rows)) + "\n")
-        print(json.dumps(md))
+        harness.append_record(args.out, dict(revision=harness.revision(),
+                                             file=os.path.basename(args.file), n=p.n,
+                                             modes=len(kappa), md=md, rows=rows))
+        print(harness.append_record(None, md))
 
 
 if __name__ == "__main__":

@@ -8,14 +8,13 @@ Every number comes from ``granmpi/cost.py`` (the measured costs, the one cost
 model that ``granmpi jobs render`` also prints) applied to the job files
 ``jobs/paper/N*.toml`` as they are, with the paper's sample counts (500 packings
 up to N = 128000, 250 above). ``make docs`` rewrites the tables in the page; a
-test checks that they are current.
+test checks that they are current. ``--smoke`` prints the tables (they take no time).
 """
 
-import argparse
-import math
 import os
 import sys
 
+# scripts/gen_docs.py loads this file as a module: the repository on the path, not benchmarks/
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
@@ -95,7 +94,9 @@ def write(path):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    import harness  # benchmarks/ is the script's folder
+
+    ap = harness.parser(__doc__.splitlines()[0])
     ap.add_argument("--write", metavar="PAGE", help="rewrite the tables between the markers of PAGE")
     args = ap.parse_args()
     if args.write:
