@@ -145,25 +145,6 @@ def first_line_of(cmd: list[str]) -> str:
     return "unknown"
 
 
-def nproc() -> str:
-    try:
-        # --all: plain nproc honours OMP_NUM_THREADS, which the runs set to 1
-        return subprocess.run(["nproc", "--all"], capture_output=True, text=True,
-                              check=True).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return str(os.cpu_count())
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 # --------------------------------------------------------------------------
 # granmpi
 # --------------------------------------------------------------------------
@@ -656,7 +637,7 @@ def main(argv=None) -> int:
         "workdir": str(workdir),
         "workdir_kept": not temporary or args.keep_workdir,
         "date": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
-        "nproc": nproc(), "cpu": cpu_model(), "host": platform.node(),
+        "nproc": harness.nproc(), "cpu": harness.cpu_model(), "host": platform.node(),
         "os": platform.platform(),
         "lammps_version": "not run" if args.skip_lammps
         else first_line_of([args.lmp, "-nocite", "-h"]),

@@ -4,7 +4,8 @@ Every benchmark in this folder times granmpi through its public API or its
 command line; what is not the benchmark itself lives here, once:
 
 - the machine's state: :func:`loadavg`, :func:`revision` (the git commit the
-  numbers belong to), :func:`stamp` (both, with the date and the host);
+  numbers belong to), :func:`nproc`, :func:`cpu_model`, :func:`stamp` (load and
+  revision with the date and the host);
 - peak memory: :func:`own_peak_mib` (this process, ``resource``) and, for
   child processes, :func:`time_prefix` / :func:`peak_mib` (GNU
   ``/usr/bin/time -f "MAXRSS %M"`` around every rank, one line each);
@@ -99,6 +100,28 @@ def revision():
 def dirty():
     """Whether tracked files differ from the commit."""
     return bool(_git("status", "--porcelain", "--untracked-files=no"))
+
+
+def nproc():
+    """The machine's CPU count as ``nproc --all`` gives it (plain nproc honours
+    OMP_NUM_THREADS, which the runs set to 1)."""
+    try:
+        return subprocess.run(["nproc", "--all"], capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return str(os.cpu_count())
+
+
+def cpu_model():
+    """The CPU's model name."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
 
 
 def now():
