@@ -5,7 +5,7 @@
     mpirun -n 2 --oversubscribe .venv/bin/python benchmarks/bench_nonlinear.py P.h5 --json nl.jsonl
 
 Reads a packing, builds for the 'normal' and 'stokes' models (the paper's
-eta = 0.158, B = 1e-4, dt = 0.005) a :class:`granmpi.nonlinear.NonlinearIntegrator`
+eta = 0.158, B = 1e-4, dt = 0.005) a :class:`granmpi.dynamics.NonlinearIntegrator`
 and a linear :class:`granmpi.dynamics.Integrator` with the matrix-free contact
 H (what ``granmpi md`` uses), and two noiseless nonlinear runs from thermal
 velocities at T = B / eta: ``nve`` (no damping: the system of a LAMMPS
@@ -26,7 +26,7 @@ import harness  # benchmarks/ is the script's folder
 
 from granmpi.dynamics import Integrator
 from granmpi.io import read_packing
-from granmpi.nonlinear import NonlinearIntegrator
+from granmpi.dynamics import NonlinearIntegrator
 from granmpi.operators import contact_hessian, damping_operator
 
 

@@ -16,7 +16,7 @@ Cholesky factor), the estimate the sampler records (the larger of twice
 the change from n/2 to n and the complement's share), the set-up time
 (n CG solves with Gamma) and the time per sample.
 S_v's plane waves are those of the lowest shell, |n|^2 = 1
-(:func:`granmpi.planewaves.plane_wave_block`). Inputs: ``granmpi pack -n 1000
+(:func:`granmpi.modes.planewaves.plane_wave_block`). Inputs: ``granmpi pack -n 1000
 --seed 2 -o p1000.h5``. ``--smoke``: n = 8 and 16, 4 modes, 3 samples.
 """
 
@@ -68,9 +68,9 @@ def main():
     from granmpi.exact import ESTIMATE_FACTOR
     from granmpi.io import read_packing
     from granmpi.noise import normal_forces
-    from granmpi.observables import Alignment
+    from granmpi.observables import PsiCalculator
     from granmpi.operators import assemble_hessian, damping_operator
-    from granmpi.planewaves import plane_wave_block
+    from granmpi.modes.planewaves import plane_wave_block
     from granmpi.reduced import ReducedSampler, relative_change
 
     comm = MPI.COMM_SELF
@@ -86,7 +86,7 @@ def main():
     waves_mf = waves_mf.reshape(waves.shape)
     exact_kl = 0.5 * np.einsum("al,ab,bl->l", E[:, :m], cvv, E[:, :m])
     exact_sv = np.einsum("ac,ab,bc->", waves_mf, cvv, waves_mf) / (3 * p.n)
-    align = Alignment(p)
+    align = PsiCalculator(p)
     vec = K.createVecLeft()
 
     def psi_of(v):

@@ -16,7 +16,7 @@ DPD-VV's time-step bias (below 3e-4 at omega_max dt = 0.26). For each n
 (at most the stored modes) the reduced sampler gives the same averages of
 its expected K_l and S_v, and Psi from ``--samples`` samples. S_v's plane
 waves are those of the lowest shell, |n|^2 = 1
-(:func:`granmpi.planewaves.plane_wave_block`). ``--smoke``: the smallest n
+(:func:`granmpi.modes.planewaves.plane_wave_block`). ``--smoke``: the smallest n
 given (at most 8), no relaxation, 2 samples.
 """
 
@@ -47,9 +47,9 @@ def main():
     from mpi4py import MPI
 
     from granmpi.io import read_mode_vectors, read_packing
-    from granmpi.observables import Alignment
+    from granmpi.observables import PsiCalculator
     from granmpi.operators import assemble_hessian, damping_operator
-    from granmpi.planewaves import plane_wave_block
+    from granmpi.modes.planewaves import plane_wave_block
 
     comm = MPI.COMM_WORLD
     with h5py.File(args.file, "r") as f:
@@ -69,7 +69,7 @@ def main():
     K = assemble_hessian(p, stressed=True)
     damping = damping_operator("normal", K, p, eta_n=float(a["eta_n"]))
     waves = plane_wave_block(p.positions, p.box, 18)  # the lowest shell: 3 vectors x 6
-    align = Alignment(p)
+    align = PsiCalculator(p)
 
     from granmpi.reduced import ReducedSampler
 

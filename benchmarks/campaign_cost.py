@@ -71,8 +71,8 @@ def tables():
            "|---:|---:|---:|---:|---:|---:|"]
     for n in SIZES:
         job, r = jobs[n], RANKS[n]
-        per.append(f"| {n} | {r} | {_g(sum(cost.sample_core_seconds(job, False).values()) / 3600 / r)} "
-                   f"| {_g(sum(cost.sample_core_seconds(job).values()) / 3600 / r)} "
+        per.append(f"| {n} | {r} | {_g(cost.sample_wall_hours(job, r, with_md=False))} "
+                   f"| {_g(cost.sample_wall_hours(job, r))} "
                    f"| {cost.md_steps(job, 'stokes'):.3g} / {cost.md_steps(job, 'normal'):.3g} "
                    f"| {_g(cost.lambda_1(n))} |")
     return "\n".join(["Core-hours per size (`jobs/paper/N<size>.toml`, the paper's packing counts):",
