@@ -43,8 +43,9 @@ import sys
 import h5py
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import aggregate  # noqa: E402
+from granmpi.io.schema import MissingGenerationError, check_links, result_groups
+from granmpi.post import AggregateError, psi_fits, read_summary
+from granmpi.theory import sv_stokes
 
 TOLERANCE = 0.03
 
@@ -163,7 +164,7 @@ def psi_fit_lines(summary, method, overlay=None):
     sources += [(s, "nonlinear", "eq. 1 (nonlinear)") for s in (summary, overlay) if s]
     seen = set()
     for s, me, what in sources:
-        for (model, _), fit in aggregate.psi_fits(s, me).items():
+        for (model, _), fit in psi_fits(s, me).items():
             if (what, model) in seen:
                 continue
             seen.add((what, model))
@@ -290,14 +291,14 @@ def theory_table(summary, method):
             values = []
             for path in (g[1]["files"].split("\n") if g else []):
                 with h5py.File(path, "r") as f:
-                    aggregate.check_links(f, path)
+                    check_links(f, path)
                     r = f[f"results/{model}/{method}"]
                     if key == "k" and "kinetic_energy_expected" in r:
                         values.append(r["kinetic_energy"][()] / r["kinetic_energy_expected"][()])
                         modes = str(len(values[-1]))
                     elif key == "sv" and "sv" in r:
                         a = r.attrs
-                        values.append(r["sv"][()] * a["mass"] * a["eta_s"] / (3 * a["B"]))
+                        values.append(r["sv"][()] / sv_stokes(a["B"], a["mass"], a["eta_s"]))
             if values:
                 v = np.concatenate(values)
                 row.append(_fmt(float(v.mean()), float(v.std(ddof=1) / np.sqrt(len(v)))))
@@ -312,18 +313,16 @@ def stage_seconds(paths):
     out = {}
     for path in paths:
         with h5py.File(path, "r") as f:
-            aggregate.check_links(f, path)
+            check_links(f, path)
             n = int(f["packing"].attrs["n_initial"])
             row = out.setdefault(n, dict(packing=0.0, modes=0.0, exact=0.0, files=0))
             row["files"] += 1
             row["packing"] += float(f["packing"].attrs.get("minimization_seconds", 0.0))
             if "modes" in f:
                 row["modes"] += float(json.loads(f["modes"].attrs["settings"]).get("seconds", 0))
-            for model in f.get("results", {}):
-                g = f["results"][model].get("exact")
-                if g is not None:
-                    row["exact"] += float(g.attrs["wall_seconds"]) + float(
-                        g.attrs.get("expected_seconds", 0.0))
+            for _, _, g in result_groups(f, ("exact",)):
+                row["exact"] += float(g.attrs["wall_seconds"]) + float(
+                    g.attrs.get("expected_seconds", 0.0))
     return out
 
 
@@ -410,14 +409,14 @@ def main(argv=None):
                              "reported beside this one")
     args = parser.parse_args(argv)
     try:
-        summary = aggregate.read_summary(args.summary)
-        overlay = aggregate.read_summary(args.overlay) if args.overlay else None
-    except (aggregate.AggregateError, OSError) as exc:
+        summary = read_summary(args.summary)
+        overlay = read_summary(args.overlay) if args.overlay else None
+    except (AggregateError, OSError) as exc:
         print(f"campaign_report: {exc}", file=sys.stderr)
         return 1
     try:
         text = report(summary, args.times, args.method, overlay)
-    except aggregate.MissingGenerationError as exc:
+    except MissingGenerationError as exc:
         print(f"campaign_report: {exc}", file=sys.stderr)
         return 2
     if args.output:

@@ -1,9 +1,10 @@
 #!/usr/bin/env python3
-"""Summarise and plot the md and exact-sampling results of granmpi files against the paper's theory.
+"""Report and plot the md, exact and nonlinear results of granmpi files against the theory.
 
     python analysis/md_report.py out/demo.h5 [more.h5 ...] [--figure md.png]
 
-For every /results/<model>/md group: K_l of each stored mode against the
+For every /results/<model>/<method> group (md, exact, nonlinear; in that order
+within a model): K_l of each stored mode against the
 theory B / (2 gamma_l) (Stokes gamma = eta_s, normal eta_n lambda_l / k, mixed
 their sum), its chi^2 per mode, S_v(q) against 3 B / (m eta_s) in the Stokes
 model, the energies, Psi, the contact-opening check and the run lengths in
@@ -17,30 +18,25 @@ import sys
 import h5py
 import numpy as np
 
-from granmpi.schema import (SCHEMA_VERSION as VERSION, MissingGenerationError, check_links,
-                            is_result_file)
+from granmpi.io.schema import MissingGenerationError, check_schema, result_groups
+from granmpi.theory import kinetic_energy, sv_stokes
+
+METHODS = ("md", "exact", "nonlinear")  # reported in this order within a model
 
 
 def theory_k(model, lam, a):
     """The paper's K_l (granmpi.theory, numpy only), or None for non-commuting damping."""
-    from granmpi.theory import kinetic_energy
-
     if model not in ("stokes", "normal", "mixed"):
         return None
     return kinetic_energy(model, lam, a["B"], a["eta_s"], a["eta_n"], a["spring_constant"])
 
 
 def runs(path):
-    """(model, method, datasets, attrs) of every md or exact result in a file."""
+    """(model, method, datasets, attrs) of every md, exact and nonlinear result in a file."""
     with h5py.File(path, "r") as f:
-        if not is_result_file(f):
-            raise ValueError(f"{path}: not a granmpi schema {VERSION} file")
-        check_links(f, path)
-        for model, group in f.get("results", {}).items():
-            for method in ("md", "exact"):
-                if method in group:
-                    g = group[method]
-                    yield model, method, {k: g[k][()] for k in g}, dict(g.attrs)
+        check_schema(f, path, ValueError, required=())  # MissingGenerationError: a copy alone
+        for model, method, g in result_groups(f, METHODS):
+            yield model, method, {k: g[k][()] for k in g}, dict(g.attrs)
 
 
 def report(path, model, method, d, a):
@@ -96,8 +92,6 @@ def _report_observables(model, d, a):
         line = ", ".join(f"{q:.3f}: {s:.4g}" for q, s in zip(d["sv_q"][:4], d["sv"][:4]))
         print(f"  S_v(q) lowest q: {line}")
         if model == "stokes":
-            from granmpi.theory import sv_stokes
-
             print(f"    Stokes theory 3B/(m eta_s) = {sv_stokes(a['B'], a['mass'], a['eta_s']):.4g}")
     if "psi_mean" in a:
         print(f"  Psi: mean {a['psi_mean']:.4f} +- {a['psi_mean_err']:.2g}")

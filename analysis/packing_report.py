@@ -14,10 +14,8 @@ import glob
 import sys
 
 import h5py
-import numpy as np
 
-from granmpi.schema import (SCHEMA_VERSION as VERSION, MissingGenerationError, check_links,
-                            contact_counts, is_result_file)
+from granmpi.io.schema import MissingGenerationError, check_schema, contact_counts
 
 FIELDS = ("n", "n_initial", "n_rattlers", "phi_final", "z", "pressure",
           "energy_per_particle", "max_force", "q6", "minimization_iterations",
@@ -27,9 +25,7 @@ FIELDS = ("n", "n_initial", "n_rattlers", "phi_final", "z", "pressure",
 def read_report(path):
     """The quality numbers of one packing file as a dict."""
     with h5py.File(path, "r") as f:
-        if not is_result_file(f):
-            raise ValueError(f"{path}: not a granmpi schema {VERSION} file")
-        check_links(f, path)
+        check_schema(f, path, ValueError)  # MissingGenerationError without its generations
         g = f["packing"]
         n = g["positions"].shape[0]
         m = g["contacts"].shape[0]

@@ -49,8 +49,10 @@ import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import aggregate  # noqa: E402
+from granmpi.io.schema import MissingGenerationError
+from granmpi.post import (AggregateError, collapse_lines, expand, is_summary,
+                          psi_finite_size_fit, read_summary, summarise)
+from granmpi.theory import kinetic_energy, sv_low_q, sv_stokes
 
 MODELS = ("stokes", "normal")
 COLUMN = 3.4  # inches, one column of a two-column paper
@@ -123,6 +125,15 @@ def _save(fig, out, name):
     return paths
 
 
+def _finish(plt, fig, drawn, out, name):
+    """The figure's files (``_save``), or none and the figure closed if nothing was drawn."""
+    if not drawn:
+        plt.close(fig)
+        return []
+    fig.tight_layout()
+    return _save(fig, out, name)
+
+
 def _two_panels(plt, summary, method, height=0.75, **kw):
     """(figure, its Stokes and normal axes, colour by N) two columns wide."""
     colour = _colours(plt, _all_sizes(summary, method))
@@ -185,23 +196,19 @@ def fig1(plt, summary, method, out, overlay=None):
             continue
         a = next(iter(groups.values()))[1]
         w = np.geomspace(lo, hi, 100)
+        law = kinetic_energy(model, a["mass"] * w * w, a["B"], a["eta_s"], a["eta_n"],
+                             a["spring_constant"])
         if model == "stokes":
-            ax.plot(w, np.full_like(w, a["B"] / (2 * a["eta_s"])), "k-", lw=0.8,
-                    label=r"$B/2\eta_s$")
+            ax.plot(w, law, "k-", lw=0.8, label=r"$B/2\eta_s$")
         else:
-            ax.plot(w, a["B"] * a["spring_constant"] / (2 * a["eta_n"] * a["mass"] * w * w),
-                    "k-", lw=0.8, label=(r"naive: $Bk/2\eta_n\kappa_l$ (K's $\kappa_l$)"
-                                         if stressed else r"$Bk/2\eta_n m\omega^2$"))
+            ax.plot(w, law, "k-", lw=0.8, label=(r"naive: $Bk/2\eta_n\kappa_l$ (K's $\kappa_l$)"
+                                                 if stressed else r"$Bk/2\eta_n m\omega^2$"))
         ax.set(xscale="log", yscale="log",
                xlabel=r"$\omega_l = \sqrt{\kappa_l/m}$, K's modes" if stressed
                else r"$\omega_l$", title=f"{model} ({used}, {describe(summary)})")
         ax.legend(ncol=2, frameon=False)
     axes[0].set_ylabel(r"$\mathcal{K}_l$")
-    if not drawn:
-        plt.close(fig)
-        return []
-    fig.tight_layout()
-    return _save(fig, out, "fig1_kinetic_energy")
+    return _finish(plt, fig, drawn, out, "fig1_kinetic_energy")
 
 
 def _snapshot_groups(summary, method, target):
@@ -323,21 +330,17 @@ def fig3(plt, summary, method, out, overlay=None):
         a = groups[n_big][1]
         q = np.geomspace(q_lo, q_hi, 100)
         if model == "stokes":
-            ax.plot(q, np.full_like(q, 3 * a["B"] / (a["mass"] * a["eta_s"])), "k-", lw=0.8,
+            ax.plot(q, np.full_like(q, sv_stokes(a["B"], a["mass"], a["eta_s"])), "k-", lw=0.8,
                     label=r"$3B/m\eta_s$")
         elif "c_L_mean" in a:
-            ax.plot(q, aggregate.sv_low_q_law(q, a["c_L_mean"], a["c_T_mean"], a["B"], a["mass"],
-                                              a["eta_n"], a["spring_constant"]), "k--", lw=0.8,
+            ax.plot(q, sv_low_q(q, a["c_L_mean"], a["c_T_mean"], a["B"], a["mass"], a["eta_n"],
+                                a["spring_constant"]), "k--", lw=0.8,
                     label=rf"$q^{{-2}}$ law ($c_L$, $c_T$ of N = {n_big})")
         ax.set(xscale="log", yscale="log", xlabel=r"$q\sigma$",
                title=f"{model} ({used}, {describe(summary)}); dotted: low-q fits")
         ax.legend(frameon=False, ncol=2)
     axes[0].set_ylabel(r"$S_v(q)$")
-    if not drawn:
-        plt.close(fig)
-        return []
-    fig.tight_layout()
-    return _save(fig, out, "fig3_structure_factor")
+    return _finish(plt, fig, drawn, out, "fig3_structure_factor")
 
 
 def fig3_collapse(plt, summary, out, overlay=None):
@@ -389,7 +392,7 @@ def fig4_psi(plt, summary, method, out, overlay=None):
                 continue
             n, psi, sem = (np.array(c, dtype=float) for c in zip(*rows))
             x = n ** (-1.0 / 3.0)
-            fit = aggregate.psi_finite_size_fit(n, psi, sem)
+            fit = psi_finite_size_fit(n, psi, sem)
             label = f"{what} ({used})" + (f": {psi_label(fit)}" if fit else "")
             line = ax.errorbar(x, psi, np.nan_to_num(sem), fmt=marker, ms=3, lw=0.7,
                                mfc="none" if marker == "s" else None, label=label,
@@ -402,11 +405,7 @@ def fig4_psi(plt, summary, method, out, overlay=None):
         ax.set(xlabel=r"$N^{-1/3}$", ylabel=r"$\Psi$", xlim=(0, None),
                title=rf"{model}: $\Psi(N) = \Psi_\infty + a N^{{-1/3}}$")
         ax.legend(frameon=False)
-    if not drawn:
-        plt.close(fig)
-        return []
-    fig.tight_layout()
-    written = _save(fig, out, "fig4_psi_finite_size")
+    written = _finish(plt, fig, drawn, out, "fig4_psi_finite_size")
     plt.close(fig)
     return written
 
@@ -429,17 +428,17 @@ def main(argv=None):
                         help="a second summary (e.g. the paper's model on the same packings) "
                              "drawn on the same panels in open markers")
     args = parser.parse_args(argv)
-    paths = aggregate.expand(args.files)
+    paths = expand(args.files)
     try:
-        if len(paths) == 1 and aggregate.is_summary(paths[0]):
-            summary = aggregate.read_summary(paths[0])
+        if len(paths) == 1 and is_summary(paths[0]):
+            summary = read_summary(paths[0])
         else:
-            summary = aggregate.summarise(paths, args.bins)
-        overlay = aggregate.read_summary(args.overlay) if args.overlay else None
-    except aggregate.MissingGenerationError as exc:
+            summary = summarise(paths, args.bins)
+        overlay = read_summary(args.overlay) if args.overlay else None
+    except MissingGenerationError as exc:
         print(f"paper_figures: {exc}", file=sys.stderr)
         return 2
-    except (aggregate.AggregateError, OSError) as exc:
+    except (AggregateError, OSError) as exc:
         print(f"paper_figures: {exc}", file=sys.stderr)
         return 1
     if not summary["groups"]:
@@ -452,7 +451,7 @@ def main(argv=None):
     written += fig3(plt, summary, args.method, args.out, overlay)
     written += fig3_collapse(plt, summary, args.out, overlay)
     written += fig4_psi(plt, summary, args.method, args.out, overlay)
-    for line in aggregate.collapse_lines(summary):
+    for line in collapse_lines(summary):
         print(line)
     for path in written:
         print(f"wrote {path}")

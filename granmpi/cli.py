@@ -228,7 +228,7 @@ def _add_export(sub):
 
 
 def _run_export(args, comm, logger):
-    from .export import export_file
+    from .io.export import export_file
 
     out = export_file(comm, args.file, args.format, modes=args.mode, results=args.results,
                       out=args.out, force=args.force)

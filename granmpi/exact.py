@@ -44,8 +44,8 @@ from dataclasses import asdict
 import numpy as np
 
 from .errors import ConvergenceError, InputError
-from .io import (check_checkpoint, check_group_free, check_same_config, h5_open,
-                 read_modes_for, read_modes_hessian, read_packing, write_group)
+from .io.hdf5 import (check_checkpoint, check_group_free, check_same_config, h5_open,
+                      read_modes_for, read_modes_hessian, read_packing, write_group)
 from .log import Progress
 from .noise import normal_forces
 from .observables import OBSERVABLES, Observers

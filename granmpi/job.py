@@ -160,7 +160,7 @@ def run_job(comm, job, logger, resume=False, force=False, folder=".", command=No
 
 def _record_job(comm, path, job):
     """Store the complete job as TOML text in the root attribute ``job`` (collective)."""
-    from .io import atomic_h5
+    from .io.hdf5 import atomic_h5
 
     text = job_toml(job, ["# the job that made this file (granmpi run), every key", ""])
     with atomic_h5(comm, path, update=True) as f:
@@ -199,7 +199,7 @@ def _stages(comm, job, logger, resume, force, folder, command):
     def done(group):
         if not comm.bcast(os.path.exists(path) if comm.Get_rank() == 0 else None):
             return False
-        from .io import h5_open
+        from .io.hdf5 import h5_open
 
         with h5_open(comm, path, "r") as f:
             return group in f

@@ -48,8 +48,9 @@ import numpy as np
 
 from .dynamics import Integrator, largest_eigenvalue, limit_from_spectrum
 from .errors import InputError
-from .io import (atomic_h5, check_checkpoint, check_group_free, check_same_config, h5_open,
-                 read_modes_for, read_modes_hessian, read_packing, snapshot_attrs, write_group)
+from .io.hdf5 import (atomic_h5, check_checkpoint, check_group_free, check_same_config,
+                      h5_open, read_modes_for, read_modes_hessian, read_packing, write_group)
+from .io.schema import snapshot_attrs
 from .params import (DYNAMICS, EXIT_INTERRUPTED, HESSIAN_MODELS, HESSIANS, checkpoint_path,
                      config, snapshot_path)
 from .observables import OBSERVABLES, Observers

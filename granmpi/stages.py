@@ -69,7 +69,7 @@ def petsc_options(text):
 
 def pack(comm, config, output, logger, force=False, command=None):
     """Make (``config.n``) or import (``config.source``) a packing and write ``output``."""
-    from .io import check_output_path, write_packing
+    from .io.hdf5 import check_output_path, write_packing
     from .packing import make_packing, prepare_packing
 
     config.check()
@@ -92,7 +92,7 @@ def pack(comm, config, output, logger, force=False, command=None):
 
 def _read_on_root(comm, path, box):
     """Read an import file on rank 0 and broadcast it, errors included."""
-    from .importers import read_configuration
+    from .io.importers import read_configuration
 
     return _on_root(comm, lambda: read_configuration(path, box=box))
 
@@ -117,7 +117,7 @@ def modes(comm, path, config, logger, force=False, command=None):
     asked, the converged ones are stored and the ConvergenceError raised.
     """
     from .elastic import elastic_moduli
-    from .io import check_group_free, read_packing, write_modes
+    from .io.hdf5 import check_group_free, read_packing, write_modes
     from .modes import lowest_modes
     from .operators import assemble_hessian, destroying
 
@@ -239,7 +239,7 @@ def consolidate(comm, path, logger, prune=False, dry_run=False):
     :func:`granmpi.schema.consolidate_file` on rank 0 (the others wait; an
     error is raised on every rank); returns its report on every rank.
     """
-    from .schema import consolidate_file
+    from .io.generations import consolidate_file
 
     report = _on_root(comm, lambda: consolidate_file(path, prune=prune, dry_run=dry_run))
     would = "would be " if dry_run else ""
@@ -263,7 +263,7 @@ def fold(comm, path, logger):
     folded), timed; collective. Returns the report with ``seconds`` (the fold's
     wall time) and ``bytes`` (the folded file's size) added.
     """
-    from .schema import consolidate_file
+    from .io.generations import consolidate_file
 
     def run():
         start = time.perf_counter()

@@ -13,6 +13,7 @@ import pytest
 
 from granmpi.job import load_job, parse_job, run_job
 from granmpi.log import get_logger
+from granmpi.post import AggregateError, read_summary, summarise
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "analysis"))
@@ -74,7 +75,7 @@ def test_aggregate_across_sizes_against_numpy(handmade, tmp_path):
     small, large = handmade
     out = str(tmp_path / "summary.h5")
     assert aggregate.main([*small, *large, "-o", out]) == 0
-    s = aggregate.read_summary(out)
+    s = read_summary(out)
     assert set(s["groups"]) == {("normal", "exact", 1000), ("normal", "exact", 8000)}
     with h5py.File(out, "r") as f:
         assert f["normal/exact/N1000"].attrs["N"] == 1000
@@ -174,8 +175,8 @@ def test_aggregate_needs_files(capsys):
     with pytest.raises(SystemExit) as exc:
         aggregate.main(["-o", "x.h5"])
     assert exc.value.code != 0
-    with pytest.raises(aggregate.AggregateError, match="no result files"):
-        aggregate.summarise([])
+    with pytest.raises(AggregateError, match="no result files"):
+        summarise([])
 
 
 def test_aggregate_names_a_file_missing_a_group(tmp_path, capsys):
@@ -184,7 +185,7 @@ def test_aggregate_names_a_file_missing_a_group(tmp_path, capsys):
     out = str(tmp_path / "s.h5")
     assert aggregate.main([both, one, "-o", out]) == 0
     assert "only_normal.h5" in capsys.readouterr().err
-    s = aggregate.read_summary(out)
+    s = read_summary(out)
     assert s["groups"][("stokes", "exact", 1000)][1]["n_packings"] == 1
     assert s["groups"][("normal", "exact", 1000)][1]["n_packings"] == 2
 
@@ -278,7 +279,7 @@ def test_collapse_ratio_is_one_within_its_error(runs, module_tmp, comm):
     """
     out = os.path.join(module_tmp, f"collapse{comm.rank}.h5")
     assert aggregate.main([*runs[300], *runs[600], "-o", out]) == 0
-    t = aggregate.read_summary(out)["collapse"][("normal", "exact")]
+    t = read_summary(out)["collapse"][("normal", "exact")]
     assert list(t["N"]) == [300, 600] and list(t["n_packings"]) == [3, 3]
     for i in range(2):
         # sampled: an unbiased estimate of the exact ratio, within three standard errors
@@ -302,7 +303,7 @@ def test_figures_and_report_from_a_summary(runs, module_tmp, comm):
         for ext in ("png", "pdf"):
             assert os.path.getsize(os.path.join(figs, f"{name}.{ext}")) > 2000, name
     # the snapshot drawn is the one of the size asked for
-    s = aggregate.read_summary(out)
+    s = read_summary(out)
     d, a = s["groups"][("normal", "exact", 600)]
     with h5py.File(a["snapshot_file"], "r") as f:
         assert np.array_equal(d["snapshot_psi"], f["results/normal/exact/psi_snapshot"][()])

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from granmpi.cli import main
-from granmpi.importers import write_extxyz, write_lammps_data
+from granmpi.io.importers import write_extxyz, write_lammps_data
 from granmpi.io import read_packing
 
 from conftest import gather_rows

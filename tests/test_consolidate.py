@@ -18,9 +18,12 @@ import numpy as np
 import pytest
 
 from granmpi.cli import main
-from granmpi.io import write_group, write_packing
+from granmpi.io.generations import generation_files, stale_generation_files
+from granmpi.io.hdf5 import write_group, write_packing
+from granmpi.io.schema import GENERATION_MARK, open_result
 from granmpi.packing import make_packing
-from granmpi.schema import GENERATION_MARK, generation_files, open_result, stale_generation_files
+
+from filetools import run_child, tree
 
 
 @pytest.fixture(scope="module")
@@ -47,18 +50,7 @@ def _layered(comm, folder, packing, name="c.h5"):
 
 def _content(path):
     """{object path: (attributes, dataset value or None)} of every object, links followed."""
-    out = {}
-    with open_result(path) as f:
-        def walk(g, prefix):
-            out[prefix or "/"] = ({k: g.attrs[k] for k in g.attrs}, None)
-            for key in g:
-                item = g[key]
-                if isinstance(item, h5py.Group):
-                    walk(item, f"{prefix}/{key}")
-                else:
-                    out[f"{prefix}/{key}"] = ({k: item.attrs[k] for k in item.attrs}, item[()])
-        walk(f, "")
-    return out
+    return tree(path, open_result)
 
 
 def _same(a, b):
@@ -208,28 +200,19 @@ def test_stale_generation_files_are_listed_and_pruned(tmp_path, packing):
 
 
 CHILD = r"""
-import os, signal, sys
-import h5py
-import granmpi.schema as schema
+import sys
+import granmpi.io.generations as generations
+from filetools import die, die_at_copy
 
 path, where = sys.argv[1], sys.argv[2]
 
-def die(*args, **kwargs):
-    os.kill(os.getpid(), signal.SIGKILL)
-
 if where == "mid-copy":  # the second group half copied
-    copy, calls = h5py.Group.copy, []
-    def copying(self, source, dest, *args, **kwargs):
-        calls.append(source)
-        if len(calls) == 2:
-            die()
-        return copy(self, source, dest, *args, **kwargs)
-    h5py.Group.copy = copying
+    die_at_copy(2)
 elif where == "before-rename":
-    schema.os.replace = die
+    generations.os.replace = die
 elif where == "after-rename":  # renamed, the generation files not yet removed
-    schema.os.remove = die
-schema.consolidate_file(path)
+    generations.os.remove = die
+generations.consolidate_file(path)
 print("finished")
 """
 
@@ -243,8 +226,7 @@ def test_sigkill_during_consolidate_leaves_a_readable_file(tmp_path, packing, wh
     with open(path, "rb") as f:
         data = f.read()
     before, generations = _content(path), _generations(str(tmp_path))
-    proc = subprocess.run([sys.executable, "-c", CHILD, path, where], capture_output=True,
-                          text=True, timeout=300)
+    proc = run_child(CHILD, path, where)
     assert proc.returncode == -signal.SIGKILL, proc.stderr
     _same(_content(path), before)  # readable, every dataset as it was
     assert _generations(str(tmp_path)) == generations  # nothing removed before the rename

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from granmpi.errors import InputError
-from granmpi.export import export_file
+from granmpi.io.export import export_file
 
 from conftest import COMM, copy_shared, stored_packing
 

@@ -1,4 +1,4 @@
-"""Tests of granmpi.importers: reading and writing configuration files."""
+"""Tests of granmpi.io.importers: reading and writing configuration files."""
 
 import ast
 import pathlib
@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from granmpi.errors import InputError
-from granmpi.importers import (read_configuration, write_extxyz,
-                               write_lammps_data)
+from granmpi.io.importers import (read_configuration, write_extxyz,
+                                  write_lammps_data)
 
 BOX = np.array([10.0, 12.5, 7.25])
 
@@ -372,7 +372,7 @@ def test_lammps_bad_content(tmp_path, text, words):
 
 
 def test_module_does_not_import_mpi():
-    source = pathlib.Path(__file__).parents[1] / "granmpi" / "importers.py"
+    source = pathlib.Path(__file__).parents[1] / "granmpi" / "io" / "importers.py"
     imported = set()
     for node in ast.walk(ast.parse(source.read_text())):
         if isinstance(node, ast.Import):

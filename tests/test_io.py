@@ -7,8 +7,11 @@ import numpy as np
 import pytest
 
 from granmpi.errors import InputError
-from granmpi.io import atomic_h5, open_result, read_packing, write_packing
+from granmpi.io.hdf5 import atomic_h5, read_packing, write_group, write_packing
+from granmpi.io.schema import open_result
 from granmpi.packing import make_packing
+
+from filetools import run_child, tree
 
 
 @pytest.fixture(scope="module")
@@ -83,8 +86,6 @@ def test_failed_write_leaves_previous_file_intact(comm, shared_tmp, packing):
 
 def _big_file(comm, folder, packing, name="big.h5", rows=2000):
     """A packing file with a large /modes/eigenvectors (rows x 3N)."""
-    from granmpi.io import write_group
-
     path = os.path.join(folder, name)
     write_packing(comm, path, packing)
     write_group(comm, path, "modes", data=dict(
@@ -93,8 +94,7 @@ def _big_file(comm, folder, packing, name="big.h5", rows=2000):
 
 
 def test_adding_a_group_copies_no_other_dataset(comm, shared_tmp, packing):
-    from granmpi.io import write_group
-    from granmpi.schema import consolidate, generation_files
+    from granmpi.io.generations import consolidate, generation_files
 
     path = _big_file(comm, shared_tmp, packing)
     big = os.path.getsize(path)
@@ -135,8 +135,6 @@ def test_adding_a_group_copies_no_other_dataset(comm, shared_tmp, packing):
 def test_a_moved_folder_still_reads(tmp_path, packing):
     from mpi4py import MPI
 
-    from granmpi.io import write_group
-
     comm = MPI.COMM_SELF
     first = tmp_path / "first"
     first.mkdir()
@@ -151,33 +149,24 @@ def test_a_moved_folder_still_reads(tmp_path, packing):
 
 
 CHILD = r"""
-import os, signal, sys
+import os, sys
 import numpy as np
 import h5py
-import granmpi.io as io
+import granmpi.io.hdf5 as io
 from mpi4py import MPI
+from filetools import die, die_after
 
 path, where = sys.argv[1], sys.argv[2]
 comm = MPI.COMM_SELF
 
-def die(*args, **kwargs):
-    os.kill(os.getpid(), signal.SIGKILL)
-
-def after(fn):
-    def wrapped(*args, **kwargs):
-        out = fn(*args, **kwargs)
-        die()
-        return out
-    return wrapped
-
 if where == "after-link":
-    io._keep_generation = after(io._keep_generation)
+    io.keep_generation = die_after(io.keep_generation)
 elif where == "after-index":
-    io._write_index = after(io._write_index)
+    io.write_link_index = die_after(io.write_link_index)
 elif where == "before-rename":
     io.os.replace = die
 elif where == "after-rename":
-    io.os.replace = after(os.replace)
+    io.os.replace = die_after(os.replace)
 if where == "loop":  # add groups until killed, each 2 MB of its own number
     with h5py.File(path, "r") as f:
         start = len(f.get("results", {}))
@@ -202,25 +191,14 @@ print("finished")
 
 def _state(path):
     """(groups under /results, every dataset's content) read with plain h5py."""
-    with h5py.File(path, "r") as f:
-        found = {}
-        def walk(g, prefix):
-            for key in g:
-                item = g[key]
-                if isinstance(item, h5py.Group):
-                    walk(item, f"{prefix}/{key}")
-                else:
-                    found[f"{prefix}/{key}"] = item[()]
-        walk(f, "")
-        return sorted(f.get("results", {})), found
+    objects = tree(path)
+    groups = sorted(key.split("/")[2] for key in objects
+                    if key.startswith("/results/") and key.count("/") == 2)
+    return groups, {key: value for key, (_, value) in objects.items() if value is not None}
 
 
-def _child(path, where, timeout=300):
-    import subprocess
-    import sys
-
-    return subprocess.Popen([sys.executable, "-c", CHILD, path, where],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+def _child(path, where):
+    return run_child(CHILD, path, where, wait=False)
 
 
 @pytest.mark.serial_only
@@ -230,8 +208,6 @@ def test_sigkill_at_each_step_of_an_update_leaves_old_or_new(tmp_path, packing, 
     import signal
 
     from mpi4py import MPI
-
-    from granmpi.io import write_group
 
     path = str(tmp_path / "k.h5")
     write_packing(MPI.COMM_SELF, path, packing)

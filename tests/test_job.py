@@ -11,6 +11,8 @@ from granmpi.cli import main
 from granmpi.errors import InputError
 from granmpi.job import DEFAULTS, defaults_toml, load_job, parse_job, render
 
+from filetools import write_on_root
+
 try:
     import tomllib
 except ImportError:
@@ -94,13 +96,10 @@ def test_paper_job_files_are_valid():
 
 
 def test_a_job_runs_only_what_it_asks_and_resumes(shared_tmp, comm):
-    job_file = os.path.join(shared_tmp, "small.toml")
-    if comm.rank == 0:
-        with open(job_file, "w") as f:
-            f.write('[job]\noutput = "small_s{seed}.h5"\n[packing]\nn = 100\n'
-                    '[observe]\nquantities = ["energy", "sv"]\nq_max = 4.0\n'
-                    '[exact]\nmodels = ["stokes"]\nsamples = 10\n')
-    comm.Barrier()
+    job_file = write_on_root(comm, os.path.join(shared_tmp, "small.toml"),
+                             '[job]\noutput = "small_s{seed}.h5"\n[packing]\nn = 100\n'
+                             '[observe]\nquantities = ["energy", "sv"]\nq_max = 4.0\n'
+                             '[exact]\nmodels = ["stokes"]\nsamples = 10\n')
     assert main(["run", job_file, "--seed", "4", "--output-dir", shared_tmp]) == 0
     path = os.path.join(shared_tmp, "small_s4.h5")
     with h5py.File(path, "r") as f:
@@ -119,7 +118,7 @@ def test_a_job_runs_only_what_it_asks_and_resumes(shared_tmp, comm):
 
 def test_a_consolidated_job_leaves_one_self_contained_file(shared_tmp, comm):
     """[job] consolidate: the same datasets as the job without it, in one file."""
-    from granmpi.schema import generation_files
+    from granmpi.io.generations import generation_files
 
     def datasets(path):
         out = {}

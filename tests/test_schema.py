@@ -1,4 +1,4 @@
-"""granmpi.schema: MPI-free, and the versions of checkpoints and snapshot files."""
+"""granmpi.io.schema: MPI-free, and the versions of checkpoints and snapshot files."""
 
 import os
 import subprocess
@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from granmpi.errors import InputError
-from granmpi.io import check_checkpoint, write_group
-from granmpi.schema import (CHECKPOINT_SCHEMA, SNAPSHOT_SCHEMA, check_checkpoint_file,
-                            check_snapshot_file, contact_counts, open_result, snapshot_attrs)
+from granmpi.io.hdf5 import check_checkpoint, write_group
+from granmpi.io.schema import (CHECKPOINT_SCHEMA, SNAPSHOT_SCHEMA, check_checkpoint_file,
+                               check_snapshot_file, contact_counts, open_result, snapshot_attrs)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -32,12 +32,14 @@ def _python(code):
 def test_schema_and_analysis_import_without_mpi_or_petsc():
     code = BLOCK + f"""
 sys.path.insert(0, {os.path.join(ROOT, 'analysis')!r})
-import granmpi.schema, aggregate, md_report, packing_report, paper_figures, campaign_report
+import granmpi.io.schema, granmpi.io.generations, granmpi.io.export, granmpi.post
+import aggregate, md_report, packing_report, paper_figures, campaign_report
+from granmpi.io import open_result, schema  # the package imports what is asked for only
 assert all(sys.modules.get(n) is None for n in ("mpi4py", "petsc4py", "slepc4py"))
 try:
-    import granmpi.io
+    import granmpi.io.hdf5
 except ImportError:
-    print("io needs MPI")        # the block works: io imports mpi4py
+    print("io needs MPI")        # the block works: the collective writes import mpi4py
 """
     run = _python(code)
     assert run.returncode == 0, run.stderr

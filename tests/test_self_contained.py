@@ -19,7 +19,9 @@ import numpy as np
 import pytest
 
 from granmpi.cli import main
-from granmpi.schema import GENERATION_MARK, MissingGenerationError, open_result
+from granmpi.io.schema import GENERATION_MARK, MissingGenerationError, open_result
+
+from filetools import run_child, tree, write_on_root
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "analysis"))
@@ -32,19 +34,9 @@ import packing_report  # noqa: E402
 def _datasets(path):
     """({dataset path: value}, {object path: sorted attribute names}) of every object,
     links followed, read with plain h5py."""
-    data, attrs = {}, {}
-    with h5py.File(path, "r") as f:
-        def walk(g, prefix):
-            attrs[prefix or "/"] = sorted(g.attrs)
-            for key in g:
-                item = g[key]
-                if isinstance(item, h5py.Group):
-                    walk(item, f"{prefix}/{key}")
-                else:
-                    data[f"{prefix}/{key}"] = item[()]
-                    attrs[f"{prefix}/{key}"] = sorted(item.attrs)
-        walk(f, "")
-    return data, attrs
+    objects = tree(path)
+    return ({key: value for key, (_, value) in objects.items() if value is not None},
+            {key: sorted(attrs) for key, (attrs, _) in objects.items()})
 
 
 def _same(a, b):
@@ -101,13 +93,10 @@ def test_every_command_leaves_a_file_that_reads_alone(comm, shared_tmp):
             _same(_read_alone(a, scratch, step), _datasets(b))
         comm.Barrier()
     # a job: one self-contained file at its end, the same datasets as without the fold
-    job = os.path.join(shared_tmp, "job.toml")
-    if comm.rank == 0:
-        with open(job, "w") as f:
-            f.write('[job]\noutput = "j_s{seed}.h5"\n[packing]\nn = 120\n[modes]\nnev = 5\n'
-                    '[observe]\nquantities = ["modes", "energy", "sv"]\nq_max = 3.0\n'
-                    '[exact]\nmodels = ["stokes"]\nsamples = 3\n')
-    comm.Barrier()
+    job = write_on_root(comm, os.path.join(shared_tmp, "job.toml"),
+                        '[job]\noutput = "j_s{seed}.h5"\n[packing]\nn = 120\n[modes]\nnev = 5\n'
+                        '[observe]\nquantities = ["modes", "energy", "sv"]\nq_max = 3.0\n'
+                        '[exact]\nmodels = ["stokes"]\nsamples = 3\n')
     assert main(["run", job, "--seed", "1", "--output-dir", folded]) == 0
     assert main(["run", job, "--seed", "1", "--output-dir", kept, "--no-consolidate"]) == 0
     if comm.rank == 0:
@@ -193,13 +182,10 @@ def test_the_analysis_scripts_exit_2_without_a_traceback(comm, shared_tmp):
 def test_campaign_report_names_a_result_file_whose_generations_went(comm, shared_tmp, capsys):
     import campaign_report
 
-    job = os.path.join(shared_tmp, "job.toml")
-    if comm.rank == 0:
-        with open(job, "w") as f:
-            f.write('[job]\noutput = "r_s{seed}.h5"\n[packing]\nn = 100\n'
-                    '[observe]\nquantities = ["energy", "sv"]\nq_max = 3.0\n'
-                    '[exact]\nmodels = ["stokes"]\nsamples = 3\n')
-    comm.Barrier()
+    job = write_on_root(comm, os.path.join(shared_tmp, "job.toml"),
+                        '[job]\noutput = "r_s{seed}.h5"\n[packing]\nn = 100\n'
+                        '[observe]\nquantities = ["energy", "sv"]\nq_max = 3.0\n'
+                        '[exact]\nmodels = ["stokes"]\nsamples = 3\n')
     assert main(["run", job, "--output-dir", shared_tmp, "--no-consolidate"]) == 0
     if comm.rank == 0:
         path, summary = os.path.join(shared_tmp, "r_s0.h5"), os.path.join(shared_tmp, "s.h5")
@@ -216,34 +202,25 @@ def test_campaign_report_names_a_result_file_whose_generations_went(comm, shared
 
 
 CHILD = r"""
-import os, signal, sys
-import h5py
-import granmpi.schema as schema
+import sys
+import granmpi.io.generations as generations
 from granmpi.cli import main
+from filetools import die, die_at_copy
 
 path, where = sys.argv[1], sys.argv[2]
 
-def die(*args, **kwargs):
-    os.kill(os.getpid(), signal.SIGKILL)
-
-fold = schema.consolidate  # the copy of the fold at the end of the command
+fold = generations.consolidate  # the copy of the fold at the end of the command
 
 def dying(src, out):
     if where == "mid-copy":  # the second top-level group half copied
-        copy, calls = h5py.Group.copy, []
-        def copying(self, source, dest, *args, **kwargs):
-            calls.append(source)
-            if len(calls) == 2:
-                die()
-            return copy(self, source, dest, *args, **kwargs)
-        h5py.Group.copy = copying
+        die_at_copy(2)
     elif where == "before-rename":
-        schema.os.replace = die
+        generations.os.replace = die
     fold(src, out)
     if where == "after-rename":  # renamed, the generation files not yet removed
         die()
 
-schema.consolidate = dying
+generations.consolidate = dying
 main(["sample", path, "--model", "normal", "--samples", "3", "--q-max", "3"])
 print("finished")
 """
@@ -264,8 +241,7 @@ def test_a_kill_during_the_final_fold_leaves_a_complete_file(tmp_path, where):
     assert main(["sample", str(ref / "p.h5"), "--model", "normal", "--samples", "3",
                  "--q-max", "3", "--no-consolidate"]) == 0
     expected = _datasets(str(ref / "p.h5"))
-    proc = subprocess.run([sys.executable, "-c", CHILD, str(target), where],
-                          capture_output=True, text=True, timeout=300)
+    proc = run_child(CHILD, target, where)
     assert proc.returncode == -signal.SIGKILL, proc.stdout + proc.stderr
     assert "self-contained" not in proc.stdout + proc.stderr  # killed inside the fold
     with open_result(str(target)):  # readable, links and all

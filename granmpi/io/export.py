@@ -1,6 +1,6 @@
 """Viewer files from a granmpi file: XDMF (ParaView, VisIt), extended XYZ (OVITO, ASE), LAMMPS dump.
 
-h5py and numpy only (through ``granmpi.schema``); ``granmpi export`` runs it
+h5py and numpy only (through ``granmpi.io.schema``); ``granmpi export`` runs it
 on rank 0. Per particle it writes the contact count, and from every
 ``/results/<model>/<method>`` group (or those of ``results``) the averaged
 Psi_i (``psi``, and ``psi_current`` of nonlinear runs), the instantaneous Psi_i
@@ -25,7 +25,7 @@ from xml.sax.saxutils import escape, quoteattr
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 from .schema import contact_counts, open_result, result_groups
 
 __all__ = ["FORMATS", "PER_PARTICLE", "Field", "collect_fields", "export_file", "default_output"]

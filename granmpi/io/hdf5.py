@@ -1,6 +1,8 @@
-"""granmpi's HDF5 files: the public schema, provenance, atomic collective writes.
+"""granmpi's HDF5 writes and MPI reads: provenance, atomic collective writes, packings,
+modes, result groups and checkpoints.
 
-Layout (schema version 1; ``docs/schema.md`` documents every field):
+Layout (schema version 1; ``docs/schema.md`` documents every field;
+``granmpi.io.schema`` holds the names, versions and MPI-free checks):
 
 - root attributes: ``schema``, ``schema_version``, ``granmpi_version``,
   ``git_hash``, ``petsc4py_version``, ``slepc4py_version``, ``mpi_library``,
@@ -14,42 +16,36 @@ temporary file beside the target, and renamed only after every rank has
 closed it, so a killed job never leaves a half-written or clobbered result.
 A group added to an existing file does not copy the file: the previous
 version stays as an immutable generation file beside it (a hard link) and
-the new version links to its datasets (``atomic_h5``; ``granmpi.schema``);
-the command folds them into one self-contained file when it ends
-(``granmpi.stages.fold``).
-
-The schema's names, versions and MPI-free readers live in ``granmpi.schema``.
+the new version links to its datasets (:func:`atomic_h5`;
+``granmpi.io.generations``); the command folds them into one self-contained
+file when it ends (``granmpi.stages.fold``).
 """
 
 import datetime
 import os
 import shlex
-import shutil
-import socket
 import subprocess
 import sys
-import time
 from contextlib import contextmanager
 
 import numpy as np
+from mpi4py import MPI
 
-from . import __version__
-from .errors import InputError
-from .parallel import exscan_int
+from .. import __version__
+from ..errors import InputError
+from ..parallel import exscan_int
 
 import h5py  # noqa: E402  (after granmpi set H5PY_ALWAYS_USE_MPI)
 
-from .schema import (GENERATION_MARK, SCHEMA, SCHEMA_VERSION, check_checkpoint_file,  # noqa: F401
-                     check_schema, check_snapshot_file, checkpoint_attrs, open_result,
-                     remove_stale_temporaries, snapshot_attrs, temporary_name)
+from .generations import (keep_generation, remove_stale_temporaries, temporary_name,  # noqa: E402
+                          write_link_index)
+from .schema import (SCHEMA, SCHEMA_VERSION, check_checkpoint_file,  # noqa: E402
+                     check_snapshot_file, checkpoint_attrs, open_result, text)
 
-__all__ = ["SCHEMA", "SCHEMA_VERSION", "provenance", "check_output_path", "atomic_h5",
-           "write_packing", "read_packing", "open_result", "check_group_free", "write_modes",
-           "write_rows", "write_group", "h5_open", "read_mode_vectors", "read_modes_for",
-           "check_checkpoint", "check_same_config", "checkpoint_attrs", "snapshot_attrs"]
-
-PACKING_ATTRS = ("phi", "diameter", "spring_constant", "mass", "seed", "n_initial",
-                 "n_rattlers", "max_force", "energy_per_particle", "pressure", "z", "q6")
+__all__ = ["provenance", "check_output_path", "h5_open", "atomic_h5", "write_rows",
+           "write_packing", "read_packing", "check_group_free", "write_modes", "write_group",
+           "read_mode_vectors", "read_modes_hessian", "read_modes_for", "check_checkpoint",
+           "check_same_config"]
 
 
 def _git_hash():
@@ -64,8 +60,6 @@ def _git_hash():
 
 def provenance(comm, command=None):
     """Attributes that make a file describe where it came from (collective-safe)."""
-    from mpi4py import MPI
-
     def version(module):
         try:
             return __import__(module).__version__
@@ -106,6 +100,8 @@ def check_output_path(comm, path, force):
 
 
 def h5_open(comm, path, mode):
+    """``h5py.File(path, mode)`` opened by every rank of ``comm`` (the mpio driver on more
+    than one rank)."""
     if comm.Get_size() > 1:
         return h5py.File(path, mode, driver="mpio", comm=comm)
     return h5py.File(path, mode)
@@ -131,8 +127,8 @@ def atomic_h5(comm, path, update=False):
         remove_stale_temporaries(path)
         tmp = temporary_name(path)
         if update:
-            generation = _keep_generation(path)
-            _write_index(generation, tmp)
+            generation = keep_generation(path)
+            write_link_index(generation, tmp)
     tmp = comm.bcast(tmp, root=0)
     ok = False
     try:
@@ -140,7 +136,7 @@ def atomic_h5(comm, path, update=False):
             yield f
         ok = True
     finally:
-        ok = comm.allreduce(ok, op=_land())
+        ok = comm.allreduce(ok, op=MPI.LAND)  # written on every rank
         comm.Barrier()
         if comm.Get_rank() == 0:
             if ok:
@@ -150,52 +146,6 @@ def atomic_h5(comm, path, update=False):
                     if name and os.path.exists(name):
                         os.remove(name)
         comm.Barrier()
-
-
-def _keep_generation(path):
-    """Give the current ``path`` a second, permanent name beside it; returns that name."""
-    name = (f"{path}{GENERATION_MARK}{socket.gethostname()}-{os.getpid()}-"
-            f"{time.time_ns():x}")
-    try:
-        os.link(path, name)
-    except OSError:  # no hard links here: a copy, complete before it gets its name
-        shutil.copyfile(path, name + ".part")
-        os.replace(name + ".part", name)
-    return name
-
-
-def _write_index(generation, tmp):
-    """Write ``tmp``: the groups and attributes of ``generation``, links to its datasets.
-
-    A dataset stored in ``generation`` becomes an external link to it (by
-    absolute path; HDF5 falls back to the same name beside the file when the
-    folder has moved); a link of ``generation`` is copied as it is, so every
-    link points straight at the file that holds the data.
-    """
-    target = os.path.abspath(generation)
-    with h5py.File(generation, "r") as old, h5py.File(tmp, "w") as new:
-        _mirror(old, new, target)
-
-
-def _mirror(old, new, target):
-    for key in old.attrs:
-        new.attrs.create(key, old.attrs[key], dtype=old.attrs.get_id(key).dtype)
-    for name in old:
-        link = old.get(name, getlink=True)
-        if isinstance(link, h5py.ExternalLink):
-            new[name] = h5py.ExternalLink(link.filename, link.path)
-        elif isinstance(link, h5py.SoftLink):
-            new[name] = h5py.SoftLink(link.path)
-        elif isinstance(old[name], h5py.Group):
-            _mirror(old[name], new.create_group(name), target)
-        else:
-            new[name] = h5py.ExternalLink(target, old[name].name)
-
-
-def _land():
-    from mpi4py import MPI
-
-    return MPI.LAND
 
 
 def write_rows(comm, group, name, local, total_rows, dtype=np.float64):
@@ -229,8 +179,8 @@ def write_packing(comm, path, packing, force=False, command=None):
 
 def read_packing(comm, path):
     """Read a packing: this rank's contiguous range of particles and its contacts."""
-    from .decomposition import ownership_range
-    from .packing import Packing
+    from ..decomposition import ownership_range
+    from ..packing import Packing
 
     error = None
     if comm.Get_rank() == 0:
@@ -361,8 +311,7 @@ def read_modes_hessian(comm, path):
     with h5_open(comm, path, "r") as f:
         if "modes" not in f:
             return None
-        value = f["modes"].attrs.get("hessian", "unstressed")
-        return value.decode() if isinstance(value, bytes) else str(value)
+        return text(f["modes"].attrs.get("hessian", "unstressed"))
 
 
 def read_modes_for(comm, path, packing, observe):

@@ -41,12 +41,13 @@ from __future__ import annotations
 
 import os
 import re
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import List, Optional, Tuple
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 __all__ = ["read_configuration", "write_extxyz", "write_lammps_data"]
 
@@ -180,19 +181,27 @@ def _err(path: str, message: str, line: Optional[int] = None) -> InputError:
     return InputError(f"{where}: {message}")
 
 
-def _read_lines(path: str) -> List[str]:
-    """All lines of a text file, without line ends (split on newlines only)."""
+@contextmanager
+def _reading(path: str):
+    """Turn a missing file, a folder or an unreadable file into an InputError naming it."""
     try:
-        with open(path, encoding="utf-8") as fh:
-            return [line.rstrip("\n") for line in fh]
+        yield
     except FileNotFoundError:
         raise _err(path, "file not found") from None
     except IsADirectoryError:
         raise _err(path, "is a directory, not a file") from None
-    except UnicodeDecodeError:
-        raise _err(path, "cannot read: not a UTF-8 text file") from None
     except OSError as exc:
         raise _err(path, f"cannot read: {exc.strerror or exc}") from None
+
+
+def _read_lines(path: str) -> List[str]:
+    """All lines of a text file, without line ends (split on newlines only)."""
+    with _reading(path):
+        try:
+            with open(path, encoding="utf-8") as fh:
+                return [line.rstrip("\n") for line in fh]
+        except UnicodeDecodeError:
+            raise _err(path, "cannot read: not a UTF-8 text file") from None
 
 
 def _is_number(token: str) -> bool:
@@ -298,16 +307,11 @@ def _load_npy(path: str, box) -> _Raw:
         raise _err(path, ".npy input carries no box; give its side lengths "
                          "with --box L (cube) or --box Lx Ly Lz")
     lengths = _coerce_box(box, "--box")
-    try:
-        arr = np.load(path, allow_pickle=False)
-    except FileNotFoundError:
-        raise _err(path, "file not found") from None
-    except IsADirectoryError:
-        raise _err(path, "is a directory, not a file") from None
-    except OSError as exc:
-        raise _err(path, f"cannot read: {exc.strerror or exc}") from None
-    except ValueError as exc:
-        raise _err(path, f"not a valid .npy file ({exc})") from None
+    with _reading(path):
+        try:
+            arr = np.load(path, allow_pickle=False)
+        except ValueError as exc:
+            raise _err(path, f"not a valid .npy file ({exc})") from None
     if not isinstance(arr, np.ndarray):      # an .npz archive named .npy
         arr.close()
         raise _err(path, "not a valid .npy file (it is an .npz archive)")
