@@ -125,27 +125,30 @@ def _export(path, fmt, modes, results, out, force):
 
 # ------------------------------------------------------------------ XDMF
 
-def _number(values):
+def _xdmf_number_type(values):
+    """The XDMF number type of ``values``: 8-byte integers or floats."""
     if values.dtype.kind in "iub":
         return 'NumberType="Int" Precision="8"'
     return 'NumberType="Float" Precision="8"'
 
 
-def _inline(values, indent):
+def _xdmf_inline(values, indent):
+    """An XDMF DataItem holding ``values`` as text in the XML."""
     dims = " ".join(str(d) for d in values.shape)
-    body = _rows(values.reshape(len(values), -1), np.int64 if values.dtype.kind in "iub"
-                 else np.float64)
-    return (f'{indent}<DataItem Dimensions="{dims}" {_number(values)} Format="XML">\n'
+    body = _text_rows(values.reshape(len(values), -1), np.int64 if values.dtype.kind in "iub"
+                      else np.float64)
+    return (f'{indent}<DataItem Dimensions="{dims}" {_xdmf_number_type(values)} Format="XML">\n'
             f"{body}\n{indent}</DataItem>")
 
 
-def _linked(h5file, h5path, values, indent):
+def _xdmf_linked(h5file, h5path, values, indent):
+    """An XDMF DataItem that points at the dataset ``h5path`` of ``h5file``."""
     dims = " ".join(str(d) for d in values.shape)
-    return (f'{indent}<DataItem Dimensions="{dims}" {_number(values)} Format="HDF">'
+    return (f'{indent}<DataItem Dimensions="{dims}" {_xdmf_number_type(values)} Format="HDF">'
             f"{escape(h5file)}:{escape(h5path)}</DataItem>")
 
 
-def _rows(table, dtype):
+def _text_rows(table, dtype):
     """Text rows of a 2-d table; floats with 17 significant digits (round-trip exact)."""
     table = np.asarray(table, dtype=dtype)
     fmt = "%d" if dtype is np.int64 else "%.17g"
@@ -163,17 +166,17 @@ def _xdmf(path, out, positions, box, fields):
              '    <Grid Name="particles" GridType="Uniform">',
              f'      <Topology TopologyType="Polyvertex" NumberOfElements="{n}" '
              'NodesPerElement="1">',
-             _inline(np.arange(n, dtype=np.int64).reshape(n, 1), ind),
+             _xdmf_inline(np.arange(n, dtype=np.int64).reshape(n, 1), ind),
              "      </Topology>", '      <Geometry GeometryType="XYZ">',
-             _linked(h5file, "/packing/positions", positions, ind), "      </Geometry>"]
+             _xdmf_linked(h5file, "/packing/positions", positions, ind), "      </Geometry>"]
     for field in fields:
         kind = "Scalar" if field.components == 1 else "Vector"
         parts.append(f"      <Attribute Name={quoteattr(field.name)} AttributeType=\"{kind}\" "
                      'Center="Node">')
         if field.h5path is not None:
-            parts.append(_linked(h5file, field.h5path, field.values, ind))
+            parts.append(_xdmf_linked(h5file, field.h5path, field.values, ind))
         else:
-            parts.append(_inline(field.values, ind))
+            parts.append(_xdmf_inline(field.values, ind))
         parts.append("      </Attribute>")
     parts += ["    </Grid>", "  </Domain>", "</Xdmf>", ""]
     return "\n".join(parts)

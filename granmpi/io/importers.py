@@ -177,6 +177,7 @@ def _detect_format(path: str) -> str:
 
 
 def _err(path: str, message: str, line: Optional[int] = None) -> InputError:
+    """The InputError of ``message`` about ``path`` (and its ``line``)."""
     where = path if line is None else f"{path}, line {line}"
     return InputError(f"{where}: {message}")
 

@@ -160,7 +160,7 @@ def snapshot_attrs(kind):
     return dict(schema=SNAPSHOT_SCHEMA, schema_version=SNAPSHOT_VERSION, kind=kind)
 
 
-def _check_marked(attrs, path, what, schema, version, kind):
+def _check_version_and_kind(attrs, path, what, schema, version, kind):
     found = attrs.get("schema")
     if found is None and what == "checkpoint":
         return  # written before checkpoints were versioned: the layout of version 1
@@ -185,8 +185,8 @@ def check_checkpoint_file(path, kind=None):
         with h5py.File(path, "r") as f:
             if "checkpoint" not in f:
                 raise InputError(f"{path} is not a granmpi checkpoint (no /checkpoint group)")
-            _check_marked(f["checkpoint"].attrs, path, "checkpoint", CHECKPOINT_SCHEMA,
-                          CHECKPOINT_VERSION, kind)
+            _check_version_and_kind(f["checkpoint"].attrs, path, "checkpoint",
+                                    CHECKPOINT_SCHEMA, CHECKPOINT_VERSION, kind)
     except OSError as exc:
         raise InputError(f"{path}: not a readable checkpoint ({exc})") from None
 
@@ -195,7 +195,8 @@ def check_snapshot_file(path, kind=None):
     """InputError unless ``path`` is a readable snapshot file of this version and ``kind``."""
     try:
         with h5py.File(path, "r") as f:
-            _check_marked(f.attrs, path, "snapshot", SNAPSHOT_SCHEMA, SNAPSHOT_VERSION, kind)
+            _check_version_and_kind(f.attrs, path, "snapshot", SNAPSHOT_SCHEMA,
+                                    SNAPSHOT_VERSION, kind)
     except OSError as exc:
         raise InputError(f"{path}: not a readable snapshot file ({exc})") from None
 

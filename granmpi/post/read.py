@@ -132,6 +132,7 @@ def _physics(run):
 
 
 def _check_physics(runs):
+    """AggregateError naming two files of one damping model whose physics differ."""
     first = {}
     for r in runs:
         ref = first.setdefault(r["model"], r)
@@ -146,6 +147,7 @@ def _check_physics(runs):
 
 
 def _report_missing(groups, paths):
+    """Name on stderr every file of a size that lacks a group the others of that size have."""
     by_n = {}
     for (model, method, n), members in groups.items():
         by_n.setdefault(n, {})[(model, method)] = {r["path"] for r in members}
