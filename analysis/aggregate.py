@@ -40,8 +40,8 @@ import argparse
 import sys
 
 from granmpi.io.schema import MissingGenerationError
-# fit_power_law, psi_finite_size_fit, read_summary, sv_exponent: for the scripts and
-# tests that import this one
+# fit_power_law, psi_finite_size_fit, read_summary, sv_exponent: tests/test_stressed_campaign.py
+# reaches them through this script
 from granmpi.post import (AggregateError, collapse_lines, expand, fit_power_law,  # noqa: F401
                           psi_finite_size_fit, psi_fits, read_summary, summarise, sv_exponent,
                           write_summary)

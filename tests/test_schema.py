@@ -11,7 +11,8 @@ import pytest
 from granmpi.errors import InputError
 from granmpi.io.hdf5 import check_checkpoint, write_group
 from granmpi.io.schema import (CHECKPOINT_SCHEMA, SNAPSHOT_SCHEMA, check_checkpoint_file,
-                               check_snapshot_file, contact_counts, open_result, snapshot_attrs)
+                               check_snapshot_file, contact_counts, open_result,
+                               result_groups, snapshot_attrs)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -68,6 +69,21 @@ def test_open_result_and_contact_counts(tmp_path):
     with pytest.raises(InputError, match="schema version 7"):
         open_result(path)
 
+
+def test_result_groups_walks_linear_and_nonlinear_results(tmp_path):
+    path = str(tmp_path / "r.h5")
+    with h5py.File(path, "w") as f:
+        for name in ("stokes/md", "normal/nonlinear", "normal/md", "normal/exact"):
+            f.create_group(f"results/{name}")
+        f["results/normal/notes"] = np.zeros(2)  # a dataset beside the groups: not a result
+    with h5py.File(path, "r") as f:
+        found = [(model, method) for model, method, _ in result_groups(f)]
+        assert found == [("normal", "exact"), ("normal", "md"), ("normal", "nonlinear"),
+                         ("stokes", "md")]  # file order (HDF5: by name)
+        ordered = result_groups(f, ("md", "exact", "nonlinear"))
+        assert [(m, me) for m, me, _ in ordered] == [("normal", "md"), ("normal", "exact"),
+                                                       ("normal", "nonlinear"), ("stokes", "md")]
+        assert [g.name for _, _, g in result_groups(f, ("exact",))] == ["/results/normal/exact"]
 
 def _checkpoint(comm, path, kind, **extra):
     write_group(comm, path, "checkpoint", data=dict(x=np.arange(3)), attrs=dict(step=4),

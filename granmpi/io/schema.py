@@ -31,7 +31,7 @@ from ..errors import InputError
 
 __all__ = ["SCHEMA", "SCHEMA_VERSION", "CHECKPOINT_SCHEMA", "CHECKPOINT_VERSION",
            "CHECKPOINT_KINDS", "SNAPSHOT_SCHEMA", "SNAPSHOT_VERSION", "GENERATION_MARK",
-           "REQUIRED", "text", "schema_version", "is_result_file", "check_schema",
+           "REQUIRED", "text", "schema_version", "check_schema",
            "open_result", "MissingGenerationError", "missing_generations", "check_links",
            "checkpoint_attrs", "snapshot_attrs", "check_checkpoint_file", "check_snapshot_file",
            "result_groups", "contact_counts", "walk_links"]
@@ -59,11 +59,6 @@ def text(value):
 def schema_version(f):
     """The root ``schema_version`` of an open file as an int (-1 when absent)."""
     return int(f.attrs.get("schema_version", -1))
-
-
-def is_result_file(f):
-    """Whether an open file is a granmpi result file of the version this code reads."""
-    return f.attrs.get("schema") == SCHEMA and schema_version(f) == SCHEMA_VERSION
 
 
 def check_schema(f, path, error=InputError, required=REQUIRED):
