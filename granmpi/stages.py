@@ -100,7 +100,7 @@ def petsc_options(text):
 @_releasing
 def pack(comm, config, output, logger, force=False, command=None):
     """Make (``config.n``) or import (``config.source``) a packing and write ``output``."""
-    from .io import check_output_path, write_packing
+    from .io.hdf5 import check_output_path, write_packing
     from .packing import make_packing, prepare_packing
 
     config.check()
@@ -123,7 +123,7 @@ def pack(comm, config, output, logger, force=False, command=None):
 
 def _read_on_root(comm, path, box):
     """Read an import file on rank 0 and broadcast it, errors included."""
-    from .importers import read_configuration
+    from .io.importers import read_configuration
 
     return _on_root(comm, lambda: read_configuration(path, box=box))
 
@@ -149,7 +149,7 @@ def modes(comm, path, config, logger, force=False, command=None):
     asked, the converged ones are stored and the ConvergenceError raised.
     """
     from .elastic import elastic_moduli
-    from .io import check_group_free, read_packing, write_modes
+    from .io.hdf5 import check_group_free, read_packing, write_modes
     from .modes import lowest_modes
     from .operators import assemble_hessian, destroying
 
@@ -270,10 +270,10 @@ def _log_kept(logger, report):
 def consolidate(comm, path, logger, prune=False, dry_run=False):
     """Fold the generation files of ``path`` into it and remove the unneeded ones.
 
-    :func:`granmpi.schema.consolidate_file` on rank 0 (the others wait; an
+    :func:`granmpi.io.generations.consolidate_file` on rank 0 (the others wait; an
     error is raised on every rank); returns its report on every rank.
     """
-    from .schema import consolidate_file
+    from .io.generations import consolidate_file
 
     report = _on_root(comm, lambda: consolidate_file(path, prune=prune, dry_run=dry_run))
     would = "would be " if dry_run else ""
@@ -292,12 +292,12 @@ def consolidate(comm, path, logger, prune=False, dry_run=False):
 def fold(comm, path, logger):
     """End a command that wrote ``path``: fold its generation files in, remove them.
 
-    :func:`granmpi.schema.consolidate_file` on rank 0 (a temporary and a
+    :func:`granmpi.io.generations.consolidate_file` on rank 0 (a temporary and a
     rename: a kill leaves the file as the command's last write left it, or
     folded), timed; collective. Returns the report with ``seconds`` (the fold's
     wall time) and ``bytes`` (the folded file's size) added.
     """
-    from .schema import consolidate_file
+    from .io.generations import consolidate_file
 
     def run():
         start = time.perf_counter()

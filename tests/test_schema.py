@@ -1,4 +1,4 @@
-"""granmpi.schema: MPI-free, and the versions of checkpoints and snapshot files."""
+"""granmpi.io.schema: MPI-free, and the versions of checkpoints and snapshot files."""
 
 import os
 import subprocess
@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from granmpi.errors import InputError
-from granmpi.io import check_checkpoint, write_group
-from granmpi.schema import (CHECKPOINT_SCHEMA, SNAPSHOT_SCHEMA, check_checkpoint_file,
-                            check_snapshot_file, contact_counts, open_result, snapshot_attrs)
+from granmpi.io.hdf5 import check_checkpoint, write_group
+from granmpi.io.schema import (CHECKPOINT_SCHEMA, SNAPSHOT_SCHEMA, check_checkpoint_file,
+                               check_snapshot_file, contact_counts, open_result,
+                               result_groups, snapshot_attrs)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -32,12 +33,14 @@ def _python(code):
 def test_schema_and_analysis_import_without_mpi_or_petsc():
     code = BLOCK + f"""
 sys.path.insert(0, {os.path.join(ROOT, 'analysis')!r})
-import granmpi.schema, aggregate, md_report, packing_report, paper_figures, campaign_report
+import granmpi.io.schema, granmpi.io.generations, granmpi.io.export, granmpi.post
+import aggregate, md_report, packing_report, paper_figures, campaign_report
+from granmpi.io import open_result, schema  # the package imports what is asked for only
 assert all(sys.modules.get(n) is None for n in ("mpi4py", "petsc4py", "slepc4py"))
 try:
-    import granmpi.io
+    import granmpi.io.hdf5
 except ImportError:
-    print("io needs MPI")        # the block works: io imports mpi4py
+    print("io needs MPI")        # the block works: the collective writes import mpi4py
 """
     run = _python(code)
     assert run.returncode == 0, run.stderr
@@ -66,6 +69,21 @@ def test_open_result_and_contact_counts(tmp_path):
     with pytest.raises(InputError, match="schema version 7"):
         open_result(path)
 
+
+def test_result_groups_walks_linear_and_nonlinear_results(tmp_path):
+    path = str(tmp_path / "r.h5")
+    with h5py.File(path, "w") as f:
+        for name in ("stokes/md", "normal/nonlinear", "normal/md", "normal/exact"):
+            f.create_group(f"results/{name}")
+        f["results/normal/notes"] = np.zeros(2)  # a dataset beside the groups: not a result
+    with h5py.File(path, "r") as f:
+        found = [(model, method) for model, method, _ in result_groups(f)]
+        assert found == [("normal", "exact"), ("normal", "md"), ("normal", "nonlinear"),
+                         ("stokes", "md")]  # file order (HDF5: by name)
+        ordered = result_groups(f, ("md", "exact", "nonlinear"))
+        assert [(m, me) for m, me, _ in ordered] == [("normal", "md"), ("normal", "exact"),
+                                                       ("normal", "nonlinear"), ("stokes", "md")]
+        assert [g.name for _, _, g in result_groups(f, ("exact",))] == ["/results/normal/exact"]
 
 def _checkpoint(comm, path, kind, **extra):
     write_group(comm, path, "checkpoint", data=dict(x=np.arange(3)), attrs=dict(step=4),
