@@ -256,7 +256,7 @@ def test_stressed_jobs_mirror_the_mini_jobs():
         assert job["modes"]["hessian_model"] == job["exact"]["hessian_model"] == "stressed"
         assert job["modes"]["nev"] == mini["modes"]["nev"]
         assert job["exact"]["samples"] == mini["exact"]["samples"]
-        assert job["exact"]["reduced_tol"] == 0.25 and job["exact"]["expected_sv"] == "lowest"
+        assert job["exact"]["reduced_tol"] == 0.3 and job["exact"]["expected_sv"] == "lowest"
         assert set(job["exact"]["models"]) == {"stokes", "normal"}
         assert "modes" in job["observe"]["quantities"]  # K's vectors are stored
         assert job["job"]["output"].startswith("stressed_N{n}")
