@@ -17,12 +17,12 @@ from petsc4py import PETSc
 from granmpi.dynamics import (Integrator, largest_eigenvalue, limit_from_spectrum,
                               mode_stability_limit, mode_stable, stability_limit)
 from granmpi.errors import InputError
-from granmpi.noise import normal_forces
 from granmpi.operators import (assemble_hessian, contact_hessian, damping_operator, destroying,
                                to_dense)
 from granmpi.packing import Packing, make_packing
 
 from conftest import gather_rows
+from references import dpdvv_reference
 
 N, PHI, SEED = 80, 0.74, 1
 MASS, DT, B, NOISE_SEED = 1.3, 0.02, 2e-3, 2024
@@ -88,24 +88,8 @@ def _gathered(comm, integ):
 
 
 def _reference(dense_h, gamma, u, v, n_steps, remove_mean, dt=DT):
-    """The five DPD-VV steps of the notes, dense."""
-    n = len(dense_h) // 3
-    amplitude, h = np.sqrt(2 * B / dt), dt / (2 * MASS)
-
-    def random_force(j):
-        z = normal_forces(NOISE_SEED, j, np.arange(n))
-        if remove_mean:
-            z = z - z.mean(axis=0)
-        return amplitude * z.ravel()
-
-    f_c, f_d, f_r = -dense_h @ u, -gamma @ v, random_force(0)
-    for step in range(n_steps):
-        v = v + h * (f_c + f_d + f_r)                       # 1
-        u = u + dt * v                                      # 2
-        f_c, f_r, f_d = -dense_h @ u, random_force(step + 1), -gamma @ v  # 3
-        v = v + h * (f_c + f_d + f_r)                       # 4
-        f_d = -gamma @ v                                    # 5
-    return u, v
+    """The five DPD-VV steps, dense."""
+    return dpdvv_reference(dense_h, gamma, u, v, n_steps, dt, MASS, B, NOISE_SEED, remove_mean)
 
 
 def _map(dense_h, gamma, dt, mass=MASS):

@@ -20,6 +20,7 @@ from granmpi.operators import (DAMPING_MODELS, Damping, assemble_hessian, contac
 from granmpi.packing import Packing, make_packing
 
 from conftest import gather_rows
+from references import brute_force_contacts, dense_operator
 
 N, PHI, SEED = 300, 0.74, 3
 ETA_S, ETA_N, ETA_T = 0.3, 0.2, 0.07
@@ -35,13 +36,7 @@ def ref(packing):
     """Brute-force contacts and dense operators from the gathered positions."""
     x = gather_rows(packing.comm, packing.positions)
     box, sigma, k = packing.box, packing.attrs["diameter"], packing.attrs["spring_constant"]
-    d = x[:, None, :] - x[None, :, :]
-    d -= box * np.rint(d / box)
-    r = np.sqrt((d * d).sum(-1))
-    i, j = np.nonzero(np.triu(r < sigma, 1))
-    r = r[i, j]
-    n = d[i, j] / r[:, None]
-    nn = n[:, :, None] * n[:, None, :]
+    i, j, n, r, nn = brute_force_contacts(x, box, sigma)
     perp = np.eye(3) - nn
     tension = (k * (sigma - r) / r)[:, None, None]
     a = np.zeros((len(i), x.shape[0], 3))
@@ -49,23 +44,11 @@ def ref(packing):
     a[np.arange(len(i)), j] = -n
     return dict(
         x=x, i=i, j=j, n=n, r=r, k=k, sigma=sigma,
-        H=_dense(x.shape[0], i, j, -k * nn),
-        K=_dense(x.shape[0], i, j, -(k * nn - tension * perp)),
-        Gt=_dense(x.shape[0], i, j, -ETA_T * perp),
-        Gn_t=_dense(x.shape[0], i, j, -(ETA_N * nn + ETA_T * perp)),
+        H=dense_operator(x.shape[0], i, j, -k * nn),
+        K=dense_operator(x.shape[0], i, j, -(k * nn - tension * perp)),
+        Gt=dense_operator(x.shape[0], i, j, -ETA_T * perp),
+        Gn_t=dense_operator(x.shape[0], i, j, -(ETA_N * nn + ETA_T * perp)),
         A=a.reshape(len(i), -1))
-
-
-def _dense(n, i, j, blocks):
-    """Dense 3N x 3N operator with off-diagonal blocks ``blocks``, rows summing to 0."""
-    m = np.zeros((n, 3, n, 3))
-    m[i, :, j, :] = blocks
-    m[j, :, i, :] = blocks.transpose(0, 2, 1)
-    diag = np.zeros((n, 3, 3))
-    np.subtract.at(diag, i, blocks)
-    np.subtract.at(diag, j, blocks.transpose(0, 2, 1))
-    m[np.arange(n), :, np.arange(n), :] = diag
-    return m.reshape(3 * n, 3 * n)
 
 
 def _close(a, b, rel=1e-12):

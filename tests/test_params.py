@@ -140,9 +140,9 @@ def test_job_defaults_are_the_config_defaults_unless_said_otherwise():
 
 
 def test_configs_are_importable_where_they_were():
-    from granmpi import exact, md, packing
+    from granmpi import dynamics, exact, packing
 
-    assert md.MDConfig is MDConfig and exact.ExactConfig is ExactConfig
+    assert dynamics.MDConfig is MDConfig and exact.ExactConfig is ExactConfig
     assert packing.PackConfig is PackConfig
 
 

@@ -23,7 +23,6 @@ from granmpi.io import write_modes, write_packing
 from granmpi.log import get_logger
 from granmpi.dynamics import MDConfig, run_md
 from granmpi.modes import lowest_modes
-from granmpi.noise import normal_forces
 from granmpi.observables import ModeKineticEnergyCalculator
 from granmpi.operators import (assemble_hessian, contact_hessian, damping_operator, destroying,
                                to_dense)
@@ -31,6 +30,7 @@ from granmpi.packing import make_packing
 from granmpi.sampling import ExactSampler, inverse_sqrt
 
 from conftest import copy_shared, gather_rows
+from references import brute_force_contacts, dense_operator, dpdvv_reference
 
 COMM = MPI.COMM_WORLD
 N, SEED = 64, 3
@@ -47,23 +47,11 @@ def ref(packing):
     """Dense H and K from brute-force contacts of the gathered positions."""
     x = gather_rows(COMM, packing.positions)
     box, sigma, k = packing.box, packing.attrs["diameter"], packing.attrs["spring_constant"]
-    d = x[:, None, :] - x[None, :, :]
-    d -= box * np.rint(d / box)
-    r = np.sqrt((d * d).sum(-1))
-    i, j = np.nonzero(np.triu(r < sigma, 1))
-    r = r[i, j]
-    n = d[i, j] / r[:, None]
-    nn = n[:, :, None] * n[:, None, :]
+    i, j, n, r, nn = brute_force_contacts(x, box, sigma)
     t = (k * (sigma - r) / r)[:, None, None]
 
-    def dense(blocks):  # off-diagonal blocks X_ij, diagonal X_ii = -sum_j X_ij
-        out = np.zeros((len(x), 3, len(x), 3))
-        for a, b, blk in zip(i, j, blocks):
-            out[a, :, b] += blk
-            out[b, :, a] += blk
-            out[a, :, a] -= blk
-            out[b, :, b] -= blk
-        return out.reshape(3 * len(x), 3 * len(x))
+    def dense(blocks):
+        return dense_operator(len(x), i, j, blocks)
 
     return dict(x=x, box=box, k=k, H=dense(-k * nn), K=dense(-(k * nn - t * (np.eye(3) - nn))))
 
@@ -138,32 +126,11 @@ def test_stressed_dpdvv_matches_the_dense_reference(packing, ref, model, build):
                 u = gather_rows(COMM, integ.u.getArray())
                 v = gather_rows(COMM, integ.v.getArray())
                 remove = integ.remove_mean_force
-    amp, h = np.sqrt(2 * B / dt), dt / (2 * mass)
-
-    def f_r(j):
-        z = normal_forces(seed, j, np.arange(n))
-        return amp * (z - z.mean(axis=0) if remove else z).ravel()
-
-    ru, rv = u0, v0
-    fc, fd, fr = -K @ ru, -gamma @ rv, f_r(0)
-    for s in range(40):
-        rv = rv + h * (fc + fd + fr)
-        ru = ru + dt * rv
-        fc, fr, fd = -K @ ru, f_r(s + 1), -gamma @ rv
-        rv = rv + h * (fc + fd + fr)
-        fd = -gamma @ rv
+    ru, rv = dpdvv_reference(K, gamma, u0, v0, 40, dt, mass, B, seed, remove)
     assert np.abs(u - ru).max() <= 1e-10 * np.abs(ru).max()
     assert np.abs(v - rv).max() <= 1e-10 * np.abs(rv).max()
     # with H in place of K the trajectory is measurably different
-    hu = u0
-    hv = v0
-    fc, fd, fr = -H @ hu, -gamma @ hv, f_r(0)
-    for s in range(40):
-        hv = hv + h * (fc + fd + fr)
-        hu = hu + dt * hv
-        fc, fr, fd = -H @ hu, f_r(s + 1), -gamma @ hv
-        hv = hv + h * (fc + fd + fr)
-        fd = -gamma @ hv
+    hu, _ = dpdvv_reference(H, gamma, u0, v0, 40, dt, mass, B, seed, remove)
     assert np.abs(hu - ru).max() > 1e4 * np.abs(u - ru).max()
 
 
