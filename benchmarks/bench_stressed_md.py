@@ -17,7 +17,8 @@ DPD-VV's time-step bias (below 3e-4 at omega_max dt = 0.26). For each n
 its expected K_l and S_v, and Psi from ``--samples`` samples. S_v's plane
 waves are those of the lowest shell, |n|^2 = 1
 (:func:`granmpi.modes.planewaves.plane_wave_block`). ``--smoke``: the smallest n
-given (at most 8), no relaxation, 2 samples.
+given (at most 8), no relaxation, 2 samples. ``--relax-dt``: the relaxation's DPD-VV
+steps (default 0.1, the sampler's); the step's bias on Psi is measured this way.
 """
 
 import os
@@ -39,6 +40,8 @@ def main():
     ap.add_argument("--samples", type=int, default=100)
     ap.add_argument("--relax", type=float, nargs="+", default=[0.0, 30.0],
                     help="relaxation times of the sampler, each with every n")
+    ap.add_argument("--relax-dt", type=float, nargs="+", default=[0.1],
+                    help="DPD-VV steps of the relaxation, each with every relaxation time > 0")
     args = ap.parse_args()
     if args.smoke:
         args.ns, args.relax, args.samples = [min(8, *args.ns)], [0.0], 2
@@ -74,10 +77,13 @@ def main():
     from granmpi.reduced import ReducedSampler
 
     rows = []
-    for n, relax in ((n, relax) for n in args.ns for relax in args.relax):
+    runs = [(n, relax, dt) for n in args.ns for relax in args.relax
+            for dt in (args.relax_dt if relax > 0 else args.relax_dt[:1])]
+    for n, relax, dt in runs:
         t = time.perf_counter()
         s = ReducedSampler(p, K, damping, kappa[:n], vectors[:n], md["B"], 11,
-                           eta_n=float(a["eta_n"]), need_u=False, relax_time=relax)
+                           eta_n=float(a["eta_n"]), need_u=False, relax_time=relax,
+                           relax_dt=dt)
         setup = time.perf_counter() - t
         full, half = s.quadratic(np.hstack([vectors.T, waves]))
         m = len(kappa)
@@ -90,7 +96,7 @@ def main():
             psi.append(float(comm.allreduce(align.sample(s.v).sum())) / p.n)
         per = (time.perf_counter() - t) / args.samples
         s.destroy()
-        row = dict(n=n, relax_time=relax, K_thirds=thirds(kl), sv_low=float(sv),
+        row = dict(n=n, relax_time=relax, relax_dt=dt, K_thirds=thirds(kl), sv_low=float(sv),
                    psi=float(np.mean(psi)),
                    psi_err=float(np.std(psi) / np.sqrt(len(psi))),
                    K_ratio=[x / y for x, y in zip(thirds(kl), md["K_thirds"])],
