@@ -1,5 +1,6 @@
 # make demo   -- set up (if needed) and run the built-in default job
-# make test   -- set up (if needed) and run the whole suite on 1, 2 and 3 ranks
+# make test   -- set up (if needed), lint, and run the whole suite on 1, 2 and 3 ranks
+# make lint   -- ruff check . (the ruff pinned by scripts/setup.sh; the first part of make test)
 # make test-fast -- the suite without the tests marked slow, serially (development; about 2 min)
 # make test-nojit -- the whole suite serially with numba off (GRANMPI_JIT=0: every kernel's numpy twin;
 #                about 40 min, so not in make test)
@@ -17,7 +18,7 @@ export OMP_NUM_THREADS := 1
 MPIRUN  := mpirun --oversubscribe
 DEMO_RANKS ?= 2
 
-.PHONY: setup demo test test-fast test-nojit test-nojit-subset test-serial test-mpi2 test-mpi3 bench clean mini-campaign stressed-campaign docs
+.PHONY: setup demo lint test test-fast test-nojit test-nojit-subset test-serial test-mpi2 test-mpi3 bench clean mini-campaign stressed-campaign docs
 
 setup:
 	@bash scripts/setup.sh
@@ -30,7 +31,10 @@ demo: setup
 	$(PY) analysis/paper_figures.py out/demo.h5 --out out/figures
 
 test: setup
-	$(MAKE) --no-print-directory test-serial test-mpi2 test-mpi3 test-nojit-subset
+	$(MAKE) --no-print-directory lint test-serial test-mpi2 test-mpi3 test-nojit-subset
+
+lint:
+	.venv/bin/ruff check .
 
 PYTEST  := $(PY) -m pytest -q --color=no -p no:cacheprovider
 RANK0   := scripts/rank0-output.sh

@@ -170,7 +170,8 @@ def psi_fit_lines(summary, method, overlay=None):
             seen.add((what, model))
             chi = (f", chi^2 = {fit['chi2']:.1f} for {fit['dof']} degrees of freedom"
                    if fit["weighted"] else ", unweighted (a size with one packing)")
-            lines.append(f"- {model}, {what}: Psi_inf = {_fmt(fit['psi_inf'], fit['psi_inf_err'])}, "
+            lines.append(f"- {model}, {what}: "
+                         f"Psi_inf = {_fmt(fit['psi_inf'], fit['psi_inf_err'])}, "
                          f"a = {_fmt(fit['a'], fit['a_err'])} over {fit['n_sizes']} sizes "
                          f"(N = {_sizes(s, model, me)}){chi}")
     if lines:

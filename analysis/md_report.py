@@ -92,7 +92,8 @@ def _report_observables(model, d, a):
         line = ", ".join(f"{q:.3f}: {s:.4g}" for q, s in zip(d["sv_q"][:4], d["sv"][:4]))
         print(f"  S_v(q) lowest q: {line}")
         if model == "stokes":
-            print(f"    Stokes theory 3B/(m eta_s) = {sv_stokes(a['B'], a['mass'], a['eta_s']):.4g}")
+            print(f"    Stokes theory 3B/(m eta_s) = "
+                  f"{sv_stokes(a['B'], a['mass'], a['eta_s']):.4g}")
     if "psi_mean" in a:
         print(f"  Psi: mean {a['psi_mean']:.4f} +- {a['psi_mean_err']:.2g}")
 

@@ -51,9 +51,11 @@ def main(argv=None):
     with h5py.File(args.file, "r") as f:
         n = f["packing/positions"].shape[0]
         modes = f["modes/eigenvectors"].shape[0]
-    command = harness.mpirun(args.ranks) + [sys.executable, "-m", "granmpi", "sample", args.file, "--model", "normal", "--samples",
-               str(args.samples), "--observe", "modes,energy,sv,psi", "--q-max", args.q_max,
-               "--expected-sv", "none", "--force"]
+    command = harness.mpirun(args.ranks) + [sys.executable, "-m", "granmpi", "sample", args.file,
+                                             "--model", "normal", "--samples", str(args.samples),
+                                             "--observe", "modes,energy,sv,psi",
+                                             "--q-max", args.q_max, "--expected-sv", "none",
+                                             "--force"]
     run = harness.run(command)
     wall, (load_before, load_after) = run["wall"], run["load"]
     log = run["stdout"] + run["stderr"]

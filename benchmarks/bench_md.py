@@ -13,7 +13,8 @@ results in ``docs/benchmarks/md.md``)::
     mpirun -n 2 --oversubscribe .venv/bin/python benchmarks/bench_md.py run P.h5 --json md.jsonl
 
     # the results tables, from all the JSON lines
-    .venv/bin/python benchmarks/bench_md.py report md.jsonl --head notes.md --out docs/benchmarks/md.md
+    .venv/bin/python benchmarks/bench_md.py report md.jsonl --head notes.md \\
+        --out docs/benchmarks/md.md
 
 ``run`` reads the packing, assembles H (PETSc, as ``granmpi`` does), builds one
 :class:`granmpi.dynamics.Integrator` per damping model ('stokes', 'normal';
@@ -188,7 +189,8 @@ def cmd_run(args):
     packing = read_packing(comm, args.packing)
     H = assemble_hessian(packing)
     k = float(packing.attrs["spring_constant"])
-    say(f"N = {packing.n} on {size} rank(s): read + assembled H in {time.perf_counter() - t0:.1f} s")
+    say(f"N = {packing.n} on {size} rank(s): read + assembled H in "
+        f"{time.perf_counter() - t0:.1f} s")
     lam = max(dynamics.largest_eigenvalue(H), 0.0)
     dampings, integs, limits = {}, {}, {}
     for model in MODELS:
@@ -293,7 +295,8 @@ def cmd_run(args):
     say(f"{args.reps} interleaved rounds in {time.perf_counter() - t_loop:.1f} s")
     worst = [times[n] for n in names]  # the largest over the ranks, per round
     result = dict(
-        packing=shown(os.path.abspath(args.packing)), label=args.label, n=int(packing.n), ranks=size,
+        packing=shown(os.path.abspath(args.packing)), label=args.label, n=int(packing.n),
+        ranks=size,
         n_own_max=comm.allreduce(len(gid), op=MPI.MAX),
         date=harness.now(), host=platform.node(), cpus=os.cpu_count(), load_before=load_before,
         load_after=harness.loadavg(), reps=args.reps, batch=batch,
@@ -362,7 +365,8 @@ def cmd_report(args):
         lines.append(
             f"| {r['n']} | {r.get('label') or os.path.basename(r['packing'])} | {r['ranks']} "
             f"| {m['hmult']:.2f} | {m['hmultadd']:.2f} | {m['step_stokes']:.2f} | {rs:.3f} "
-            f"| {ras:.3f} | {m['step_normal']:.2f} | {rn:.3f} | {ran:.3f} | {m['noise']:.3f} | {m['noise'] / m['hmult']:.3f} | {_fmt(sc_s)} "
+            f"| {ras:.3f} | {m['step_normal']:.2f} | {rn:.3f} | {ran:.3f} | {m['noise']:.3f} "
+            f"| {m['noise'] / m['hmult']:.3f} | {_fmt(sc_s)} "
             f"| {_fmt(up_s)} | {_fmt(sc_n)} | {_fmt(up_n)} "
             f"| {r['load_before'][0]:.2f} / {r['load_after'][0]:.2f} |")
         verdict = (f"- N = {r['n']}, {r['ranks']} rank(s): stokes {rs:.3f} H.mult (goal <= 1.2: "
@@ -419,9 +423,11 @@ def cmd_report(args):
             rest = p["total"] - vals[-1]
             parts.append(f"| {r['n']} | {r['ranks']} | {model} | "
                          + " | ".join(f"{x:.3f}" for x in vals)
-                         + f" | {p['total']:.2f} | {rest:.3f} | {rest / r['median_ms']['hmult']:.3f} |")
+                         + f" | {p['total']:.2f} | {rest:.3f} "
+                           f"| {rest / r['median_ms']['hmult']:.3f} |")
     hot_names = ("hmultadd", "noise", "noise_before", "words_philox", "words_pcg64dxsm", "mean",
-                 "draw_stokes", "draw_normal", "maxpy", "axpby", "axpy", "waxpy", "write", "scipy_matvec")
+                 "draw_stokes", "draw_normal", "maxpy", "axpby", "axpy", "waxpy", "write",
+                 "scipy_matvec")
     hot = ["| N | ranks | " + " | ".join(hot_names) + " | noise before / after |",
            "|---:|---:|" + "---:|" * (len(hot_names) + 1)]
     for r in runs:
@@ -473,14 +479,16 @@ def cmd_report(args):
                 cur = m["step_" + model]
                 cells = [cur] + [m.get(f"variant_{model}_{v}") for v in ("previous", "fused_pcg")]
                 gain = cells[1] / cur if cells[1] else None
-                out.append(f"| {r['n']} | {r['ranks']} | {m['hmultadd'] / m['hmult']:.3f} | {model} | "
+                out.append(f"| {r['n']} | {r['ranks']} | {m['hmultadd'] / m['hmult']:.3f} "
+                           f"| {model} | "
                            + " | ".join(_fmt(c / m["hmult"] if c else None, 3) for c in cells)
                            + f" | {cur / m['hmultadd']:.3f} | {_fmt(gain, 3)} |")
     vals = [r for r in runs if r.get("validation")]
     if vals:
         out += ["", "granmpi against the scipy step after 20 steps from rest (largest relative "
                 "difference of u, v): " + "; ".join(
-                    f"N = {r['n']}: " + ", ".join(f"{k} {v:.1e}" for k, v in r["validation"].items())
+                    f"N = {r['n']}: "
+                    + ", ".join(f"{k} {v:.1e}" for k, v in r["validation"].items())
                     for r in vals) + "."]
     out += ["", "Runs: " + "; ".join(
         f"N = {r['n']} on {r['ranks']} rank(s) at {r['date']}, {r['reps']} rounds" for r in runs)

@@ -276,7 +276,8 @@ def main():
                or r["name"] == ref_name)
     base_values = next((r["values"] for r in rows if r.get("ok")), None)
     lines = [
-        f"# Lowest {args.nev} modes of {'K (stressed)' if args.hessian_model == 'stressed' else 'H'}"
+        f"# Lowest {args.nev} modes of "
+        f"{'K (stressed)' if args.hessian_model == 'stressed' else 'H'}"
         f" at N = {n}: every method side by side",
         "",
         args.note,
@@ -290,8 +291,10 @@ def main():
         "",
         f"- date: {harness.now()}; revision {harness.revision()}; "
         f"`nproc` {os.cpu_count()}; N = {n} (3N = {3 * n})",
-        f"- load average (1, 5, 15 min) before the runs {' '.join(f'{x:.2f}' for x in load_before)}, "
-        f"after {' '.join(f'{x:.2f}' for x in load_after)} (2 cores: above 2 the machine was shared)",
+        f"- load average (1, 5, 15 min) before the runs "
+        f"{' '.join(f'{x:.2f}' for x in load_before)}, "
+        f"after {' '.join(f'{x:.2f}' for x in load_after)} "
+        "(2 cores: above 2 the machine was shared)",
         "- wall: the whole process; solve: the modes stage alone (granmpi's own timer, the "
         "anchors' solver call)",
         "- products: columns multiplied by H by the eigensolver; PC: columns through the "

@@ -151,7 +151,8 @@ def main():
     if abs(diameter - 1.0) > 1e-12:
         sys.exit("error: this benchmark writes LAMMPS input for diameter 1 only")
     version = subprocess.run([args.lmp, "-h"], capture_output=True, text=True).stdout
-    version = next((l.strip() for l in version.splitlines() if "LAMMPS" in l or "Sep" in l), "")
+    version = next((line.strip() for line in version.splitlines()
+                    if "LAMMPS" in line or "Sep" in line), "")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)

@@ -74,9 +74,9 @@ under 2 GB)::
 ``measure`` (run by the above under ``mpirun``) can be used alone:
 ``mpirun -n 2 .venv/bin/python benchmarks/bench_speed_error.py measure P.h5 --json out.json``;
 The theory, the analysis of the record and the report are in
-``speed_error_analysis.py``. ``measure --smoke`` times one round of a few steps and samples, with short
-quadratures (seconds on a packing of a few hundred particles with 10 stored
-modes).
+``speed_error_analysis.py``. ``measure --smoke`` times one round of a few
+steps and samples, with short quadratures (seconds on a packing of a few
+hundred particles with 10 stored modes).
 """
 
 import argparse

@@ -38,7 +38,8 @@ def ratio_closed_form(lam, gamma, mass, dt):
 
 
 def kinetic_bias(lam, c, mass, dt, B_=B):
-    """K_dt(lambda) - K_0(lambda) in the normal model (gamma = c lambda): smooth, -B dt / 8m at 0."""
+    """K_dt(lambda) - K_0(lambda) in the normal model (gamma = c lambda): smooth,
+    -B dt / 8m at 0."""
     G, L = c * lam * dt / mass, lam * dt * dt / mass
     den = 16 - 8 * G - 4 * L + 2 * G * G + G * L
     return B_ * dt / (2 * mass) * (-4 + 2 * G + L) / den
@@ -207,8 +208,8 @@ def analyse_size(record, N):
         sys_sv = meas["sv_lanczos"]["bias"][key]
         out["dpdvv"][key] = dict(
             dt=dt, stable=True, equil_steps=equil, production_steps=prod, steps_K=steps_k,
-            steps_sv=steps_sv, steps_sv_ceiling=steps_sv_ceiling, tau_K_samples=taus.tolist(), tau_K_continuous=(
-                1.0 / (2 * gam * SAMPLE_EVERY * dt)).tolist(),
+            steps_sv=steps_sv, steps_sv_ceiling=steps_sv_ceiling, tau_K_samples=taus.tolist(),
+            tau_K_continuous=(1.0 / (2 * gam * SAMPLE_EVERY * dt)).tolist(),
             sys_K=float(np.max(sys_k)), sys_K_lowest=float(sys_k[0]), sys_sv=float(abs(sys_sv)),
             sys_sv_signed=float(sys_sv), setup=setup, t_equil=t_equil,
             wall=wall, t0=setup + t_equil, rate=prod * unit["step_observed"],
@@ -290,7 +291,8 @@ def _markdown(record, res):
              f"only {d_big['wall'] / rb['exact']['wall']:.3g} times slower at N = {big} and its "
              f"bias on these observables is still small ({d_big['sys_K']:.1g} on K_l, "
              f"{d_big['sys_sv']:.1g} on S_v(q_1)), though the stiff modes are off by more (the "
-             f"kinetic energy per particle by {abs(rb['dpdvv'][str(DTS[-1])]['ke_bias']['mean']) * 100:.1f} %).")
+             f"kinetic energy per particle by "
+             f"{abs(rb['dpdvv'][str(DTS[-1])]['ke_bias']['mean']) * 100:.1f} %).")
     L.append("")
     L.append("Reproduce with:")
     L.append("")
@@ -317,9 +319,10 @@ def _markdown(record, res):
     L.append("## Results")
     L.append("")
     L.append("Wall time to 5 % = set-up + equilibration + production (DPD-VV) or set-up + "
-             "samples + expected values (exact), from the unit costs measured side by side times the "
-             "step or sample counts; *M*: that many steps or samples were also run end to end "
-             "here (see Checks), *E*: extrapolated (unit cost times an exactly computed count, "
+             "samples + expected values (exact), from the unit costs measured side by side "
+             "times the step or sample counts; *M*: that many steps or samples were also run "
+             "end to end here (see Checks), *E*: extrapolated (unit cost times an exactly "
+             "computed count, "
              "not run). The systematic "
              "error is against the exact K_l = B / (2 gamma_l) and S_v.")
     L.append("")
@@ -348,13 +351,15 @@ def _markdown(record, res):
                  f"{e['sys_K']:.1g} | {e['sys_sv']:.1g} | 1 |")
     L.append("")
     unstable = [(N, dt) for N in sizes for dt in DTS if not res[N]["dpdvv"][str(dt)]["stable"]]
+    open_fraction = {N: record["sizes"][str(N)]["exact"]["attrs"].get(
+        "contacts_open_fraction_mean", math.nan) for N in sizes}
     L.append("Stability: " + ("granmpi refuses " + ", ".join(f"dt = {dt} at N = {N}"
                                                            for N, dt in unstable)
                               if unstable else "all seven dt lie below the DPD-VV stability "
                               "limit of both packings, so none is refused") + "; just above the "
              "limit granmpi says: *" + record["sizes"][str(sizes[-1])]["measure"].get(
                  "refused_example", "?") + "*. At B = 1e-4 md and sample warn that "
-             + ", ".join(f"{record['sizes'][str(N)]['exact']['attrs'].get('contacts_open_fraction_mean', math.nan):.2f}"
+             + ", ".join(f"{open_fraction[N]:.2f}"
                          for N in sizes) + " of the contacts (N = " + ", ".join(map(str, sizes))
              + ") are open at an exact sample (the linear model is stretched, as the "
              "README says); both methods sample the same linear model, so the comparison "
@@ -390,8 +395,10 @@ def _markdown(record, res):
                  f"{u['exact_sample_observed'] * 1e3:.1f} | {e['cg_iterations']:.1f} | "
                  f"{d0['setup']:.2f} / {e['setup']:.2f} | {e['expected']:.2f} |")
     L.append("")
+    sample_in_steps = {N: res[N]["unit"]["exact_sample_observed"] / res[N]["unit"]["step_observed"]
+                       for N in sizes}
     L.append("One exact sample costs as many seconds as "
-             + ", ".join(f"{res[N]['unit']['exact_sample_observed'] / res[N]['unit']['step_observed']:.0f} "
+             + ", ".join(f"{sample_in_steps[N]:.0f} "
                          f"observed DPD-VV steps (N = {N})" for N in sizes)
              + "; one independent sample of the slowest mode costs DPD-VV one relaxation time "
              + ", ".join(f"m / gamma_1 = {1 / (ETA * res[N]['lam'][0]) / PAPER_DT:.3g} steps at dt "
@@ -445,17 +452,19 @@ def _markdown(record, res):
             f"{res[N]['tau_sv']['scale']:.3g})" for N in scaled) + ": the modes that carry "
             "S_v at the lowest |q| are the sound waves at that |q|, whose damping scales like "
             "lambda_1's. ")
+    at_paper_dt = {N: res[N]["dpdvv"][str(PAPER_DT)] for N in sizes}
     text += ("S_v(q_1) has tau_int " + ", ".join(
-        f"{res[N]['tau_sv']['value']:.3g} ({'measured' if res[N]['tau_sv']['measured'] else 'scaled'}"
+        f"{res[N]['tau_sv']['value']:.3g} "
+        f"({'measured' if res[N]['tau_sv']['measured'] else 'scaled'}"
         f"; m / (2 gamma_1) = {1 / (2 * ETA * res[N]['lam'][0]):.3g}) at N = {N}" for N in sizes)
         + ", comparable to the slowest mode's, but it fluctuates much less (per-sample "
         "relative variance " + ", ".join(f"{res[N]['sv_relvar']:.3f}" for N in sizes)
         + " against 2 for K_l: it averages 6 n_q = 18 plane-wave components), so it never "
         "sets the length: at dt = 0.005 it needs " + ", ".join(
-            f"{res[N]['dpdvv'][str(PAPER_DT)]['steps_sv'] / res[N]['dpdvv'][str(PAPER_DT)]['steps_K']:.2g}"
+            f"{at_paper_dt[N]['steps_sv'] / at_paper_dt[N]['steps_K']:.2g}"
             f" (N = {N})" for N in sizes) + " of the K_l production, and even a tau of "
         "m / gamma_1, a generous ceiling, would give " + ", ".join(
-            f"{res[N]['dpdvv'][str(PAPER_DT)]['steps_sv_ceiling'] / res[N]['dpdvv'][str(PAPER_DT)]['steps_K']:.2g}"
+            f"{at_paper_dt[N]['steps_sv_ceiling'] / at_paper_dt[N]['steps_K']:.2g}"
             for N in sizes) + ".")
     L.append(text)
     L.append("")
@@ -476,9 +485,11 @@ def _markdown(record, res):
                  f"K_l {min(r['k_relvar']):.2f} .. {max(r['k_relvar']):.2f} (2 in theory: "
                  f"{e['samples_K_measured']:.0f} samples for 5 % on the worst), of S_v(q_1) "
                  f"{r['sv_relvar']:.3f} ({e['samples_sv']:.0f} samples for 5 %). CG "
-                 f"tolerance: the same {record['sizes'][str(N)]['measure']['cg_tolerance_check']['samples']} "
+                 f"tolerance: the same "
+                 f"{entry['measure']['cg_tolerance_check']['samples']} "
                  f"samples at rtol 1e-10 and "
-                 f"{record['sizes'][str(N)]['measure']['cg_tolerance_check']['tight_rtol']:g} differ by at most {e['sys_K']:.1g} "
+                 f"{entry['measure']['cg_tolerance_check']['tight_rtol']:g} differ by at most "
+                 f"{e['sys_K']:.1g} "
                  f"in K_l and {e['sys_sv']:.1g} in S_v(q_1): the exact sampler's systematic "
                  f"error.")
         L.append("")
@@ -541,7 +552,8 @@ def _md_checks(entry, r, N):
                  f"{(sv_m - sv_exp * (1 + plan['sys_sv_signed'])) / sv_e:.2f} against the "
                  f"DPD-VV prediction, bias {plan['sys_sv_signed']:+.1e}); blocking tau "
                  f"{d['sv_tau'][0]:.2f} samples of {a['sv_every']} steps, per-sample relative "
-                 f"variance {a['n_sv_samples'] * sv_e ** 2 / (2 * d['sv_tau'][0]) / sv_exp ** 2:.3f}"
+                 f"variance "
+                 f"{a['n_sv_samples'] * sv_e ** 2 / (2 * d['sv_tau'][0]) / sv_exp ** 2:.3f}"
                  f" (exact sampler: {r['sv_relvar']:.3f})")
         if key == "md_full":
             u = r["unit"]
@@ -572,7 +584,8 @@ def _commands(record):
         L.append(f"- N = {N}: `mpirun -n {pv.get('pack_ranks', '?')} {shown(pv.get('pack', '?'))}` "
                  f"(minimisation {pv.get('pack_seconds', math.nan):.0f} s, made "
                  f"{pv.get('created', '?')}), then `mpirun -n {pv.get('pack_ranks', '?')} "
-                 f"{shown(pv.get('modes', '?'))}` (eigensolve {pv.get('modes_seconds', math.nan):.0f} s)")
+                 f"{shown(pv.get('modes', '?'))}` "
+                 f"(eigensolve {pv.get('modes_seconds', math.nan):.0f} s)")
     L += ["", "Every command this run of the benchmark ran, its wall time and the 1-minute "
           "load before / after:", ""]
     for c in record["commands"]:

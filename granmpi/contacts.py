@@ -81,8 +81,8 @@ class PairList:
         if self._scratch is None:
             self._scratch = kernels.pair_scratch(len(self.a)) or ()
         return kernels.pair_forces(x, self.a, self.b, self._shift_t,
-                                   None if kernels.numba_enabled() else self.Dt, sigma, k, self.n_own,
-                                   self._scratch or None)
+                                   None if kernels.numba_enabled() else self.Dt, sigma, k,
+                                   self.n_own, self._scratch or None)
 
     def contacts(self, x, sigma=1.0):
         """Mask of the pairs in contact (r < sigma), their separations and distances."""

@@ -113,8 +113,8 @@ def md_steps(job, model):
     if md["equil"] >= 0:
         return md["equil"] + md["steps"]
     lam = lambda_1(job["packing"]["n"])
-    gamma = dict(stokes=ph["eta_s"], normal=ph["eta_n"] * lam, mixed=ph["eta_s"] + ph["eta_n"] * lam,
-                 tangential=ph["eta_n"] * lam)[model]
+    gamma = dict(stokes=ph["eta_s"], normal=ph["eta_n"] * lam,
+                 mixed=ph["eta_s"] + ph["eta_n"] * lam, tangential=ph["eta_n"] * lam)[model]
     tau = float(relaxation_time([lam], [gamma])[0])
     if model == "stokes":
         tau = max(tau, 1.0 / (ph["eta_s"] or ETA))

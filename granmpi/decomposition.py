@@ -72,7 +72,8 @@ def morton_keys(x, box, cell):
         raise ValueError("box too large for 21-bit Morton keys")
     c = np.floor(wrap(x, box) / box * ncell).astype(np.int64)
     c = np.minimum(c, ncell - 1)
-    return (_spread_bits(c[:, 0]) << np.uint64(2)) | (_spread_bits(c[:, 1]) << np.uint64(1)) | _spread_bits(c[:, 2])
+    return ((_spread_bits(c[:, 0]) << np.uint64(2)) | (_spread_bits(c[:, 1]) << np.uint64(1))
+            | _spread_bits(c[:, 2]))
 
 
 def sfc_order(x, box, tiebreak, cell=1.0):
@@ -167,7 +168,8 @@ class Halo:
         self.send_index = np.zeros(0, dtype=np.int64)
         if size > 1:
             self._build(x_own, box, cutoff, size, rank)
-        self.rcounts = np.array(comm.alltoall(self.scounts.tolist()), dtype=np.int64) if size > 1 else np.zeros(1, np.int64)
+        self.rcounts = (np.array(comm.alltoall(self.scounts.tolist()), dtype=np.int64) if size > 1
+                        else np.zeros(1, np.int64))
         self.n_ghost = int(self.rcounts.sum())
         # per (row shape, dtype): the Alltoallv layout and a send buffer, made on first use
         # (FIRE exchanges positions at every step; rebuilding these took a sixth of it)
@@ -182,7 +184,8 @@ class Halo:
         owner = np.repeat(np.arange(size), counts)
         srt = np.argsort(all_cells, kind="stable")
         all_cells, owner = all_cells[srt], owner[srt]
-        self.send_index, self.scounts = kernels.halo_sends(cid, mine, all_cells, owner, ncell, rank, size)
+        self.send_index, self.scounts = kernels.halo_sends(cid, mine, all_cells, owner, ncell,
+                                                           rank, size)
 
     def exchange(self, own_values, out=None):
         """Ghost values (n_ghost, ...) of per-particle ``own_values`` (n_own, ...).

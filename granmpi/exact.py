@@ -432,10 +432,10 @@ class ExactRun(Run):
         felt = np.empty(len(self.eigenvalues))
         x, y = self.H.createVecs()
         try:
-            for l, e in enumerate(self.vectors):
+            for mode, e in enumerate(self.vectors):
                 x.setArray(e)
                 self.damping.mult(None, x, y)
-                felt[l] = x.dot(y)
+                felt[mode] = x.dot(y)
         finally:
             x.destroy()
             y.destroy()

@@ -252,7 +252,8 @@ _HEADER = """#!/bin/bash
 
 _ENV = """VENV=${{GRANMPI_VENV:-.venv}}
 if [ -f "$VENV/bin/activate" ]; then . "$VENV/bin/activate"; fi
-command -v {granmpi} >/dev/null || {{ echo "{granmpi} not found: set GRANMPI_VENV or load its modules" >&2; exit 2; }}
+command -v {granmpi} >/dev/null || \
+{{ echo "{granmpi} not found: set GRANMPI_VENV or load its modules" >&2; exit 2; }}
 export OMP_NUM_THREADS=1
 """
 

@@ -161,8 +161,9 @@ def fire(comm, gid, x, box, ftol, sigma=1.0, k=1.0, mass=1.0, max_iter=default("
     :class:`ConvergenceError` if ``max_iter`` steps do not reach ``ftol``.
     With a ``logger`` and an ``expected`` iteration count (the same on every
     rank), the mean cost of iterations ``TIMED`` times the iterations left
-    (each at ``LATER_FRACTION`` of it) is logged as an estimate of the minimisation's wall time (timing only: the
-    trajectory is the same with or without it).
+    (each at ``LATER_FRACTION`` of it) is logged as an estimate of the
+    minimisation's wall time (timing only: the trajectory is the same with or
+    without it).
     """
     forces = LocalForces(comm, gid, x, box, sigma, k, params.skin)
     u = np.zeros_like(forces.x_built)

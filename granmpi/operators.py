@@ -49,13 +49,15 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from . import kernels
-from .params import DENSE_LIMIT, ETA, MODELS  # DENSE_LIMIT: to_dense refuses larger operators (a dense 30000 x 30000 copy is 7.2 GB a rank)
+# DENSE_LIMIT: to_dense refuses larger operators (a dense 30000 x 30000 copy is 7.2 GB a rank)
+from .params import DENSE_LIMIT, ETA, MODELS
 from .contacts import PairList
 from .decomposition import Halo
 from .errors import InputError
 
-__all__ = ["Destroyable", "contact_geometry", "assemble_hessian", "contact_hessian", "compatibility_matrix", "contact_laplacian",
-           "translation_nullspace", "translation_vectors", "damping_operator", "Damping", "DAMPING_MODELS",
+__all__ = ["Destroyable", "contact_geometry", "assemble_hessian", "contact_hessian",
+           "compatibility_matrix", "contact_laplacian", "translation_nullspace",
+           "translation_vectors", "damping_operator", "Damping", "DAMPING_MODELS",
            "to_dense", "destroying", "DENSE_LIMIT", "floppiness", "require_rigid",
            "cg_solver"]
 
@@ -509,7 +511,8 @@ def damping_operator(model, hessian, packing, eta_s=ETA, eta_n=ETA, eta_t=0.0,
     the dynamics; collective).
     """
     if model not in DAMPING_MODELS:
-        raise InputError(f"unknown damping model {model!r}: choose one of {', '.join(DAMPING_MODELS)}")
+        raise InputError(f"unknown damping model {model!r}: "
+                         f"choose one of {', '.join(DAMPING_MODELS)}")
     for name, value in (("eta_s", eta_s), ("eta_n", eta_n), ("eta_t", eta_t)):
         if not (isinstance(value, (int, float, np.integer, np.floating))
                 and math.isfinite(value) and value >= 0):

@@ -153,7 +153,8 @@ def _minimise_and_prune(comm, gid, x, box, n_initial, ftol, min_contacts, diamet
             expected = expected_iterations(n) if iterations == 0 else None
             result = fire(comm, gid, x, box, ftol, diameter, spring_constant, mass,
                           max_iter, fire_params, logger, expected)
-            x, iterations, seconds = result.x, iterations + result.iterations, seconds + result.seconds
+            x, iterations, seconds = (result.x, iterations + result.iterations,
+                                      seconds + result.seconds)
             if logger:
                 logger.info("FIRE: %d particles, %d iterations, largest force %.3e, %.1f s",
                             n, result.iterations, result.max_force, result.seconds)

@@ -18,8 +18,8 @@ from mpi4py import MPI
 
 from . import kernels
 
-__all__ = ["exact_sum", "global_max", "row_means", "allreduce_sum_int", "exscan_int", "abort_on_error",
-           "inject_fault"]
+__all__ = ["exact_sum", "global_max", "row_means", "allreduce_sum_int", "exscan_int",
+           "abort_on_error", "inject_fault"]
 
 # Bits of headroom kept free so that adding up to 2**_HEADROOM terms never
 # overflows int64. 2**24 terms per reduction is 16 million per call.
@@ -55,8 +55,8 @@ def exact_sum(comm, terms, return_max=False, local_max=None):
     comm.Allreduce(np.ascontiguousarray(local_max, dtype=np.float64), gmax, op=MPI.MAX)
     # per column, in scalars (k is a few; numpy's per-call cost would dominate)
     usable = [math.isfinite(g) and g > 0 for g in gmax.tolist()]
-    exps = np.array([_MANTISSA - math.frexp(g)[1] if u else 0 for g, u in zip(gmax.tolist(), usable)],
-                    dtype=np.int64)
+    exps = np.array([_MANTISSA - math.frexp(g)[1] if u else 0
+                     for g, u in zip(gmax.tolist(), usable)], dtype=np.int64)
     scale = np.ldexp(1.0, exps)  # multiplying by a power of two is exact
     all_usable = all(usable)
     if not all_usable:

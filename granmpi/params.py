@@ -34,7 +34,8 @@ __all__ = ["ETA", "MODELS", "OBSERVABLES", "MODE_METHODS", "HESSIANS", "HESSIAN_
            "DYNAMICS", "EXPECTED_SV", "EXPECTED_SV_DEFAULT", "EXIT_OK", "EXIT_INPUT",
            "EXIT_INTERRUPTED", "Param", "SPEC", "SECTIONS", "config", "default", "check_value",
            "check_fields",
-           "add_options", "config_from_args", "config_from_job", "job_defaults", "parse_job_tables", "defaults_toml", "job_toml",
+           "add_options", "config_from_args", "config_from_job", "job_defaults",
+           "parse_job_tables", "defaults_toml", "job_toml",
            "toml_value", "docs_table", "checkpoint_path", "snapshot_path", "petsc_options_json",
            "suggest"]
 

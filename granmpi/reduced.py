@@ -349,7 +349,8 @@ def chebyshev_inverse_sqrt(lower, upper, tol):
     if not 0 < lower < upper:
         raise InputError(f"the interval of K^(-1/2) must satisfy 0 < {lower:g} < {upper:g}")
     cheb = np.polynomial.chebyshev
-    f = lambda t: (0.5 * (upper + lower) + 0.5 * (upper - lower) * t) ** -0.5
+    def f(t):
+        return (0.5 * (upper + lower) + 0.5 * (upper - lower) * t) ** -0.5
     grid = np.cos(np.linspace(0.0, np.pi, 4001))
     degree = 8
     while True:

@@ -195,8 +195,9 @@ def inverse_sqrt(K, rhs, out, rtol=1e-10, max_it=None, constraints=None):
     mean-free first. ``constraints`` (this rank's rows, 3 n_own x c,
     orthonormal, orthogonal to the translations): eigenvectors of K whose
     span is left out too (rhs projected off it, every Lanczos vector kept
-    orthogonal to it), so out is K^(-1/2) on what remains. Full reorthogonalisation (twice, classical Gram-Schmidt)
-    against the Lanczos vectors and the translations; stops when two
+    orthogonal to it), so out is K^(-1/2) on what remains. Full
+    reorthogonalisation (twice, classical Gram-Schmidt) against the Lanczos
+    vectors and the translations; stops when two
     approximations five iterations apart differ by less than ``rtol`` of the
     result. Returns the number of iterations; ConvergenceError after
     ``max_it`` (default 3N).
@@ -204,7 +205,9 @@ def inverse_sqrt(K, rhs, out, rtol=1e-10, max_it=None, constraints=None):
     comm = K.getComm().tompi4py()
     n_total = K.getSize()[0] // 3
     max_it = max_it or K.getSize()[0]
-    dot = lambda x, y: comm.allreduce(float(x @ y))
+    def dot(x, y):
+        return comm.allreduce(float(x @ y))
+
     def deflate(x):
         mean_free(comm, x, n_total)
         if constraints is not None:

@@ -118,5 +118,5 @@ def dpdvv_kinetic_energy(eigenvalues, gammas, mass, dt, B):
     """K_l = m <v^2> / 2 that DPD-VV at time step dt converges to, for each mode."""
     lam = np.atleast_1d(np.asarray(eigenvalues, dtype=np.float64))
     gam = np.broadcast_to(np.asarray(gammas, dtype=np.float64), lam.shape)
-    return np.array([0.5 * mass * dpdvv_covariance(l, g, mass, dt, B)[1, 1]
-                     for l, g in zip(lam, gam)])
+    return np.array([0.5 * mass * dpdvv_covariance(eig, g, mass, dt, B)[1, 1]
+                     for eig, g in zip(lam, gam)])

@@ -1,7 +1,8 @@
 """The generated parts of the documentation, from the code: ``make docs``.
 
     .venv/bin/python scripts/gen_docs.py           # rewrite every generated file that is stale
-    .venv/bin/python scripts/gen_docs.py --check   # list the stale ones, exit 1 if any (a test runs it)
+    .venv/bin/python scripts/gen_docs.py --check   # list the stale ones, exit 1 if any
+                                                   # (a test runs it)
 
 What is generated, and from what:
 
@@ -96,7 +97,8 @@ def options_page():
                 "| key | default | meaning |", "|---|---|---|"])
     for p in params.SPEC:
         if p.toml and p.flag is None or p.toml and not p.stages:
-            default = p.shown if p.toml_default is None else f"`{params.toml_value(p.toml_default)}`"
+            default = (p.shown if p.toml_default is None
+                       else f"`{params.toml_value(p.toml_default)}`")
             out.append(f"| `{p.toml}` | {default} | {_cell(p.help)} |")
     return "\n".join(out) + "\n"
 

@@ -317,7 +317,8 @@ def report(args):
             lines.append(f"\nB* against the {ref} linearisation: " + ", ".join(stars))
     if alone:
         lines.append("\n### Nonlinear runs against the same runs at another dt\n")
-        lines.append("| N | seed | B | dt | " + " | ".join(OBS) + " | open (mean) | rms \\|r - R\\| |")
+        lines.append("| N | seed | B | dt | " + " | ".join(OBS)
+                     + " | open (mean) | rms \\|r - R\\| |")
         lines.append("|" + "---|" * (4 + len(OBS) + 2))
         for r in alone:
             same = [x for x in records if "unstressed" in x and x["N"] == r["N"]

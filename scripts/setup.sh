@@ -49,5 +49,11 @@ if ! .venv/bin/python -c "import meshio, ase.io; assert meshio.__version__ == '5
   echo "setup: installing $VIEWER_READERS"
   .venv/bin/pip install -q --no-deps $VIEWER_READERS
 fi
+# the linter make test runs first (pinned; --no-deps: a standalone binary in a wheel)
+RUFF="ruff==0.8.6"
+if [ "$(.venv/bin/ruff --version 2>/dev/null)" != "ruff 0.8.6" ]; then
+  echo "setup: installing $RUFF"
+  .venv/bin/pip install -q --no-deps $RUFF
+fi
 .venv/bin/python -c "from petsc4py import PETSc; from slepc4py import SLEPc; import mpi4py, granmpi, h5py; assert h5py.get_config().mpi, 'h5py without MPI'" \
   || { echo "setup: the environment does not import petsc4py/slepc4py/h5py-mpi" >&2; exit 1; }

@@ -17,7 +17,8 @@ COMM = MPI.COMM_WORLD
 
 def pytest_runtest_logreport(report):
     if report.failed and COMM.Get_size() > 1:
-        sys.stderr.write(f"\n[rank {COMM.Get_rank()}] FAILED {report.nodeid}\n{report.longreprtext}\n")
+        sys.stderr.write(f"\n[rank {COMM.Get_rank()}] FAILED {report.nodeid}\n"
+                         f"{report.longreprtext}\n")
         sys.stderr.flush()
         COMM.Abort(1)
 

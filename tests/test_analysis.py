@@ -35,7 +35,8 @@ def _result_file(path, n_initial, n, side, B=1e-4, seed=0, sv_shells=2, schema_v
     """
     rng = np.random.default_rng(seed)
     step = 2 * np.pi / side
-    q = np.concatenate([step * np.sqrt(np.arange(1, sv_shells + 1)), step * (np.arange(2, 4) + 0.5)])
+    q = np.concatenate([step * np.sqrt(np.arange(1, sv_shells + 1)),
+                        step * (np.arange(2, 4) + 0.5)])
     exact = np.arange(len(q)) < sv_shells
     lam = np.sort(rng.uniform(0.01, 4.0, 25))
     with h5py.File(path, "w") as f:

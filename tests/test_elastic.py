@@ -73,6 +73,7 @@ def test_sound_speeds_and_density(system):
     rho = p.n * p.attrs["mass"] / np.prod(p.box)
     assert m["density"] == pytest.approx(rho)
     assert m["c_T"] == pytest.approx(np.sqrt(m["shear_modulus"] / rho))
-    assert m["c_L"] == pytest.approx(np.sqrt((m["bulk_modulus"] + 4 * m["shear_modulus"] / 3) / rho))
+    assert m["c_L"] == pytest.approx(np.sqrt((m["bulk_modulus"] + 4 * m["shear_modulus"] / 3)
+                                             / rho))
     assert 0 < m["shear_modulus"] < m["shear_modulus_affine"]
     assert 0 < m["bulk_modulus"] < m["bulk_modulus_affine"]

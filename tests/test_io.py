@@ -49,7 +49,8 @@ def test_foreign_truncated_and_incomplete_files_are_refused(comm, shared_tmp, pa
             f.attrs["schema"], f.attrs["schema_version"] = "granmpi", 99
         with open(good, "rb") as src, open(os.path.join(shared_tmp, "cut.h5"), "wb") as dst:
             dst.write(src.read()[: os.path.getsize(good) // 2])
-        with h5py.File(good, "r") as src, h5py.File(os.path.join(shared_tmp, "nocontacts.h5"), "w") as f:
+        nocontacts = os.path.join(shared_tmp, "nocontacts.h5")
+        with h5py.File(good, "r") as src, h5py.File(nocontacts, "w") as f:
             for k, v in src.attrs.items():
                 f.attrs[k] = v
             src.copy("packing/positions", f, "packing/positions")

@@ -319,8 +319,8 @@ def test_an_estimate_is_logged_early_and_changes_nothing(comm, system, method):
     iteration times the expected count) before it finishes; the eigenpairs are bitwise
     those computed without one (for sinvert on several ranks, where MUMPS itself is not
     bitwise reproducible from one run to the next, and for lobpcg-amg and SLEPc's lobpcg
-    on 3 or more, where GAMG's set-up is not: two set-ups differ by about 1e-14 relative, as close as two
-    runs without one)."""
+    on 3 or more, where GAMG's set-up is not: two set-ups differ by about 1e-14 relative,
+    as close as two runs without one)."""
     import re
 
     from granmpi.log import get_logger

@@ -94,7 +94,8 @@ def test_block_average_levels_against_hand_made_blocks():
 
 
 def test_block_average_ar1_statistics():
-    """AR(1) x_t = rho x_{t-1} + sqrt(1 - rho^2) e_t: unit variance, tau = (1 + rho) / (2 (1 - rho))."""
+    """AR(1) x_t = rho x_{t-1} + sqrt(1 - rho^2) e_t: unit variance,
+    tau = (1 + rho) / (2 (1 - rho))."""
     rho = np.repeat([0.0, 0.5, 0.8, 0.9], 6).reshape(4, 6)  # 6 independent series each
     n = 2**17 + 12345
     rng = np.random.default_rng(11)
@@ -166,7 +167,8 @@ def test_mode_projection_against_dense_eigenvectors(comm, packing, dense_h):
     expected = 0.5 * MASS * (e[:, modes].T @ v) ** 2
     assert energies.shape == (len(modes),)
     assert np.allclose(energies, expected, rtol=1e-11, atol=1e-14)
-    assert np.array_equal(np.concatenate(comm.allgather(energies)), np.tile(energies, comm.Get_size()))
+    assert np.array_equal(np.concatenate(comm.allgather(energies)),
+                          np.tile(energies, comm.Get_size()))
     with pytest.raises(InputError):
         ModeKineticEnergyCalculator(comm, e[rows, modes].T, 0.0)
 
@@ -174,8 +176,10 @@ def test_mode_projection_against_dense_eigenvectors(comm, packing, dense_h):
 # ------------------------------------------------------------------ wave vectors
 
 def _half_lattice(nmax):
-    """Every integer vector of [-nmax, nmax]^3 in the half space n_x > 0 or (0, >0, .) or (0, 0, >0)."""
-    n = np.stack(np.meshgrid(*[np.arange(-m, m + 1) for m in nmax], indexing="ij"), -1).reshape(-1, 3)
+    """Every integer vector of [-nmax, nmax]^3 in the half space n_x > 0 or (0, >0, .)
+    or (0, 0, >0)."""
+    n = np.stack(np.meshgrid(*[np.arange(-m, m + 1) for m in nmax], indexing="ij"),
+                 -1).reshape(-1, 3)
     upper = (n[:, 0] > 0) | ((n[:, 0] == 0) & ((n[:, 1] > 0) | ((n[:, 1] == 0) & (n[:, 2] > 0))))
     return n[upper]
 
@@ -191,7 +195,8 @@ def _check_selection(waves, full, full_bin, n_exact, per_bin):
     for g, b in enumerate(bins, start=n_exact):
         pool, chosen = full[full_bin == b], waves.n[waves.group == g]
         assert {tuple(m) for m in chosen} <= {tuple(m) for m in pool}
-        if len(pool) > 4 * per_bin:  # a random subset, not the first ones: n_x spread like the bin's
+        # a random subset, not the first ones: n_x spread like the bin's
+        if len(pool) > 4 * per_bin:
             spread = pool[:, 0].std() / np.sqrt(per_bin)
             assert abs(chosen[:, 0].mean() - pool[:, 0].mean()) < 5 * spread
 
@@ -256,7 +261,8 @@ def test_velocity_structure_against_direct_sum(comm):
     rng = np.random.default_rng(7)
     box, n_total = np.array([10.0, 10.0, 11.0]), 700  # several blocks of particles
     x, v = rng.random((n_total, 3)) * box, rng.standard_normal((n_total, 3))
-    waves = WaveVectors(box, 2 * np.pi * 15 / 10.0, shells=4, per_bin=600)  # chunks of > 512 one n_x
+    # chunks of > 512 one n_x
+    waves = WaveVectors(box, 2 * np.pi * 15 / 10.0, shells=4, per_bin=600)
     assert np.bincount(waves.n[:, 0]).max() > 512
     sv = StructureFactorCalculator(comm, _split(comm, x), box, waves, n_total)
     q = 2 * np.pi * waves.n / box
@@ -284,7 +290,8 @@ def test_velocity_structure_flat_for_independent_velocities(comm):
     sigma = np.sqrt(3.0) * s**2 / np.sqrt(waves.counts * n_samples)
     assert np.all(np.abs(mean - 3 * s**2) < 5 * sigma)
     overall = np.average(mean, weights=waves.counts)
-    assert abs(overall - 3 * s**2) < 4 * np.sqrt(3.0) * s**2 / np.sqrt(waves.counts.sum() * n_samples)
+    assert (abs(overall - 3 * s**2)
+            < 4 * np.sqrt(3.0) * s**2 / np.sqrt(waves.counts.sum() * n_samples))
 
 
 # ------------------------------------------------------------------ alignment
@@ -319,7 +326,8 @@ def test_alignment_against_contact_loop(comm, packing, geometry):
         assert np.array_equal(gather_rows(comm, alignment.contact_counts), count)
         with destroying(_vec(alignment.laplacian, packing, v)) as vec:
             got = gather_rows(comm, alignment.sample(vec))
-        with destroying(_vec(alignment.laplacian, packing, np.tile([0.3, -1.0, 2.0], (N, 1)))) as vec:
+        with destroying(_vec(alignment.laplacian, packing,
+                             np.tile([0.3, -1.0, 2.0], (N, 1)))) as vec:
             uniform = gather_rows(comm, alignment.sample(vec))
     assert np.allclose(got, psi, rtol=0, atol=1e-13)
     assert np.all(got[[0, 5, 17]] == 0.0)
@@ -336,7 +344,8 @@ def _true_stretch(geometry, u):
 
 
 @pytest.mark.invariance
-def test_contact_strain_potential_and_first_order_stretch(comm, packing, hessian, dense_h, geometry):
+def test_contact_strain_potential_and_first_order_stretch(comm, packing, hessian, dense_h,
+                                                          geometry):
     rng = np.random.default_rng(10)
     u = 1e-3 * rng.standard_normal(3 * N)
     tiny = 1e-7 * rng.standard_normal(3 * N)

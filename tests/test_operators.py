@@ -206,7 +206,8 @@ def test_tangential_damping_matches_reference_and_does_not_commute(packing, hess
     scale = np.abs(gt).max() * np.abs(dense_h).max()
     assert np.abs(gt @ dense_h - dense_h @ gt).max() > 1e-3 * scale
     gn = ETA_N / ref["k"] * dense_h
-    assert np.abs(gn @ dense_h - dense_h @ gn).max() < 1e-13 * np.abs(gn).max() * np.abs(dense_h).max()
+    assert (np.abs(gn @ dense_h - dense_h @ gn).max()
+            < 1e-13 * np.abs(gn).max() * np.abs(dense_h).max())
 
 
 @pytest.mark.parametrize("model", DAMPING_MODELS)
@@ -318,7 +319,8 @@ def test_contact_hessian_matches_dense_reference(packing, ref, stressed):
     xs, ws = rng.normal(size=(2, 3, dense.shape[0]))
     with destroying(contact_hessian(packing, stressed)) as mat:
         assert mat.getSize() == (3 * packing.n, 3 * packing.n)
-        assert mat.getOwnershipRange() == (3 * packing.offset, 3 * (packing.offset + len(packing.positions)))
+        assert mat.getOwnershipRange() == (3 * packing.offset,
+                                           3 * (packing.offset + len(packing.positions)))
         assert mat.getAttr("granmpi_stressed") is stressed
         assert _annihilates(mat)
         for x, w in zip(xs, ws):

@@ -10,7 +10,6 @@ block-inverse identity and CG. Assertions are on gathered values.
 
 import numpy as np
 import pytest
-import scipy.linalg
 from mpi4py import MPI
 
 from granmpi.errors import InputError

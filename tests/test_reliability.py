@@ -71,9 +71,9 @@ def test_strong_damping_limit_accounts_for_damping(packing, eta_n):
             limit = stability_limit(H, damping, 1.0)
             undamped = 2.0 / np.sqrt(lam.max())
             assert limit < undamped  # the damping lowers the limit here
-            radius = max(_spectral_radius(l, eta_n * l, 0.9 * limit) for l in lam)
+            radius = max(_spectral_radius(eig, eta_n * eig, 0.9 * limit) for eig in lam)
             assert radius <= 1.0 + 1e-12
-            assert max(_spectral_radius(l, eta_n * l, 1.1 * limit) for l in lam) > 1.0
+            assert max(_spectral_radius(eig, eta_n * eig, 1.1 * limit) for eig in lam) > 1.0
             with Integrator(H, damping, 1.0, 0.9 * limit, 1e-4, 1, packing.offset,
                             len(packing.positions), limit=limit) as integ:
                 integ.run(2000)

@@ -19,10 +19,9 @@ from granmpi.cli import main
 from granmpi.contacts import brute_force
 from granmpi.dynamics import Integrator
 from granmpi.errors import InputError
-from granmpi.io import write_modes, write_packing
+from granmpi.io import write_packing
 from granmpi.log import get_logger
 from granmpi.dynamics import MDConfig, run_md
-from granmpi.modes import lowest_modes
 from granmpi.noise import normal_forces
 from granmpi.observables import ModeKineticEnergyCalculator
 from granmpi.operators import (assemble_hessian, contact_hessian, damping_operator, destroying,

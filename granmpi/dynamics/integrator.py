@@ -31,11 +31,12 @@ same on every rank and on every run with the same rank count (so a resumed
 run continues bitwise), different between rank counts only by rounding,
 about 1e-16 of the random force. (An exactly rounded fixed-point sum would
 make it rank-independent too, at a cost, a fraction of a product with H per
-step, more than the rounding it removes is worth.) ``remove_mean_force=True`` does the same in 'stokes'
-and 'mixed'; ``remove_mean_force=False`` keeps the raw noise: in an undamped
-model the total momentum then performs a random walk (the centre-of-mass
-kinetic energy grows linearly in time, the position as t^(3/2)), which is the
-model taken literally; it is there to show that the removal matters.
+step, more than the rounding it removes is worth.) ``remove_mean_force=True``
+does the same in 'stokes' and 'mixed'; ``remove_mean_force=False`` keeps the
+raw noise: in an undamped model the total momentum then performs a random walk
+(the centre-of-mass kinetic energy grows linearly in time, the position as
+t^(3/2)), which is the model taken literally; it is there to show that the
+removal matters.
 
 Least work per step. The Vec of the random force holds -F^R, and the only
 force kept is ``d = H u + Gamma v - F^R`` (in 'stokes' and 'mixed' without its

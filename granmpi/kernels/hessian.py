@@ -20,7 +20,8 @@ def _contact_rows_numpy(indptr, partner, nrm, k, b, x_own, x_ghost, add, has_add
         return
     n_own = x_own.shape[0]
     lens = indptr[rows + 1] - indptr[rows]
-    ent = np.repeat(indptr[rows] - np.cumsum(np.r_[0, lens[:-1]]), lens) + np.arange(int(lens.sum()))
+    ent = (np.repeat(indptr[rows] - np.cumsum(np.r_[0, lens[:-1]]), lens)
+           + np.arange(int(lens.sum())))
     row_of = np.repeat(np.arange(len(rows)), lens)
     q = partner[ent].astype(np.int64)
     ghost = q >= n_own

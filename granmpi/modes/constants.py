@@ -6,16 +6,17 @@ benchmark record under docs/benchmarks/ that backs it. Tests change some of
 them with ``monkeypatch`` in the module that uses them.
 """
 
-# the methods, by the solver they run
-BLOCK_METHODS = ("sinvert-block", "lobpcg-amg")  # granmpi's block LOBPCG (lobpcg.py)
-SINVERT_METHODS = ("sinvert", "sinvert-checked", "sinvert-cg")  # (block) Krylov-Schur on (H - sigma I)^-1
-KRYLOV_METHODS = ("sinvert-checked", "chebyshev")  # granmpi's block Krylov-Schur (krylov.py)
-
 # what 'auto' takes (default_method), by 3N = dofs: dense up to DENSE_AUTO, chebyshev for
 # nev <= 3N / CHEBYSHEV_AUTO_DOFS (with the positions), sinvert-checked up to BLOCK_AUTO (the
 # stressed K: for every nev), sinvert up to SINVERT_AUTO, sinvert-cg beyond. One source: the
 # parameter spec, whose --method help states them.
-from ..params import BLOCK_AUTO, CHEBYSHEV_AUTO_DOFS, DENSE_AUTO, SINVERT_AUTO  # noqa: F401
+from ..params import BLOCK_AUTO, CHEBYSHEV_AUTO_DOFS, DENSE_AUTO, SINVERT_AUTO  # noqa: F401 (re-exported)
+
+# the methods, by the solver they run
+BLOCK_METHODS = ("sinvert-block", "lobpcg-amg")  # granmpi's block LOBPCG (lobpcg.py)
+# (block) Krylov-Schur on (H - sigma I)^-1
+SINVERT_METHODS = ("sinvert", "sinvert-checked", "sinvert-cg")
+KRYLOV_METHODS = ("sinvert-checked", "chebyshev")  # granmpi's block Krylov-Schur (krylov.py)
 
 # the options prefix of every PETSc and SLEPc object made here
 PREFIX = "granmpi_"

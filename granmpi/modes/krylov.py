@@ -110,7 +110,8 @@ class ShiftInvert:
     def test(self, comm, ritz, q, coupling, theta):
         """(lambda, ||H y - lambda y||, columns multiplied by H) of the wanted pairs."""
         hq = self.apply_h(q) - self.sigma * q
-        return self.eigenvalues(theta), column_norms(comm, hq @ coupling) / np.abs(theta), q.shape[1]
+        return (self.eigenvalues(theta), column_norms(comm, hq @ coupling) / np.abs(theta),
+                q.shape[1])
 
 
 class Negated:

@@ -102,7 +102,8 @@ def _sampled_bins(nmax, step, q2_max, q2_last, per_bin, n_exact):
     rng = np.random.default_rng(0)
     width = int(total.max(initial=0)) + 1  # the code of the i-th vector of bin b: b * width + i
     chosen = np.concatenate([np.zeros(0, np.int64)] + [
-        b * width + (np.arange(t) if t <= per_bin else np.sort(rng.choice(t, per_bin, replace=False)))
+        b * width + (np.arange(t) if t <= per_bin
+                     else np.sort(rng.choice(t, per_bin, replace=False)))
         for b, t in enumerate(total)])
     seen = np.zeros(n_bins, dtype=np.int64)
     parts = []
@@ -147,18 +148,20 @@ class WaveVectors:
         shells = check_integer("shells", shells, 0)
         per_bin = check_integer("per_bin", per_bin, 1)
         if q_max * (1 + _Q_TOL) < step.min():
-            raise InputError(f"q_max = {q_max!r} is below the smallest |q| = 2 pi / {self.box.max():.6g}"
-                             f" = {step.min():.6g} of this box")
+            raise InputError(f"q_max = {q_max!r} is below the smallest |q| = 2 pi / "
+                             f"{self.box.max():.6g} = {step.min():.6g} of this box")
         q2_max = (q_max * (1 + _Q_TOL)) ** 2
         nmax = np.floor(q_max * (1 + _Q_TOL) / step).astype(np.int64)
         if (nmax[0] + 1) * (2 * nmax[1] + 1) * (2 * nmax[2] + 1) > MAX_ENUMERATED:
-            raise InputError(f"q_max = {q_max:g} needs more than {MAX_ENUMERATED} grid points in this box")
+            raise InputError(f"q_max = {q_max:g} needs more than {MAX_ENUMERATED} grid points "
+                             "in this box")
 
         n, q2, shell = _exact_shells(step, shells, q2_max)
         n_shells = int(shell.max(initial=-1)) + 1
         nb, qb, b, total = _sampled_bins(nmax, step, q2_max, q2.max(initial=0.0), per_bin, len(n))
         n, q2 = np.concatenate([n, nb]), np.concatenate([q2, qb])
-        _, group = np.unique(np.concatenate([shell, n_shells + b]), return_inverse=True)  # no empty bins
+        # no empty bins
+        _, group = np.unique(np.concatenate([shell, n_shells + b]), return_inverse=True)
         order = np.lexsort((n[:, 2], n[:, 1], n[:, 0], group))
         self.n, self.group = n[order], group[order].astype(np.int64)
         self.counts = np.bincount(self.group).astype(np.int64)
@@ -207,7 +210,8 @@ class StructureFactorCalculator:
     def sample(self, v):
         """(G,) values, the same on every rank; v this rank's (n_own, 3) or 3 n_own velocities."""
         v = local_entries(v).reshape(self.n_own, 3)
-        sums, block, buf = np.zeros((len(self._group), 3), dtype=np.complex128), self._block, self._buf
+        sums, block, buf = (np.zeros((len(self._group), 3), dtype=np.complex128), self._block,
+                            self._buf)
         for p, (tx, ty, tz) in zip(range(0, self.n_own, _BLOCK), self._tables):
             vb = v[p:p + _BLOCK]
             width = len(vb)
