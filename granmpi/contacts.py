@@ -12,7 +12,7 @@ indices of both. The work per step:
   the build positions instead, ``d = d_built + (u_a - u_b)``: the same work, but
   ``u`` resolves moves far below the spacing of doubles at the box's scale
   (FIRE's end game, :class:`~granmpi.minimize.LocalForces`);
-- ``Dt`` (own particles x pairs), the own rows of the signed incidence matrix
+- ``incidence_rows`` (own particles x pairs), the own rows of the signed incidence matrix
   transposed, sums the pair forces onto particles.
 
 Each particle's force is summed over its pairs in the order of its partners'
@@ -38,7 +38,7 @@ class PairList:
         self.n_own, self.n_local = n_own, len(x)
         self.box = box
         self._shift_t = kernels.image_shifts(x, self.a, self.b, box)
-        self._Dt = None
+        self._incidence_rows = None
         self._scratch = None  # the three-pass force form's, made on first use (() for none)
         self.gid_a, self.gid_b = gid[self.a], gid[self.b]
         self.anchored = False
@@ -59,14 +59,14 @@ class PairList:
         self.anchored = True
 
     @property
-    def Dt(self):
+    def incidence_rows(self):
         """The own rows of D^T (scipy CSR), built on first use: the compiled force pass
         does not need it (2.5 % of a FIRE run at N = 16000 to 64000), its numpy twin does."""
-        if self._Dt is None:
+        if self._incidence_rows is None:
             indptr, cols, vals = kernels.incidence_csr(self.a, self.b, self.n_own)
-            self._Dt = sp.csr_matrix((vals, cols, indptr), shape=(self.n_own, len(self.a)),
-                                     copy=False)
-        return self._Dt
+            self._incidence_rows = sp.csr_matrix((vals, cols, indptr),
+                                                 shape=(self.n_own, len(self.a)), copy=False)
+        return self._incidence_rows
 
     def __len__(self):
         return len(self.a)
@@ -80,8 +80,8 @@ class PairList:
         """Forces (n_own, 3) on the owned particles."""
         if self._scratch is None:
             self._scratch = kernels.pair_scratch(len(self.a)) or ()
-        return kernels.pair_forces(x, self.a, self.b, self._shift_t,
-                                   None if kernels.numba_enabled() else self.Dt, sigma, k,
+        rows = None if kernels.numba_enabled() else self.incidence_rows
+        return kernels.pair_forces(x, self.a, self.b, self._shift_t, rows, sigma, k,
                                    self.n_own, self._scratch or None)
 
     def contacts(self, x, sigma=1.0):

@@ -194,7 +194,7 @@ def _non_rattlers(comm, gid, x, box, diameter, min_contacts):
     """Mask of own particles left after iterative rattler removal."""
     halo, pairs, xl = _contact_pairs(comm, gid, x, box, diameter)
     in_contact, _, _ = pairs.contacts(xl, diameter)
-    incidence = abs(pairs.Dt)
+    incidence = abs(pairs.incidence_rows)
     alive = np.ones(len(x), dtype=np.float64)
     while True:
         alive_local = np.concatenate([alive, halo.exchange(alive)])

@@ -235,12 +235,14 @@ def test_pair_list_forces_equal_numpy_bitwise_and_brute_force(n_own):
     sigma, k = 1.1, 2.5
     pl = PairList(x, gid, n_own, box, sigma + 0.3)
     f_jit = pl.forces(x, sigma, k)
-    csr_jit = (pl.Dt.indptr.copy(), pl.Dt.indices.copy(), pl.Dt.data.copy())
+    rows = pl.incidence_rows
+    csr_jit = (rows.indptr.copy(), rows.indices.copy(), rows.data.copy())
     shift_jit = pl._shift_t.copy()
     with numpy_twins():  # the twin's forces through its D^T
         ref = PairList(x, gid, n_own, box, sigma + 0.3)
         assert np.array_equal(shift_jit, ref._shift_t)
-        for got, want in zip(csr_jit, (ref.Dt.indptr, ref.Dt.indices, ref.Dt.data)):
+        want_rows = ref.incidence_rows
+        for got, want in zip(csr_jit, (want_rows.indptr, want_rows.indices, want_rows.data)):
             assert np.array_equal(got, want)
         assert np.array_equal(f_jit, ref.forces(x, sigma, k))
     if n_own == len(x):  # no ghosts: all forces are there, check the physics

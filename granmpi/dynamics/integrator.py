@@ -270,7 +270,8 @@ class Integrator(Destroyable):
     stay the caller's; :meth:`destroy` (or ``with``) frees the Vecs made here.
     """
 
-    OWNED = ("u", "v", "_nfr", "_d", "_w", "_q")  # the Vecs made here
+    # the Vecs made here: -F^R, -(F^C + F^D + F^R), a work vector, H u - F^R (matrix path)
+    OWNED = ("u", "v", "_neg_random", "_neg_force", "_work", "_neg_elastic_random")
 
     def __init__(self, H, damping, mass, dt, B, seed, gid_offset, n_own,
                  remove_mean_force=None, *, limit=None):
@@ -312,8 +313,8 @@ class Integrator(Destroyable):
         # the kick v = keep v - h d: eta_s v is not in d, except on the matrix path
         self._keep = 1.0 if self._path == "matrix" else 1.0 - self._h * damping.scale
         self.u, self.v = H.createVecs()
-        self._nfr, self._d, self._w = (self.u.duplicate() for _ in range(3))
-        self._q = self.u.duplicate() if self._path == "matrix" else None
+        self._neg_random, self._neg_force, self._work = (self.u.duplicate() for _ in range(3))
+        self._neg_elastic_random = self.u.duplicate() if self._path == "matrix" else None
         self.u.set(0.0)
         self.v.set(0.0)
         self.step_count = 0
@@ -323,35 +324,35 @@ class Integrator(Destroyable):
     # -- the steps
 
     def _draw(self, step):
-        """-F^R of random step index ``step`` into self._nfr."""
+        """-F^R of random step index ``step`` into self._neg_random."""
         z = normal_forces(self.seed, step, self._gid)
         if self.remove_mean_force:
             mean = row_means(self.comm, z, self.n_total)
             for a in range(3):  # per column: broadcasting a (3,) row over (n, 3) is slower
                 z[:, a] -= mean[a]
-        with self._nfr as out:  # written in place; the context marks the Vec changed
+        with self._neg_random as out:  # written in place; the context marks the Vec changed
             np.multiply(z.reshape(-1), -self._amplitude, out=out)
 
     def _forces(self, new_u):
         """d = H u + Gamma v - F^R, less eta_s v off the matrix path (``new_u``: u changed)."""
-        u, v, d, w = self.u, self.v, self._d, self._w
+        u, v, d, w = self.u, self.v, self._neg_force, self._work
         if self._path == "fused":
             w.waxpy(self.damping.hessian_factor, v, u)  # w = u + (eta_n/k) v
-            self.H.multAdd(w, self._nfr, d)
+            self.H.multAdd(w, self._neg_random, d)
         elif self._path == "scalar":
             if new_u:
-                self.H.multAdd(u, self._nfr, d)
+                self.H.multAdd(u, self._neg_random, d)
         else:
             if new_u:
-                self.H.multAdd(u, self._nfr, self._q)
+                self.H.multAdd(u, self._neg_random, self._neg_elastic_random)
             self.damping.mult(self.H, v, w)
-            d.waxpy(1.0, w, self._q)
+            d.waxpy(1.0, w, self._neg_elastic_random)
 
     def _kick(self):
         if self._keep == 1.0:
-            self.v.axpy(-self._h, self._d)  # v += h (F^R - H u - Gamma v)
+            self.v.axpy(-self._h, self._neg_force)  # v += h (F^R - H u - Gamma v)
         else:
-            self.v.axpby(-self._h, self._keep, self._d)
+            self.v.axpby(-self._h, self._keep, self._neg_force)
 
     def step(self):
         """One DPD-VV step (collective)."""
@@ -383,8 +384,8 @@ class Integrator(Destroyable):
 
     def _damping_force(self):
         """F^D = -Gamma v as a new array (this rank's rows)."""
-        self.damping.mult(self.H, self.v, self._w)
-        return -self._w.getArray()
+        self.damping.mult(self.H, self.v, self._work)
+        return -self._work.getArray()
 
     def state(self):
         """This rank's rows: dict(u, v, f_d, f_r, step), numpy copies (collective).
@@ -398,7 +399,7 @@ class Integrator(Destroyable):
 
     def random_force(self):
         """A copy of this rank's current random force F^R (for checkpoints)."""
-        return -self._nfr.getArray()  # a new array
+        return -self._neg_random.getArray()  # a new array
 
     def restore(self, state):
         """Continue from ``state`` (a mapping like :meth:`state` returns; collective).
@@ -438,7 +439,7 @@ class Integrator(Destroyable):
         self.v.setArray(arrays["v"])
         self.step_count = step
         if "f_r" in arrays:
-            self._nfr.setArray(-arrays["f_r"])
+            self._neg_random.setArray(-arrays["f_r"])
         else:
             self._draw(step)
         self._forces(new_u=True)

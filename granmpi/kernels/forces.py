@@ -39,7 +39,7 @@ def separations(x, a, b, shift_t):
     return d, np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
 
 
-def _pair_forces_csr(x, a, b, shift_t, Dt, sigma, k):
+def _pair_forces_csr(x, a, b, shift_t, incidence_rows, sigma, k):
     """The numpy pass, the own rows of D^T (scipy CSR) given."""
     d, r = separations(x, a, b, shift_t)
     s = sigma - r
@@ -47,17 +47,17 @@ def _pair_forces_csr(x, a, b, shift_t, Dt, sigma, k):
     np.divide(s, r, out=s, where=r > 0)
     if k != 1.0:
         s *= k
-    f = np.empty((Dt.shape[0], 3))
+    f = np.empty((incidence_rows.shape[0], 3))
     for c in range(3):
         d[c] *= s
-        f[:, c] = Dt @ d[c]
+        f[:, c] = incidence_rows @ d[c]
     return f
 
 
 def _pair_forces_numpy(x, a, b, shift_t, n_own, sigma, k):
     indptr, cols, vals = incidence_csr(a, b, n_own)
-    Dt = sp.csr_matrix((vals, cols, indptr), shape=(n_own, len(a)), copy=False)
-    return _pair_forces_csr(x, a, b, shift_t, Dt, sigma, k)
+    incidence_rows = sp.csr_matrix((vals, cols, indptr), shape=(n_own, len(a)), copy=False)
+    return _pair_forces_csr(x, a, b, shift_t, incidence_rows, sigma, k)
 
 
 @compiled
@@ -127,18 +127,18 @@ def _pair_scatter(a, b, d, s, n_own):
     return f
 
 
-def pair_forces(x, a, b, shift_t, Dt, sigma, k, n_own=None, scratch=None):
+def pair_forces(x, a, b, shift_t, incidence_rows, sigma, k, n_own=None, scratch=None):
     """Harmonic forces (n_own, 3) from local positions and a pair list.
 
-    ``shift_t`` (3, P) is each pair's periodic image shift, ``Dt`` the scipy
+    ``shift_t`` (3, P) is each pair's periodic image shift, ``incidence_rows`` the scipy
     CSR own rows of D^T from :func:`incidence_csr` (only the numpy twin uses
     it, and builds it when it is None; ``n_own`` must then be given).
     ``scratch``: arrays (3, P) and (P,) from :func:`pair_scratch`, for the
     three-pass form (the same forces bit for bit).
     """
-    n_own = Dt.shape[0] if n_own is None else int(n_own)
-    if not numba_enabled() and Dt is not None:
-        return _pair_forces_csr(x, a, b, shift_t, Dt, sigma, k)
+    n_own = incidence_rows.shape[0] if n_own is None else int(n_own)
+    if not numba_enabled() and incidence_rows is not None:
+        return _pair_forces_csr(x, a, b, shift_t, incidence_rows, sigma, k)
     x = np.ascontiguousarray(x)
     if scratch is not None and numba_enabled():
         d, r2 = scratch
