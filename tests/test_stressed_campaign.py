@@ -254,7 +254,9 @@ def test_stressed_jobs_mirror_the_mini_jobs():
         job = load_job(os.path.join(ROOT, "jobs", "stressed", f"N{n}.toml"))
         assert job["packing"] == mini["packing"] and job["job"]["seed"] == mini["job"]["seed"]
         assert job["modes"]["hessian_model"] == job["exact"]["hessian_model"] == "stressed"
-        assert job["modes"]["nev"] == mini["modes"]["nev"]
+        # the mini job stores every mode at N = 1000; the stressed one the 200 lowest (the
+        # reduced method's n would otherwise be the whole spectrum)
+        assert job["modes"]["nev"] == (200 if n == 1000 else mini["modes"]["nev"])
         assert job["exact"]["samples"] == mini["exact"]["samples"]
         assert job["exact"]["reduced_tol"] == 0.3 and job["exact"]["expected_sv"] == "lowest"
         assert set(job["exact"]["models"]) == {"stokes", "normal"}

@@ -3,7 +3,7 @@
 # seeds, so the same packings bit for bit) in the stressed limit, the exact steady state
 # of m u'' + Gamma u' + K u = F^R with K the full Hessian (prestress kept), the small-B
 # limit of eq. 1: 7 sizes from N = 1000 to 64000 (8 packings up to N = 16000, 3 at
-# 32000, 2 at 64000), each with K's lowest modes (every mode at N = 1000), moduli, and
+# 32000, 2 at 64000), each with K's lowest modes (200 at N = 1000), moduli, and
 # exact samples of the Stokes and normal models (the normal model by the dense Lyapunov
 # solve up to N = 500, the reduced Lyapunov method above it, reduced_tol = 0.3); then
 # the summary, the figures and the report, overlaid on the paper's model where its
