@@ -89,11 +89,15 @@ def collapse_table(summary):
         fit = finite_q_fit(t)
         if fit is not None:
             a, da, chi2, dof = fit
+            # a chi^2 far above its degrees of freedom: the form does not describe the data
+            verdict = ("the departure from the low-q law at the lowest shell is the leading "
+                       "finite-q correction, and vanishes as q_1 = 2 pi / L -> 0."
+                       if chi2 <= 3 * max(dof, 1) else
+                       "the form does not describe the departure (chi^2 far above its degrees "
+                       "of freedom): it is not a finite-q correction to this law.")
             lines += [f"Weighted least-squares fit of the exact ratio to 1 + a q_1^2 over the "
                       f"{dof + 1} sizes: a = {a:.4f} ± {da:.4f} sigma^2 (chi^2 = {chi2:.1f} for "
-                      f"{dof} degrees of freedom): the departure from the low-q law at the "
-                      "lowest shell is the leading finite-q correction, and vanishes as "
-                      "q_1 = 2 pi / L -> 0.", ""]
+                      f"{dof} degrees of freedom): " + verdict, ""]
     return lines
 
 
