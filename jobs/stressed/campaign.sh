@@ -12,8 +12,8 @@
 # Launch:   make stressed-campaign     (or: bash jobs/stressed/campaign.sh [OUT])
 #           Run make mini-campaign first (into out/mini) to overlay the paper's model
 #           on the same packings; OVERLAY=PATH names another summary, OVERLAY= none.
-# Cost:     N = 1000 to 16000 (SIZES="16000:4 8000:8 4000:8 2000:8 1000:8", 36 packings):
-#           69 CPU minutes on a shared 2-core machine (docs/campaign-stressed.md); the
+# Cost:     N = 1000 to 16000 (SIZES="16000:8 8000:8 4000:8 2000:8 1000:8", 40 packings):
+#           96 CPU minutes on a 2-core machine (docs/campaign-stressed.md); the
 #           stressed Stokes sampler is most of it at 16000 and is too dear at 32000 and
 #           64000 for one machine (46 s a sample at 32000).
 # Resume:   run it again: finished jobs are skipped, unfinished ones resume
