@@ -13,6 +13,12 @@
     .venv/bin/python benchmarks/bench_stressed.py path p64000.h5 --ranks 2 --nev 50 \\
         --samples 100 --out docs/benchmarks/stressed-path-64000.json
 
+    # one exact Stokes sample of K (u and v): K^(-1/2) by Lanczos against the same with
+    # the lowest modes of K given (exact on their span, a Chebyshev series beyond), and
+    # the unstressed Stokes sampler (CG with H), interleaved rounds in one process
+    .venv/bin/python benchmarks/bench_stressed.py stokes p16000.h5 --modes 30 --rounds 3 \
+        --out docs/benchmarks/stressed-stokes.jsonl
+
 Inputs: ``granmpi pack -n 16000 --seed 1 -o p16000.h5`` (and 64000). Every record
 is one JSON line appended to ``--out``: the git revision, the load average
 before and after, the times. ``--smoke``: 8 modes, one round, a short relaxation
@@ -93,6 +99,64 @@ def sample_cost(args):
         harness.append_record(args.out, record)
 
 
+def stokes_cost(args):
+    import numpy as np
+    from mpi4py import MPI
+
+    from granmpi.io import read_packing
+    from granmpi.modes import lowest_modes
+    from granmpi.operators import assemble_hessian, damping_operator, destroying
+    from granmpi.sampling import ExactSampler
+
+    comm = MPI.COMM_WORLD
+    if args.smoke:
+        args.modes, args.rounds = 4, 1
+    load_before = _load()
+    p = read_packing(comm, args.packing)
+    H, K = assemble_hessian(p), assemble_hessian(p, stressed=True)
+    t = time.perf_counter()
+    modes = lowest_modes(comm, K, args.modes, positions=p.positions, box=p.box)
+    t_modes = time.perf_counter() - t
+    with destroying(H, K), damping_operator("stokes", H, p) as d_h, \
+            damping_operator("stokes", K, p) as d_k:
+        samplers = dict(
+            unstressed=ExactSampler(p, H, d_h, 1e-4, 1),
+            stressed_lanczos=ExactSampler(p, K, d_k, 1e-4, 1),
+            stressed_series=ExactSampler(p, K, d_k, 1e-4, 1,
+                                         modes=(modes.eigenvalues, modes.vectors)))
+
+        def sampling(s):
+            index = [0]
+
+            def one():
+                s.sample(index[0])
+                index[0] += 1
+            return one
+
+        times = harness.interleaved({name: sampling(s) for name, s in samplers.items()},
+                                    args.rounds, comm=comm)
+        # the two routes to K^(-1/2) give the same u (same random numbers)
+        a, b = samplers["stressed_lanczos"].u, samplers["stressed_series"].u
+        ua, ub = a.getArray(readonly=True), b.getArray(readonly=True)
+        num = comm.allreduce(float(((ua - ub) ** 2).sum()))
+        den = comm.allreduce(float((ua ** 2).sum()))
+        diff = (num / den) ** 0.5
+        its = {k: float(np.mean(s.iterations)) for k, s in samplers.items() if s.iterations}
+        for s in samplers.values():
+            s.destroy()
+    record = dict(kind="stokes", revision=harness.revision(), n=p.n, ranks=comm.Get_size(),
+                  modes=args.modes, modes_method=modes.method, modes_seconds=t_modes,
+                  kappa_n=float(modes.eigenvalues[-1]), rounds=args.rounds,
+                  seconds={k: float(np.median(v)) for k, v in times.items()},
+                  iterations=its, u_relative_difference=diff,
+                  load_before=load_before, load_after=_load())
+    record["speedup"] = (record["seconds"]["stressed_lanczos"]
+                         / record["seconds"]["stressed_series"])
+    if comm.Get_rank() == 0:
+        print(json.dumps(record, indent=1))
+        harness.append_record(args.out, record)
+
+
 def _timed(cmd):
     print("[bench]", " ".join(cmd), flush=True)
     proc = harness.run(cmd)
@@ -143,6 +207,9 @@ def main():
     a.add_argument("packing")
     a.add_argument("--modes", type=int, default=128)
     a.add_argument("--relax", type=float, default=30.0, help="the relaxed sampler's time")
+    c = harness.add_common(sub.add_parser("stokes"), out="", rounds=3)
+    c.add_argument("packing")
+    c.add_argument("--modes", type=int, default=30)
     b = harness.add_common(sub.add_parser("path"), out="")
     b.add_argument("packing")
     b.add_argument("--ranks", type=int, default=2)
@@ -151,7 +218,7 @@ def main():
     b.add_argument("--reduced-tol", type=float, default=0.01)
     b.add_argument("--reduced-relax", type=float, default=30.0)
     args = ap.parse_args()
-    (sample_cost if args.what == "sample" else path_cost)(args)
+    dict(sample=sample_cost, stokes=stokes_cost, path=path_cost)[args.what](args)
 
 
 if __name__ == "__main__":

@@ -255,7 +255,7 @@ class ExactRun(Run):
         self.resume = resume
         self.eigenvalues, self.vectors = read_modes_for(comm, path, self.packing,
                                                         config.observe)
-        stored = read_modes_hessian(comm, path)
+        stored = self.stored_hessian = read_modes_hessian(comm, path)
         if "modes" in config.observe and stored != config.hessian_model:
             raise InputError(
                 f"{path} stores modes of the {stored} Hessian, and K_l of a "
@@ -293,8 +293,15 @@ class ExactRun(Run):
         self.obs = Observers(self.comm, p, self.vectors, c.observe, c.q_max, c.sv_shells,
                              c.sv_per_bin, (1, 1, 1), potential=self.H if stressed else None,
                              extra=self.extra_observables)
+        need_u = bool({"energy", "contacts"} & set(c.observe))
         if self.method == "commuting":
-            self.sampler = ExactSampler(p, self.H, self.damping, c.B, c.seed, c.rtol)
+            modes = None
+            if stressed and need_u and self.vectors is not None \
+                    and self.stored_hessian == "stressed":
+                ReducedSampler.check_modes(p, self.eigenvalues)
+                modes = (self.eigenvalues, self.vectors)  # K^(-1/2) exact on their span
+            self.sampler = ExactSampler(p, self.H, self.damping, c.B, c.seed, c.rtol,
+                                        need_u=need_u, modes=modes)
         elif self.method == "dense":
             self.sampler = _DenseSampler(self.comm, p, self.H, self.damping, c.B, c.seed)
         else:

@@ -25,7 +25,8 @@ complement's displacements are ``sqrt(m) K_Q^(-1/2)`` of an independent such
 draw, computed only when an observable reads u (``energy``, ``contacts``):
 a Chebyshev series of x^(-1/2) on [kappa_n, ||K||_inf], which holds the
 complement's spectrum (products with K only, the iterate projected off V and
-the translations every ``DEFLATE_EVERY`` products, where the series grows).
+the translations every ``granmpi.sampling.DEFLATE_EVERY`` products, where the series
+grows).
 
 What it leaves out: the damping couplings ``V^T Gamma Q`` between the two
 parts and the non-commutation of K and Gamma inside the complement. Both
@@ -48,7 +49,6 @@ index), so samples do not depend on the rank count.
 import math
 
 import numpy as np
-from petsc4py import PETSc
 
 from .dynamics import Integrator
 from .errors import ConvergenceError, InputError
@@ -56,16 +56,15 @@ from .modes import not_at_minimum
 from .noise import normal_forces
 from .operators import Destroyable, cg_solver, damping_factor
 from .params import default
-from .sampling import mean_free
+from .sampling import InverseSqrtSeries, chebyshev_inverse_sqrt, mean_free
 
-__all__ = ["ReducedSampler", "reduced_lyapunov", "PREFIX"]
+__all__ = ["ReducedSampler", "reduced_lyapunov", "PREFIX", "chebyshev_inverse_sqrt"]
 
 PREFIX = "granmpi_reduced_"
 # a requested vector with less than this fraction of its norm outside V has no
 # complement term (it would be the difference of two nearly equal numbers)
 IN_V = 1e-6
 SIGN_SEED = 0x5EED  # the key of the vector that fixes the modes' signs
-DEFLATE_EVERY = 8   # Chebyshev products between projections off V and the translations
 SERIES_TOL = 1e-8   # largest relative error of the series for x^(-1/2) on its interval
 RELAX_DT = 0.1      # DPD-VV step of the optional relaxation (omega_max dt about 0.27)
 
@@ -112,7 +111,7 @@ class ReducedSampler(Destroyable):
     forms of v on n and n / 2 modes. Memory: two 3N x n blocks (V and G).
     """
 
-    OWNED = ("_integ", "_ksp", "_gamma_copy", "C", "u", "v", "_x", "_y", "_z", "_z_k")
+    OWNED = ("_inv_sqrt", "_integ", "_ksp", "_gamma_copy", "C", "u", "v", "_x", "_y", "_z")
 
     def __init__(self, packing, K, damping, kappa, vectors, B, seed, eta_n, eta_t=0.0,
                  rtol=default("rtol"), need_u=True, relax_time=0.0, relax_dt=RELAX_DT):
@@ -124,7 +123,7 @@ class ReducedSampler(Destroyable):
         if len(kappa) < 2:
             raise InputError(f"the reduced Lyapunov sampler needs at least 2 modes of K, got "
                              f"{len(kappa)}")
-        self._check_modes(packing, kappa)
+        self.check_modes(packing, kappa)
         self.comm, self.packing, self.K, self.damping = packing.comm, packing, K, damping
         self.B, self.seed, self.rtol, self.need_u = float(B), int(seed), rtol, bool(need_u)
         self.mass = packing.attrs["mass"]
@@ -133,8 +132,7 @@ class ReducedSampler(Destroyable):
         self.kappa = kappa
         self.u, self.v = K.createVecs()
         self._x, self._y = K.createVecs()
-        self._z_k = K.createVecLeft()
-        self._coef = None
+        self._inv_sqrt = None
         self.C = damping_factor(packing, eta_n, eta_t if damping.model == "tangential" else 0.0)
         self._z = self.C.createVecLeft()
         self.rows_per_contact = self.C.getSize()[0] // max(packing.n_contacts, 1)
@@ -174,7 +172,8 @@ class ReducedSampler(Destroyable):
     # -- set-up
 
     @staticmethod
-    def _check_modes(packing, kappa):
+    def check_modes(packing, kappa):
+        """The lowest eigenvalues of K: positive (the translations left out) and ascending."""
         if kappa[0] <= 0:
             raise not_at_minimum(f"the stressed K has an eigenvalue {kappa[0]:.3e} <= 0 beyond "
                                  "the translations", packing.attrs.get("max_force"))
@@ -268,39 +267,14 @@ class ReducedSampler(Destroyable):
         self.u.setArray(integ.u.getArray(readonly=True))
         self.v.setArray(integ.v.getArray(readonly=True))
 
-    def _deflate(self, x):
-        """x less its translations and its part in span V (in place)."""
-        mean_free(self.comm, x, self.packing.n)
-        x -= self.V @ self._dots(self.V, x)
-        return x
-
     def _series(self, y):
         """K^(-1/2) y on the complement of V and the translations (products with K)."""
-        if self._coef is None:
-            lower = float(self.kappa[-1])
-            upper = self.K.norm(PETSc.NormType.INFINITY)  # bounds the spectrum (Gershgorin)
-            self._coef, self._ends = chebyshev_inverse_sqrt(lower, upper, SERIES_TOL), (lower,
-                                                                                        upper)
-        lower, upper = self._ends
-        mid, half = 0.5 * (upper + lower), 0.5 * (upper - lower)
-        x_in, y_out = self._x, self._z_k
-
-        def scaled(t):  # (K - mid) t / half
-            x_in.setArray(t)
-            self.K.mult(x_in, y_out)
-            return (y_out.getArray(readonly=True) - mid * t) / half
-
-        prev = self._deflate(y)
-        cur = scaled(prev)
-        out = self._coef[0] * prev + self._coef[1] * cur
-        for k in range(2, len(self._coef)):
-            prev, cur = cur, 2.0 * scaled(cur) - prev
-            if k % DEFLATE_EVERY == 0:
-                self._deflate(cur)
-                self._deflate(prev)
-            out += self._coef[k] * cur
-        self.iterations.append(len(self._coef) - 1)
-        return self._deflate(out)
+        if self._inv_sqrt is None:
+            self._inv_sqrt = InverseSqrtSeries(self.comm, self.K, self.V, float(self.kappa[-1]),
+                                               self.packing.n, SERIES_TOL)
+        out = self._inv_sqrt(y)
+        self.iterations.append(self._inv_sqrt.products)
+        return out
 
     # -- expected values
 
@@ -341,26 +315,6 @@ class ReducedSampler(Destroyable):
 
     def _dots_diag(self, w):
         return np.array(self.comm.allreduce((w * w).sum(axis=0)))
-
-
-def chebyshev_inverse_sqrt(lower, upper, tol):
-    """Chebyshev coefficients of x^(-1/2) on [lower, upper], the lowest degree whose largest
-    relative error on a fine grid of the interval is below ``tol``."""
-    if not 0 < lower < upper:
-        raise InputError(f"the interval of K^(-1/2) must satisfy 0 < {lower:g} < {upper:g}")
-    cheb = np.polynomial.chebyshev
-    def f(t):
-        return (0.5 * (upper + lower) + 0.5 * (upper - lower) * t) ** -0.5
-    grid = np.cos(np.linspace(0.0, np.pi, 4001))
-    degree = 8
-    while True:
-        coef = cheb.chebinterpolate(f, degree)
-        if np.max(np.abs(cheb.chebval(grid, coef) / f(grid) - 1)) < tol:
-            return coef
-        if degree > 100_000:
-            raise ConvergenceError(f"x^(-1/2) on [{lower:g}, {upper:g}] needs a Chebyshev "
-                                   "series of more than 100000 terms")
-        degree = int(degree * 1.25) + 1
 
 
 def relative_change(full, half):

@@ -29,9 +29,15 @@ The stressed Hessian K (prestress term included, ``assemble_hessian(packing,
 stressed=True)``) commutes only with Stokes drag, and it has no factor like
 ``k A^T A`` (its per-contact blocks are indefinite): the Stokes u is then
 ``sqrt(B / eta_s) K^(-1/2) P z'`` on the complement of the translations, the
-inverse square root applied by Lanczos with full reorthogonalisation
-(:func:`inverse_sqrt`; memory one vector per iteration, for moderate N). The
-other models are refused with the stressed K.
+inverse square root applied, when the lowest modes of K are given
+(``modes``), exactly on their span and by a Chebyshev series on
+``[kappa_n, ||K||_inf]`` on the rest (:class:`InverseSqrtSeries`: products
+with K only, no stored basis), and otherwise by Lanczos with full
+reorthogonalisation (:func:`inverse_sqrt`; memory one vector per iteration,
+for moderate N). The other models are refused with the stressed K.
+
+u is computed only when an observable reads it (``need_u``); otherwise it is
+zero and costs nothing.
 
 The solves are PETSc CG: with H (singular, consistent right-hand sides, the
 translation null space attached, GAMG), with Gamma (SPD) for 'mixed'. Random
@@ -43,16 +49,20 @@ on the rank count.
 import math
 
 import numpy as np
+from petsc4py import PETSc
 
 from .errors import ConvergenceError, InputError
 from .noise import normal_forces
 from .operators import Destroyable, cg_solver, compatibility_matrix
 from .params import default
 
-__all__ = ["ExactSampler", "COMMUTING_MODELS", "PREFIX", "inverse_sqrt", "mean_free"]
+__all__ = ["ExactSampler", "COMMUTING_MODELS", "PREFIX", "inverse_sqrt", "mean_free",
+           "InverseSqrtSeries", "chebyshev_inverse_sqrt"]
 
 COMMUTING_MODELS = ("stokes", "normal", "mixed")
 PREFIX = "granmpi_sampler_"
+DEFLATE_EVERY = 8   # Chebyshev products between projections off V and the translations
+SERIES_TOL = 1e-8   # largest relative error of the series for x^(-1/2) on its interval
 
 
 class ExactSampler(Destroyable):
@@ -63,9 +73,10 @@ class ExactSampler(Destroyable):
     ``self.v`` (PETSc Vecs in the H layout) with sample number ``index``.
     """
 
-    OWNED = ("_hksp", "_gksp", "_gamma", "A", "u", "v", "_x", "_y", "_z")
+    OWNED = ("_series", "_hksp", "_gksp", "_gamma", "A", "u", "v", "_x", "_y", "_z")
 
-    def __init__(self, packing, H, damping, B, seed, rtol=default("rtol")):
+    def __init__(self, packing, H, damping, B, seed, rtol=default("rtol"), need_u=True,
+                 modes=None):
         if damping.model not in COMMUTING_MODELS:
             raise InputError(f"exact sampling needs Gamma to commute with H (models "
                              f"{', '.join(COMMUTING_MODELS)}); the {damping.model} model "
@@ -82,6 +93,8 @@ class ExactSampler(Destroyable):
                              "--hessian-model stressed")
         self.packing, self.H, self.damping = packing, H, damping
         self.model, self.B, self.seed, self.rtol = damping.model, float(B), int(seed), rtol
+        self.need_u = bool(need_u)
+        self._series = None
         self.mass = packing.attrs["mass"]
         self.k = packing.attrs["spring_constant"]
         self.eta_s, self.c = damping.scale, damping.hessian_factor
@@ -103,6 +116,15 @@ class ExactSampler(Destroyable):
         self._gid = np.arange(packing.offset, packing.offset + n_own, dtype=np.int64)
         lo, hi = self.m_own
         self._cid = np.arange(lo, hi, dtype=np.int64)
+        if modes is not None and self.stressed and self.need_u:
+            kappa, vectors = modes
+            self._kappa = np.asarray(kappa, dtype=np.float64)
+            if len(self._kappa) < 1 or self._kappa[0] <= 0:
+                raise InputError("the modes of K given to the Stokes sampler must have positive "
+                                 "eigenvalues (the translations left out)")
+            self._series = InverseSqrtSeries(
+                packing.comm, H, np.ascontiguousarray(np.asarray(vectors, dtype=np.float64).T),
+                float(self._kappa.max()), packing.n)
 
     # -- random vectors
 
@@ -144,25 +166,30 @@ class ExactSampler(Destroyable):
         """Fill u and v with steady-state sample ``index`` (collective)."""
         B, m, k = self.B, self.mass, self.k
         x, y, u, v = self._x, self._y, self.u, self.v
+        if not self.need_u:
+            u.set(0.0)
         if self.model == "stokes" and self.stressed:
             self._particles(index, 0, v)
             v.scale(math.sqrt(B / (m * self.eta_s)))
-            self._particles(index, 1, x, project=True)
-            self.iterations.append(inverse_sqrt(self.H, x, u, self.rtol))
-            u.scale(math.sqrt(B / self.eta_s))
+            if self.need_u:
+                self._particles(index, 1, x, project=True)
+                self._stressed_u(x, u)
+                u.scale(math.sqrt(B / self.eta_s))
         elif self.model == "stokes":
             self._particles(index, 0, v)
             v.scale(math.sqrt(B / (m * self.eta_s)))
-            self._at_z(index, 1, x)
-            self._solve(self._hksp, x, u, "H")
-            u.scale(math.sqrt(k * B / self.eta_s))
+            if self.need_u:
+                self._at_z(index, 1, x)
+                self._solve(self._hksp, x, u, "H")
+                u.scale(math.sqrt(k * B / self.eta_s))
         elif self.model == "normal":
             self._at_z(index, 0, x)
             self._solve(self._hksp, x, v, "H")
             v.scale(math.sqrt(B * k * k / (m * self.eta_n)))
-            self._particles(index, 1, x, project=True)
-            self._solve(self._hksp, x, u, "H")
-            u.scale(math.sqrt(B * k / self.eta_n))
+            if self.need_u:
+                self._particles(index, 1, x, project=True)
+                self._solve(self._hksp, x, u, "H")
+                u.scale(math.sqrt(B * k / self.eta_n))
         else:  # mixed
             self._particles(index, 0, x)
             self._at_z(index, 1, y)
@@ -170,6 +197,8 @@ class ExactSampler(Destroyable):
             x.axpy(math.sqrt(self.eta_n), y)
             self._solve(self._gksp, x, v, "Gamma")
             v.scale(math.sqrt(B / m))
+            if not self.need_u:
+                return
             self._at_z(index, 2, x)
             x.scale(math.sqrt(self.eta_s * k))
             self._particles(index, 3, y)
@@ -179,6 +208,18 @@ class ExactSampler(Destroyable):
             self._solve(self._hksp, y, u, "H")
             u.scale(math.sqrt(B))
 
+
+
+    def _stressed_u(self, x, u):
+        """u = K^(-1/2) x on the complement of the translations (x mean-free)."""
+        if self._series is None:
+            self.iterations.append(inverse_sqrt(self.H, x, u, self.rtol))
+            return
+        series = self._series
+        z = x.getArray(readonly=True).copy()
+        exact = series.V @ (series.dots(series.V, z) / np.sqrt(self._kappa))
+        u.setArray(series(z) + exact)
+        self.iterations.append(series.products)
 
 
 def mean_free(comm, a, n_total):
@@ -266,3 +307,88 @@ def inverse_sqrt(K, rhs, out, rtol=1e-10, max_it=None, constraints=None):
         y_out.destroy()
     out.setArray(result)
     return it
+
+
+class InverseSqrtSeries(Destroyable):
+    """K^(-1/2) on the complement of span V and the translations, by a Chebyshev series.
+
+    ``V`` (3 n_own x n, this rank's rows) holds orthonormal eigenvectors of the
+    symmetric K, orthogonal to the translations, ``lower`` their largest
+    eigenvalue: the rest of K's spectrum lies in ``[lower, ||K||_inf]``
+    (Gershgorin bounds it above), where the series of x^(-1/2) is good to
+    ``tol`` (relative). Products with K only; the iterate is projected off V
+    and the translations every ``DEFLATE_EVERY`` products, where the series
+    grows. ``self(y)`` returns K_Q^(-1/2) of y's part outside V (a new array;
+    y is deflated in place); ``products`` is the series' length. Collective.
+    """
+
+    OWNED = ("_x", "_y")
+
+    def __init__(self, comm, K, V, lower, n_total, tol=SERIES_TOL):
+        self.comm, self.K, self.V, self.n_total = comm, K, V, n_total
+        self.lower, self.tol = float(lower), tol
+        self._coef = self._ends = None
+        self._x, self._y = K.createVecRight(), K.createVecLeft()
+        self.products = 0
+
+    def dots(self, a, x):
+        """a^T x over every rank's rows (a: columns, x: a vector or columns)."""
+        local = a.T @ x
+        out = np.empty_like(local)
+        self.comm.Allreduce(local, out)
+        return out
+
+    def deflate(self, x):
+        """x less its translations and its part in span V (in place)."""
+        mean_free(self.comm, x, self.n_total)
+        x -= self.V @ self.dots(self.V, x)
+        return x
+
+    def _coefficients(self):
+        if self._coef is None:
+            upper = self.K.norm(PETSc.NormType.INFINITY)  # bounds the spectrum (Gershgorin)
+            self._coef = chebyshev_inverse_sqrt(self.lower, upper, self.tol)
+            self._ends = (self.lower, upper)
+            self.products = len(self._coef) - 1
+        return self._coef, self._ends
+
+    def __call__(self, y):
+        coef, (lower, upper) = self._coefficients()
+        mid, half = 0.5 * (upper + lower), 0.5 * (upper - lower)
+        x_in, y_out = self._x, self._y
+
+        def scaled(t):  # (K - mid) t / half
+            x_in.setArray(t)
+            self.K.mult(x_in, y_out)
+            return (y_out.getArray(readonly=True) - mid * t) / half
+
+        prev = self.deflate(y)
+        cur = scaled(prev)
+        out = coef[0] * prev + coef[1] * cur
+        for k in range(2, len(coef)):
+            prev, cur = cur, 2.0 * scaled(cur) - prev
+            if k % DEFLATE_EVERY == 0:
+                self.deflate(cur)
+                self.deflate(prev)
+            out += coef[k] * cur
+        return self.deflate(out)
+
+
+def chebyshev_inverse_sqrt(lower, upper, tol):
+    """Chebyshev coefficients of x^(-1/2) on [lower, upper], the lowest degree whose largest
+    relative error on a fine grid of the interval is below ``tol``."""
+    if not 0 < lower < upper:
+        raise InputError(f"the interval of K^(-1/2) must satisfy 0 < {lower:g} < {upper:g}")
+    cheb = np.polynomial.chebyshev
+    def f(t):
+        return (0.5 * (upper + lower) + 0.5 * (upper - lower) * t) ** -0.5
+    grid = np.cos(np.linspace(0.0, np.pi, 4001))
+    degree = 8
+    while True:
+        coef = cheb.chebinterpolate(f, degree)
+        if np.max(np.abs(cheb.chebval(grid, coef) / f(grid) - 1)) < tol:
+            return coef
+        if degree > 100_000:
+            raise ConvergenceError(f"x^(-1/2) on [{lower:g}, {upper:g}] needs a Chebyshev "
+                                   "series of more than 100000 terms")
+        degree = int(degree * 1.25) + 1

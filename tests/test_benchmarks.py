@@ -188,6 +188,15 @@ def test_stressed_sample_smoke(packing, tmp_path):
                                       "stressed_relaxed"}
 
 
+def test_stressed_stokes_smoke(packing, tmp_path):
+    rec = tmp_path / "stokes.jsonl"
+    bench("bench_stressed.py", "stokes", packing, "--smoke", "--out", rec)
+    record = json.loads(rec.read_text().splitlines()[-1])
+    assert set(record["seconds"]) == {"unstressed", "stressed_lanczos", "stressed_series"}
+    # the two routes to K^(-1/2) agree on the same random numbers
+    assert record["u_relative_difference"] < 1e-6
+
+
 @pytest.mark.slow
 def test_stressed_path_smoke(packing, tmp_path):
     rec = tmp_path / "path.jsonl"

@@ -224,3 +224,37 @@ def test_md_warns_when_the_modes_are_of_the_other_hessian(stressed_file, module_
     out = run_md(COMM, path, cfg, LOG)
     assert "stored modes are those of the stressed Hessian" in out["attrs"]["warnings"]
     assert out["attrs"]["hessian_model"] == "unstressed"
+
+
+@pytest.mark.parametrize("n_modes", [1, 12])
+def test_stressed_stokes_u_with_the_modes_of_k_is_k_to_the_minus_half(packing, ref, n_modes):
+    """With K's lowest modes given, u is sqrt(B / eta_s) K^(-1/2) P z exactly on their span
+    and by the Chebyshev series beyond: the same u as LAPACK's K^(-1/2) of the same z."""
+    from granmpi.noise import normal_forces
+
+    B, eta_s, seed = 1e-4, 0.4, 5
+    lam, vec = np.linalg.eigh(ref["K"])
+    f = np.zeros_like(lam)
+    f[3:] = lam[3:] ** -0.5
+    lo, hi = 3 * packing.offset, 3 * (packing.offset + len(packing.positions))
+    modes = (lam[3:3 + n_modes], vec[lo:hi, 3:3 + n_modes].T)
+    with destroying(assemble_hessian(packing, stressed=True)) as K, \
+            damping_operator("stokes", K, packing, eta_s=eta_s) as damping, \
+            ExactSampler(packing, K, damping, B, seed, modes=modes) as sampler, \
+            ExactSampler(packing, K, damping, B, seed, need_u=False) as bare:
+        for index in (0, 3):
+            sampler.sample(index)
+            bare.sample(index)
+            u = gather_rows(COMM, sampler.u.getArray())
+            v = gather_rows(COMM, sampler.v.getArray())
+            assert np.array_equal(v, gather_rows(COMM, bare.v.getArray()))
+            assert not gather_rows(COMM, bare.u.getArray()).any()  # u not asked for: none
+            z = normal_forces(seed, 8 * index + 1, np.arange(packing.n)).ravel()
+            expected = np.sqrt(B / eta_s) * vec @ (f * (vec.T @ z))
+            assert np.abs(u - expected).max() < 1e-7 * np.abs(expected).max()
+        assert bare.iterations == []  # no solve at all without u
+        assert sampler.iterations == [sampler._series.products] * 2  # one series a sample
+    with pytest.raises(InputError, match="positive eigenvalues"):
+        with destroying(assemble_hessian(packing, stressed=True)) as K, \
+                damping_operator("stokes", K, packing, eta_s=eta_s) as damping:
+            ExactSampler(packing, K, damping, B, seed, modes=(lam[:4], vec[lo:hi, :4].T))
