@@ -7,7 +7,9 @@ From a summary (``aggregate.py``) and the result files it names:
 
 - the collapse check: S_v q^2 at the lowest shell over the no-fit low-q law
   of the normal model, sampled and exact, per N, with standard errors over
-  packings, and whether each is within 3 % of 1;
+  packings, and whether each is within 3 % of 1; the law uses the unstressed
+  network's sound speeds of /elastic, and, when /elastic has them, a last
+  column gives the ratio over the law with the stressed K's sound speeds;
 - the mean instantaneous Psi per N and model, and the fraction of contacts
   open at a sample (the linear model's own check);
 - the seconds per stage summed over each size's packings, read from the
@@ -56,15 +58,24 @@ def _fmt(mean, sem, digits=4):
     return f"{mean:.{digits}f} ± {sem:.{digits}f}" if np.isfinite(sem) else f"{mean:.{digits}f}"
 
 
+def _stressed_tag(t):
+    """The collapse table's ratio over the stressed law to show (exact if there), or None."""
+    return next((tag for tag in ("expected_stressed_ratio", "stressed_ratio") if tag in t), None)
+
+
 def collapse_table(summary):
     lines = []
     for (model, method), t in sorted(summary["collapse"].items()):
+        stressed = _stressed_tag(t)
         lines += [f"S_v q^2 at |n|^2 = 1 over B k / (m^2 eta_n) (1/c_L^2 + 2/c_T^2), "
                   f"{model} model, {method} samples; ± one standard error over packings.", "",
                   "| N | q_1 sigma | packings | samples | sampled ratio ± sem over packings "
                   "| its sampling error | within 3 % | exact ratio | within 3 % | "
-                  "(sampled - exact) / error |",
-                  "|---:|---:|---:|---:|---:|---:|---|---:|---|---:|"]
+                  "(sampled - exact) / error |"
+                  + ((" exact ratio, stressed law |" if stressed.startswith("expected")
+                      else " sampled ratio, stressed law |") if stressed else ""),
+                  "|---:|---:|---:|---:|---:|---:|---|---:|---|---:|"
+                  + ("---:|" if stressed else "")]
         for i, n in enumerate(t["N"]):
             samples = summary["groups"][(model, method, int(n))][1]["n_samples"]
             cells = []
@@ -83,9 +94,18 @@ def collapse_table(summary):
                 cells.append(f"{(t['ratio'][i] - t['expected_ratio'][i]) / scale:+.1f}")
             else:
                 cells.append("-")
+            if stressed:
+                cells.append(_fmt(t[stressed][i], t[f"{stressed}_sem"][i]))
             lines.append(f"| {int(n)} | {t['q'][i]:.4f} | {int(t['n_packings'][i])} | "
                          f"{samples} | " + " | ".join(cells) + " |")
         lines.append("")
+        if stressed:
+            lines += ["The ratios before the last column are over the law with the sound "
+                      "speeds c_L, c_T of the unstressed network H (/elastic's moduli): the "
+                      "damping the plane waves feel is the normal dashpots' (eta_n / k) H. "
+                      "The last column is over the same law with the stressed K's own sound "
+                      "speeds (c_L_stressed, c_T_stressed of /elastic, from K's wave tensor), "
+                      "the long-wavelength limit of the stressed dynamics.", ""]
         fit = finite_q_fit(t)
         if fit is not None:
             a, da, chi2, dof = fit
@@ -382,8 +402,11 @@ def report(summary, times=None, method="exact", overlay=None):
     lines = [f"Hessian model: {describe(summary)}"
              + (f"; overlaid: {describe(overlay)}" if overlay is not None else "") + ".", ""]
     if summary.get("hessian_model") == "stressed":
+        also = any(_stressed_tag(t) for t in summary["collapse"].values())
         lines += ["(The low-q law of the collapse uses the sound speeds of /elastic, the "
-                  "unstressed network's moduli.)", ""]
+                  "unstressed network's moduli"
+                  + ("; the table's last column uses the stressed K's sound speeds.)" if also
+                     else ".)"), ""]
     lines += ["## Collapse of S_v(q) at the lowest shell", ""] + collapse_table(summary)
     felt = felt_table(summary, method)
     if felt:

@@ -145,10 +145,17 @@ def _report(logger, packing):
 def modes(comm, path, config, logger, force=False, command=None):
     """Add /modes (and /elastic unless ``config.elastic`` is False) to ``path``.
 
+    /elastic holds the unstressed network's moduli (:func:`~granmpi.elastic.elastic_moduli`
+    of H); with the stressed Hessian model also K's isotropic sound speeds from its
+    wave tensor (:func:`~granmpi.elastic.wave_speeds`), as the attributes
+    ``c_L_stressed``, ``c_T_stressed``, ``rho_c_L2_stressed``, ``rho_c_T2_stressed``,
+    ``cg_rtol_stressed`` and the dataset ``cg_iterations_stressed`` (9,); if those CG
+    solves do not converge, a warning is logged and only H's moduli are written.
+
     Returns the :class:`~granmpi.modes.Modes`; when fewer pairs converge than
     asked, the converged ones are stored and the ConvergenceError raised.
     """
-    from .elastic import elastic_moduli
+    from .elastic import STRESSED_ELASTIC, elastic_moduli, wave_speeds
     from .io.hdf5 import check_group_free, read_packing, write_modes
     from .modes import lowest_modes
     from .operators import assemble_hessian, destroying
@@ -179,6 +186,11 @@ def modes(comm, path, config, logger, force=False, command=None):
             if stressed:
                 with destroying(assemble_hessian(packing)) as H0:
                     moduli = elastic_moduli(packing, H0)
+                try:  # K's own sound speeds, beside H's moduli
+                    waves = wave_speeds(packing, H)
+                    moduli.update({f"{key}_stressed": waves[key] for key in STRESSED_ELASTIC})
+                except ConvergenceError as exc:  # the modes and H's moduli are still written
+                    logger.warning("elastic: no stressed sound speeds: %s", exc)
             else:
                 moduli = elastic_moduli(packing, H)
     write_modes(comm, path, found, moduli, store_vectors=config.store_vectors,
@@ -190,6 +202,10 @@ def modes(comm, path, config, logger, force=False, command=None):
     if moduli:
         logger.info("elastic: K = %.6f, G = %.6f, c_L = %.6f, c_T = %.6f", moduli["bulk_modulus"],
                     moduli["shear_modulus"], moduli["c_L"], moduli["c_T"])
+    if moduli and "c_L_stressed" in moduli:
+        logger.info("elastic (stressed wave tensor): c_L = %.6f, c_T = %.6f, %d CG iterations",
+                    moduli["c_L_stressed"], moduli["c_T_stressed"],
+                    int(sum(moduli["cg_iterations_stressed"])))
     if failure:
         raise failure  # the converged pairs are stored
     logger.info("updated %s", path)

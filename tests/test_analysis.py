@@ -26,12 +26,13 @@ import paper_figures  # noqa: E402
 # ------------------------------------------------------------------ hand-made files
 
 def _result_file(path, n_initial, n, side, B=1e-4, seed=0, sv_shells=2, schema_version=1,
-                 models=("normal",), c=(0.8, 0.4)):
+                 models=("normal",), c=(0.8, 0.4), c_stressed=None):
     """A granmpi result file with known numbers: /packing, /elastic, /results/<model>/exact.
 
     S_v groups: the first ``sv_shells`` exact shells |n|^2 = 1, 2, ... then bins of
     width 2 pi / L centred at (j + 1/2) 2 pi / L, j = 2, 3; the values are drawn from
-    ``seed`` so that every file differs.
+    ``seed`` so that every file differs. ``c_stressed``: the stressed K's (c_L, c_T) in
+    /elastic too.
     """
     rng = np.random.default_rng(seed)
     step = 2 * np.pi / side
@@ -45,8 +46,10 @@ def _result_file(path, n_initial, n, side, B=1e-4, seed=0, sv_shells=2, schema_v
         p.create_dataset("positions", data=rng.uniform(0, side, (n, 3)))
         p.create_dataset("box", data=np.full(3, side))
         p.attrs.update(n_initial=n_initial, phi=0.74, mass=1.0, spring_constant=1.0)
-        f.create_group("elastic").attrs.update(c_L=c[0], c_T=c[1], bulk_modulus=0.5,
-                                               shear_modulus=0.2)
+        e = f.create_group("elastic")
+        e.attrs.update(c_L=c[0], c_T=c[1], bulk_modulus=0.5, shear_modulus=0.2)
+        if c_stressed is not None:
+            e.attrs.update(c_L_stressed=c_stressed[0], c_T_stressed=c_stressed[1])
         for model in models:
             g = f.create_group(f"results/{model}/exact")
             g.create_dataset("sv_q", data=q)
@@ -130,6 +133,59 @@ def test_aggregate_across_sizes_against_numpy(handmade, tmp_path):
     per_file = np.array(per_file)
     assert np.isclose(d["k_mean"][0], np.nanmean(per_file), rtol=1e-12)
     assert np.allclose(d["k_theory"], 1e-4 / (2 * 0.158 * d["omega"] ** 2), rtol=1e-12)
+
+
+def test_collapse_and_report_with_the_stressed_sound_speeds(handmade, tmp_path):
+    from granmpi.post.summary import collapse_lines
+    from granmpi.theory import sv_low_q
+
+    speeds = [(0.75, 0.30), (0.72, 0.32), (0.70, 0.29)]
+    files = [_result_file(str(tmp_path / f"s{s}.h5"), 1000, 990 + s, 9.0, seed=s,
+                          c_stressed=speeds[s]) for s in range(3)]
+    out = str(tmp_path / "stressed.h5")
+    assert aggregate.main([*files, "-o", out]) == 0
+    s = read_summary(out)
+    t = s["collapse"][("normal", "exact")]
+    by_law = {"": [], "_stressed": []}
+    expected = {"": [], "_stressed": []}
+    for p, (cl, ct) in zip(files, speeds):
+        with h5py.File(p, "r") as f:
+            g = f["results/normal/exact"]
+            q1, sv, sv_exp = g["sv_q"][0], g["sv"][0], g["sv_expected"][0]
+        for tag, (a, b) in (("", (0.8, 0.4)), ("_stressed", (cl, ct))):
+            law = sv_low_q(q1, a, b, 1e-4, 1.0, 0.158, 1.0)
+            by_law[tag].append(sv / law)
+            expected[tag].append(sv_exp / law)
+    for tag, key in (("", "ratio"), ("_stressed", "stressed_ratio")):
+        assert np.isclose(t[key][0], np.mean(by_law[tag]), rtol=1e-12)
+        assert np.isclose(t[f"{key}_sem"][0], np.std(by_law[tag], ddof=1) / np.sqrt(3),
+                          rtol=1e-12)
+        assert np.isclose(t[f"expected_{key}"][0], np.mean(expected[tag]), rtol=1e-12)
+        assert np.isclose(t[f"expected_{key}_sem"][0],
+                          np.std(expected[tag], ddof=1) / np.sqrt(3), rtol=1e-12)
+    # the stressed (softer) sound speeds make a larger law: a smaller ratio
+    assert t["stressed_ratio"][0] < t["ratio"][0]
+    _, a = s["groups"][("normal", "exact", 1000)]
+    for i, key in enumerate(("c_L_stressed", "c_T_stressed")):
+        values = [c[i] for c in speeds]
+        assert np.isclose(a[f"{key}_mean"], np.mean(values), rtol=1e-12)
+        assert np.isclose(a[f"{key}_sem"], np.std(values, ddof=1) / np.sqrt(3), rtol=1e-12)
+    assert np.isclose(a["c_L_mean"], 0.8) and np.isclose(a["c_T_mean"], 0.4)
+    lines = campaign_report.collapse_table(s)
+    assert lines[2].endswith("| exact ratio, stressed law |")
+    row = next(line for line in lines if line.startswith("| 1000 | "))
+    m, e = t["expected_stressed_ratio"][0], t["expected_stressed_ratio_sem"][0]
+    assert row.endswith(f"| {m:.4f} ± {e:.4f} |")
+    assert any("stressed K's own sound speeds" in line for line in lines)
+    assert any(f"{m:.4f} +- {e:.4f}" in line for line in collapse_lines(s))
+    # files without them: no stressed columns, attributes or words
+    small, _ = handmade
+    plain = str(tmp_path / "plain.h5")
+    assert aggregate.main([*small, "-o", plain]) == 0
+    p = read_summary(plain)
+    assert not [k for k in p["collapse"][("normal", "exact")] if "stressed" in k]
+    assert "c_L_stressed_mean" not in p["groups"][("normal", "exact", 1000)][1]
+    assert "stressed" not in "\n".join(campaign_report.collapse_table(p) + collapse_lines(p))
 
 
 def test_aggregate_names_a_file_of_another_B(handmade, tmp_path, capsys):

@@ -202,6 +202,29 @@ def test_modes_of_the_stressed_hessian(stressed_file, ref):
     assert np.abs(stored - np.linalg.eigvalsh(ref["H"])[3:]).max() > 1e-4
 
 
+def test_elastic_holds_the_stressed_sound_speeds(stressed_file, packing, module_tmp):
+    from granmpi.elastic import STRESSED_ELASTIC, elastic_moduli, wave_speeds
+
+    with destroying(assemble_hessian(packing)) as H, \
+            destroying(assemble_hessian(packing, stressed=True)) as K:
+        unstressed, waves = elastic_moduli(packing, H), wave_speeds(packing, K)
+    with h5py.File(stressed_file, "r") as f:
+        e = f["elastic"]
+        for key in ("c_L", "c_T", "bulk_modulus", "shear_modulus"):  # still H's moduli
+            assert e.attrs[key] == pytest.approx(unstressed[key], rel=1e-9), key
+        for key in ("c_L", "c_T", "rho_c_L2", "rho_c_T2", "cg_rtol"):
+            assert e.attrs[f"{key}_stressed"] == pytest.approx(waves[key], rel=1e-9), key
+        assert e["cg_iterations_stressed"].shape == (9,)
+        assert e.attrs["c_T_stressed"] < e.attrs["c_T"]
+    plain = os.path.join(module_tmp, "unstressed.h5")  # unstressed runs write none of them
+    write_packing(COMM, plain, packing)
+    assert main(["modes", plain, "--nev", "6", "--method", "dense"]) == 0
+    with h5py.File(plain, "r") as f:
+        assert not [k for k in list(f["elastic"].attrs) + list(f["elastic"])
+                    if k.endswith("_stressed")]
+        assert {f"{k}_stressed" for k in STRESSED_ELASTIC}.isdisjoint(f["elastic"].attrs)
+
+
 def test_md_stokes_equipartition_on_the_stressed_modes(stressed_file, module_tmp):
     path = copy_shared(stressed_file, module_tmp, "md-stokes.h5")
     cfg = MDConfig(model="stokes", eta_s=0.5, steps=100_000, sample_every=10,

@@ -17,7 +17,9 @@ sqrt(packings)):
 - the theory on the same grids (:func:`theory_curves`, ``granmpi.theory``);
 - the collapse check of the normal model (:func:`collapse`): per packing, S_v
   at the lowest shell |n|^2 = 1 over the no-fit low-q law of that packing's own
-  c_L, c_T, then its mean and standard error over packings;
+  c_L, c_T, then its mean and standard error over packings; for files whose
+  ``/elastic`` has the stressed K's sound speeds (``c_L_stressed``,
+  ``c_T_stressed``) the same ratio over the law with those (``stressed_ratio``);
 - the low-q exponent of S_v (:func:`sv_exponent`): per packing a least-squares
   power law over its lowest exact shells, then the mean and standard error
   over packings; :func:`psi_finite_size_fit` fits Psi(N) = Psi_inf + a N^(-1/3)
@@ -233,10 +235,16 @@ def theory_curves(model, attrs, data):
     return out
 
 
-def lowest_shell_ratio(run, name):
-    """S_v (``name``: sv or sv_expected) at |n|^2 = 1 over the run's own low-q law, or None."""
+def lowest_shell_ratio(run, name, speeds=""):
+    """S_v (``name``: sv or sv_expected) at |n|^2 = 1 over the run's own low-q law, or None.
+
+    The law uses the sound speeds ``c_L``, ``c_T`` of ``/elastic`` (the unstressed
+    network's), or with ``speeds="_stressed"`` the stressed K's ``c_L_stressed``,
+    ``c_T_stressed`` (None if the file has none).
+    """
     d, a, e = run["data"], run["attrs"], run["elastic"]
-    if name not in d or "c_L" not in e:
+    c_L, c_T = f"c_L{speeds}", f"c_T{speeds}"
+    if name not in d or c_L not in e or c_T not in e:
         return None
     exact = d.get("sv_exact_shell", np.zeros(len(d["sv_q"]), dtype=bool))
     keys = sv_keys(d["sv_q"], exact, run["box"])
@@ -244,7 +252,7 @@ def lowest_shell_ratio(run, name):
         return None
     j = keys.index(("shell", 1))
     q = float(d["sv_q"][j])
-    law = sv_low_q(q, e["c_L"], e["c_T"], a["B"], a["mass"], a["eta_n"], a["spring_constant"])
+    law = sv_low_q(q, e[c_L], e[c_T], a["B"], a["mass"], a["eta_n"], a["spring_constant"])
     err = float(d[f"{name}_err"][j]) / law if f"{name}_err" in d else math.nan
     return q, float(d[name][j]) / law, err
 
@@ -257,19 +265,24 @@ def collapse(runs):
     error (``sv_err``), sqrt(sum err_p^2) / P: with two or three packings the
     standard error over packings is itself uncertain by a factor of two or more,
     while ``ratio_err`` is not (it leaves out the spread of the true value
-    between packings, which ``expected_ratio_sem`` measures). A ratio is left
+    between packings, which ``expected_ratio_sem`` measures). When the files'
+    ``/elastic`` has the stressed K's sound speeds, the same over the law with
+    those: ``stressed_ratio``, ``stressed_ratio_sem``, ``stressed_ratio_err``,
+    ``expected_stressed_ratio``, ``expected_stressed_ratio_sem``. A ratio is left
     out unless every packing of the group has it. Empty if none has.
     """
     out = {}
-    for name, tag in (("sv", "ratio"), ("sv_expected", "expected_ratio")):
-        found = [lowest_shell_ratio(r, name) for r in runs]
+    for name, tag, speeds in (("sv", "ratio", ""), ("sv_expected", "expected_ratio", ""),
+                              ("sv", "stressed_ratio", "_stressed"),
+                              ("sv_expected", "expected_stressed_ratio", "_stressed")):
+        found = [lowest_shell_ratio(r, name, speeds) for r in runs]
         if not found or any(f is None for f in found):
             continue
         mean, sem, count = mean_sem(np.array([[ratio] for _, ratio, _ in found]))
         out.update({"q": found[0][0], tag: float(mean[0]), f"{tag}_sem": float(sem[0]),
                     "n_packings": int(count[0])})
         if name == "sv":
-            out["ratio_err"] = float(np.sqrt(sum(e * e for _, _, e in found)) / len(found))
+            out[f"{tag}_err"] = float(np.sqrt(sum(e * e for _, _, e in found)) / len(found))
     return out
 
 
@@ -301,7 +314,7 @@ def group_summary(model, method, n, runs, bins, fit_shells=4):
             mean, sem, _ = mean_sem([float(r["attrs"][key]) for r in runs])
             attrs[f"{key}_mean" if key != "psi_mean" else "psi_mean"] = float(mean)
             attrs[f"{key}_sem" if key != "psi_mean" else "psi_sem"] = float(sem)
-    for key in ("bulk_modulus", "shear_modulus", "c_L", "c_T"):
+    for key in ("bulk_modulus", "shear_modulus", "c_L", "c_T", "c_L_stressed", "c_T_stressed"):
         if all(key in r["elastic"] for r in runs):
             mean, sem, _ = mean_sem([float(r["elastic"][key]) for r in runs])
             attrs[f"{key}_mean"], attrs[f"{key}_sem"] = float(mean), float(sem)

@@ -90,12 +90,17 @@ def collapse_lines(summary):
     for (model, method), t in sorted(summary["collapse"].items()):
         lines.append(f"collapse ({model}, {method}): S_v q^2 at |n|^2 = 1 over "
                      "B k / (m^2 eta_n) (1/c_L^2 + 2/c_T^2)")
-        lines.append("        N   q sigma   packings   sampled ratio        exact ratio")
+        stressed = "stressed_ratio" in t or "expected_stressed_ratio" in t
+        lines.append("        N   q sigma   packings   sampled ratio        exact ratio"
+                     + ("          exact, stressed law" if stressed else ""))
         for i, n in enumerate(t["N"]):
             def cell(tag):
                 if tag not in t or not np.isfinite(t[tag][i]):
                     return "        -         "
                 return f"{t[tag][i]:.4f} +- {t[f'{tag}_sem'][i]:.4f}"
             lines.append(f"  {int(n):7d}   {t['q'][i]:.4f}   {int(t['n_packings'][i]):8d}   "
-                         f"{cell('ratio')}   {cell('expected_ratio')}")
+                         f"{cell('ratio')}   {cell('expected_ratio')}"
+                         + (f"   {cell('expected_stressed_ratio')}" if stressed else ""))
+        if stressed:
+            lines.append("  (stressed law: the same with the stressed K's c_L, c_T of /elastic)")
     return lines
