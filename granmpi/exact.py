@@ -331,7 +331,7 @@ class ExactRun(Run):
                 kappa, vectors = found.eigenvalues, found.vectors
             sampler = ReducedSampler(p, self.H, self.damping, kappa, vectors, c.B, c.seed,
                                      eta_n=c.eta_n, eta_t=c.eta_t, rtol=c.rtol, need_u=need_u,
-                                     relax_time=c.reduced_relax)
+                                     relax_time=c.reduced_relax, relax_gap=c.reduced_gap)
             raw = sampler.quadratic(columns, complement=True)
             full, half, rest = (self._checked_values(x) for x in raw)
             parts = [max(ESTIMATE_FACTOR * relative_change(full[sel], half[sel]),
@@ -385,6 +385,12 @@ class ExactRun(Run):
         data, rows = self.obs.state()
         attrs = dict(config=self.config.as_json(), next_sample=self.next, wall_seconds=wall,
                      n_ranks=self.comm.Get_size())
+        chain = self.sampler.chain_state() if hasattr(self.sampler, "chain_state") else None
+        if chain is not None:  # the chain's trajectory, to continue it bitwise
+            n_own, n = len(self.packing.positions), self.packing.n
+            rows.update({f"chain_{key}": (chain[key].reshape(n_own, 3), n)
+                         for key in ("u", "v", "f_r")})
+            attrs.update(chain_step=chain["step"], chain_sample=chain["sample"])
         write_group(self.comm, self.ckpt, "checkpoint", data=data, attrs=attrs, rows=rows,
                     new_file=True, command=self.command, kind="exact")
 
@@ -395,7 +401,16 @@ class ExactRun(Run):
             data = read_data(g, "observers/")
             rows = self.obs.read_rows(g)
             self.next, self.wall = int(g.attrs["next_sample"]), float(g.attrs["wall_seconds"])
+            chain = None
+            if "chain_step" in g.attrs:
+                lo, n_own = self.packing.offset, len(self.packing.positions)
+                chain = {key: np.asarray(g[f"chain_{key}"][lo:lo + n_own]).ravel()
+                         for key in ("u", "v", "f_r")}
+                chain.update(step=int(g.attrs["chain_step"]),
+                             sample=int(g.attrs["chain_sample"]))
         self.obs.restore(data, rows)
+        if chain is not None:
+            self.sampler.restore_chain(chain)
         self.logger.info("sample: resumed after %d samples from %s", self.next, self.ckpt)
 
     def results(self):

@@ -67,6 +67,7 @@ IN_V = 1e-6
 SIGN_SEED = 0x5EED  # the key of the vector that fixes the modes' signs
 SERIES_TOL = 1e-8   # largest relative error of the series for x^(-1/2) on its interval
 RELAX_DT = 0.1      # DPD-VV step of the optional relaxation (omega_max dt about 0.27)
+RELAX_KEY = 0x9E3779B97F4A7C15  # added to the seed for the relaxation's noise
 
 
 def reduced_lyapunov(kappa, g, mass, B):
@@ -114,7 +115,8 @@ class ReducedSampler(Destroyable):
     OWNED = ("_inv_sqrt", "_integ", "_ksp", "_gamma_copy", "C", "u", "v", "_x", "_y", "_z")
 
     def __init__(self, packing, K, damping, kappa, vectors, B, seed, eta_n, eta_t=0.0,
-                 rtol=default("rtol"), need_u=True, relax_time=0.0, relax_dt=RELAX_DT):
+                 rtol=default("rtol"), need_u=True, relax_time=0.0, relax_dt=RELAX_DT,
+                 relax_gap=0.0):
         if not K.getAttr("granmpi_stressed"):
             raise InputError("the reduced Lyapunov sampler is for the stressed Hessian K")
         if damping.model == "stokes":
@@ -162,12 +164,21 @@ class ReducedSampler(Destroyable):
         h = n // 2
         self.half = _Reduced(kappa[:h], self.g[:h, :h], sg[:h, :h], self.mass, self.B)
         self._integ = None
-        self.relax_steps = 0
+        self.relax_steps = self.gap_steps = 0
+        self.chain_at = None  # the sample whose end state the chain's trajectory holds
+        if relax_gap < 0 or (relax_gap > 0 and relax_time <= 0):
+            raise InputError(f"the chain's gap between samples must be >= 0 and needs a "
+                             f"relaxation time > 0, got gap {relax_gap!r}, relaxation "
+                             f"{relax_time!r}")
         if relax_time > 0:
             self.need_u = True  # the dynamics moves u and v together
             self.relax_steps = max(1, int(math.ceil(relax_time / relax_dt)))
-            self._integ = Integrator(K, damping, self.mass, relax_dt, self.B, self.seed,
-                                     packing.offset, len(packing.positions))
+            if relax_gap > 0:
+                self.gap_steps = max(1, int(math.ceil(relax_gap / relax_dt)))
+            # the dynamics' noise has a key of its own: no number of a draw recurs in it
+            self._integ = Integrator(K, damping, self.mass, relax_dt, self.B,
+                                     (self.seed + RELAX_KEY) % 2**64, packing.offset,
+                                     len(packing.positions))
 
     # -- set-up
 
@@ -231,14 +242,28 @@ class ReducedSampler(Destroyable):
         y = y - self.G @ (self.full.sg_inv @ self._dots(self.V, y))
         out.setArray(y)
 
-    def sample(self, index):
-        """Fill u and v with steady-state sample ``index`` (collective)."""
-        n, red = len(self.kappa), self.full
+    def _reduced_draw(self, index):
+        """(a_u, a_v): sample ``index``'s draw of the reduced block's amplitudes."""
+        n = len(self.kappa)
         z = normal_forces(self.seed, 8 * index + 4, np.arange(-(-2 * n // 3))).ravel()[:2 * n]
-        a = red.L @ z
+        a = self.full.L @ z
+        return a[:n], a[n:]
+
+    def sample(self, index):
+        """Fill u and v with steady-state sample ``index`` (collective).
+
+        In a chain (``relax_gap`` > 0) sample ``index`` continues the trajectory that ended
+        at sample ``index - 1`` when the sampler holds it (:attr:`chain_at`): the reduced
+        block's amplitudes are drawn afresh and the whole state evolved by the gap;
+        otherwise (the first sample, or independent draws) as below.
+        """
+        if self.gap_steps and self.chain_at is not None and self.chain_at == index - 1:
+            self._continue(index)
+            return
+        a_u, a_v = self._reduced_draw(index)
         self._complement_draw(index, 0, self.v)
-        self.v.setArray(self.v.getArray(readonly=True) + self.V @ a[n:])
-        u_v = self.V @ a[:n]
+        self.v.setArray(self.v.getArray(readonly=True) + self.V @ a_v)
+        u_v = self.V @ a_u
         if self.need_u:
             self._complement_draw(index, 2, self._y)
             y = self._y.getArray(readonly=True).copy()
@@ -247,6 +272,39 @@ class ReducedSampler(Destroyable):
             self.u.setArray(u_v)
         if self._integ is not None:
             self._relax(index)
+            if self.gap_steps:
+                self.chain_at = index
+
+    def _continue(self, index):
+        """The chain's next sample: the trajectory's state with the reduced block's
+        amplitudes replaced by a fresh draw, evolved by ``gap_steps`` steps."""
+        integ = self._integ
+        a_u, a_v = self._reduced_draw(index)
+        u = integ.u.getArray(readonly=True).copy()
+        v = integ.v.getArray(readonly=True).copy()
+        u += self.V @ (a_u - self._dots(self.V, u))
+        v += self.V @ (a_v - self._dots(self.V, v))
+        integ.restore(dict(u=u, v=v, step=integ.step_count))
+        integ.run(self.gap_steps)
+        self.u.setArray(integ.u.getArray(readonly=True))
+        self.v.setArray(integ.v.getArray(readonly=True))
+        self.chain_at = index
+
+    def chain_state(self):
+        """The chain's trajectory (this rank's u, v, F^R and its step, the sample it ended
+        at), for a checkpoint; None when the sampler is not a chain or holds none."""
+        if not self.gap_steps or self.chain_at is None:
+            return None
+        integ = self._integ
+        return dict(u=integ.u.getArray(readonly=True).copy(),
+                    v=integ.v.getArray(readonly=True).copy(), f_r=integ.random_force(),
+                    step=integ.step_count, sample=self.chain_at)
+
+    def restore_chain(self, state):
+        """Continue the chain from :meth:`chain_state`'s ``state`` (collective)."""
+        self._integ.restore(dict(u=state["u"], v=state["v"], f_r=state["f_r"],
+                                 step=int(state["step"])))
+        self.chain_at = int(state["sample"])
 
     def _relax(self, index):
         """Evolve the draw by relax_steps DPD-VV steps of the full stressed dynamics.

@@ -70,8 +70,8 @@ def _lowest_shell(ref):
 
 
 def _config(**kw):
-    return ExactConfig(model="normal", samples=40, B=B, eta_n=ETA, seed=5,
-                       hessian_model="stressed", q_max=3.0, **kw)
+    return ExactConfig(**{**dict(model="normal", samples=40, B=B, eta_n=ETA, seed=5,
+                                 hessian_model="stressed", q_max=3.0), **kw})
 
 
 def _result(path):
@@ -177,3 +177,32 @@ def test_job_runs_stressed_normal_sampling():
         parse_job(dict(packing=dict(n=4000), exact=dict(models=["normal"],
                                                          hessian_model="stressed",
                                                          stressed_method="dense")))
+
+
+def test_a_chain_resumes_bitwise(stressed, module_tmp):
+    """--reduced-gap: the samples are one trajectory; a run stopped after 7 samples and
+    resumed from its checkpoint (which holds the trajectory) gives the whole run's results."""
+    cfg = _config(stressed_method="reduced", reduced_modes=8, reduced_tol=0.99, samples=16,
+                  reduced_relax=3.0, reduced_gap=1.0)
+    whole = copy_shared(stressed["path"], module_tmp, "chain-whole.h5")
+    a = run_exact(COMM, whole, cfg, LOG)
+    parts = copy_shared(stressed["path"], module_tmp, "chain-parts.h5")
+    assert run_exact(COMM, parts, cfg, LOG, stop_at=7) is None
+    b = run_exact(COMM, parts, cfg, LOG, resume=True)
+    for key in a["data"]:
+        assert np.array_equal(a["data"][key], b["data"][key], equal_nan=True), key
+    assert a["attrs"]["reduced_gap"] == 1.0
+    # independent draws (no gap) are another set of samples
+    other = copy_shared(stressed["path"], module_tmp, "chain-none.h5")
+    c = run_exact(COMM, other, _config(stressed_method="reduced", reduced_modes=8,
+                                       reduced_tol=0.99, samples=16, reduced_relax=3.0), LOG)
+    assert not np.array_equal(a["data"]["kinetic_energy"], c["data"]["kinetic_energy"])
+
+
+def test_a_gap_without_relaxation_is_refused(stressed, module_tmp):
+    path = copy_shared(stressed["path"], module_tmp, "gap-only.h5")
+    code = main(["sample", path, "--model", "normal", "--hessian-model", "stressed",
+                 "--stressed-method", "reduced", "--reduced-relax", "0", "--reduced-gap", "2"])
+    assert code == 2
+    with h5py.File(path, "r") as f:
+        assert "results" not in f

@@ -287,3 +287,59 @@ def test_auto_takes_sinvert_checked_for_k_where_it_can():
     assert default_method(192000, 2, 300, True) == "chebyshev"
     assert default_method(192000, 2, 300, True, stressed=True) == "sinvert-checked"
     assert default_method(1_536_000, 2, 300, True, stressed=True) == "chebyshev"
+
+
+def test_a_chain_keeps_the_dense_steady_state(packing, K):
+    """A chain (8 modes of K; the first sample relaxed by 60, each next one the trajectory's
+    state with the reduced block drawn afresh, evolved by 5): the sample mean of v_i . v_j
+    over contacts, and of the kinetic energy in the 8 modes, at the dense truth, with errors
+    from batch means (consecutive samples share the complement's slow part)."""
+    Kd, Gd = to_dense(K), _gamma_dense("normal", K, packing)
+    truth = _dense_truth(Kd, Gd)
+    t4 = truth.reshape(N, 3, N, 3)
+    pairs = np.concatenate(COMM.allgather(np.asarray(packing.contacts).reshape(-1, 2)))
+    exact_corr = sum(t4[pairs[:, 0], a, pairs[:, 1], a] for a in range(3)).mean()
+    modes = lowest_modes(COMM, K, 8, method="dense")
+    E = _gathered(modes.vectors.T)
+    exact_k = 0.5 * np.einsum("al,ab,bl->", E, truth, E)
+    damping = damping_operator("normal", K, packing, eta_n=ETA_N)
+    s = ReducedSampler(packing, K, damping, modes.eigenvalues, modes.vectors, B, seed=3,
+                       eta_n=ETA_N, need_u=False, relax_time=60.0, relax_gap=5.0)
+    count, batch = 400, 20
+    with destroying(s, damping):
+        corr, kin = np.empty(count), np.empty(count)
+        for i in range(count):
+            s.sample(i)
+            assert s.chain_at == i
+            v = gather_rows(COMM, s.v.getArray(readonly=True).reshape(-1, 3))
+            corr[i] = (v[pairs[:, 0]] * v[pairs[:, 1]]).sum(axis=1).mean()
+            kin[i] = 0.5 * ((E.T @ v.ravel()) ** 2).sum()
+    for values, exact in ((corr, exact_corr), (kin, exact_k)):
+        means = values.reshape(-1, batch).mean(axis=1)
+        err = means.std(ddof=1) / np.sqrt(len(means))
+        assert abs(values.mean() - exact) < 4 * err, (values.mean(), err, exact)
+
+
+def test_a_chain_continues_bitwise_from_its_state(packing, K):
+    modes = lowest_modes(COMM, K, 8, method="dense")
+
+    def sampler():
+        damping = damping_operator("normal", K, packing, eta_n=ETA_N)
+        return damping, ReducedSampler(packing, K, damping, modes.eigenvalues, modes.vectors,
+                                       B, seed=3, eta_n=ETA_N, need_u=False, relax_time=2.0,
+                                       relax_gap=1.0)
+
+    d1, a = sampler()
+    d2, b = sampler()
+    with destroying(a, b, d1, d2):
+        for i in range(3):
+            a.sample(i)
+        state = a.chain_state()
+        a.sample(3)
+        b.restore_chain(state)
+        b.sample(3)
+        assert np.array_equal(a.v.getArray(), b.v.getArray())
+        assert np.array_equal(a.u.getArray(), b.u.getArray())
+        with pytest.raises(InputError, match="gap"):
+            ReducedSampler(packing, K, d1, modes.eigenvalues, modes.vectors, B, seed=3,
+                           eta_n=ETA_N, relax_gap=1.0)
