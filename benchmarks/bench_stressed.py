@@ -182,7 +182,8 @@ def path_cost(args):
         sample = _timed(granmpi + ["sample", copy, "--model", "normal", "--samples",
                                    str(args.samples), "--hessian-model", hessian]
                         + (["--reduced-tol", str(args.reduced_tol), "--reduced-relax",
-                            str(args.reduced_relax)] if hessian == "stressed" else []))
+                            str(args.reduced_relax), "--reduced-gap", str(args.reduced_gap)]
+                           if hessian == "stressed" else []))
         import h5py
 
         with h5py.File(copy, "r") as f:
@@ -193,7 +194,8 @@ def path_cost(args):
     shutil.rmtree(work, ignore_errors=True)
     record = dict(kind="path", revision=harness.revision(), packing=os.path.basename(args.packing),
                   ranks=args.ranks, nev=args.nev, samples=args.samples,
-                  reduced_tol=args.reduced_tol, reduced_relax=args.reduced_relax, seconds=out,
+                  reduced_tol=args.reduced_tol, reduced_relax=args.reduced_relax,
+                  reduced_gap=args.reduced_gap, seconds=out,
                   ratio=out["stressed"]["total"] / out["unstressed"]["total"],
                   load_before=load_before, load_after=_load())
     print(json.dumps(record, indent=1))
@@ -217,6 +219,7 @@ def main():
     b.add_argument("--samples", type=int, default=100)
     b.add_argument("--reduced-tol", type=float, default=0.01)
     b.add_argument("--reduced-relax", type=float, default=30.0)
+    b.add_argument("--reduced-gap", type=float, default=0.0)
     args = ap.parse_args()
     dict(sample=sample_cost, stokes=stokes_cost, path=path_cost)[args.what](args)
 

@@ -19,6 +19,10 @@ waves are those of the lowest shell, |n|^2 = 1
 (:func:`granmpi.modes.planewaves.plane_wave_block`). ``--smoke``: the smallest n
 given (at most 8), no relaxation, 2 samples. ``--relax-dt``: the relaxation's DPD-VV
 steps (default 0.1, the sampler's); the step's bias on Psi is measured this way.
+``--relax-gap``: the chain's gaps (``ReducedSampler(relax_gap=...)``). Besides the
+expected values of the reduced solution, each row holds the samples' own means of
+S_v(q_1) and of the K_l thirds over their DPD-VV values, with errors from batch
+means (``--batch`` samples a batch: a chain's samples are correlated).
 """
 
 import os
@@ -42,6 +46,11 @@ def main():
                     help="relaxation times of the sampler, each with every n")
     ap.add_argument("--relax-dt", type=float, nargs="+", default=[0.1],
                     help="DPD-VV steps of the relaxation, each with every relaxation time > 0")
+    ap.add_argument("--relax-gap", type=float, nargs="+", default=[0.0],
+                    help="the chain's gaps (0: independent draws), each with every relaxation "
+                         "time > 0")
+    ap.add_argument("--batch", type=int, default=10,
+                    help="samples per batch for the sample means' errors")
     args = ap.parse_args()
     if args.smoke:
         args.ns, args.relax, args.samples = [min(8, *args.ns)], [0.0], 2
@@ -77,30 +86,50 @@ def main():
     from granmpi.reduced import ReducedSampler
 
     rows = []
-    runs = [(n, relax, dt) for n in args.ns for relax in args.relax
-            for dt in (args.relax_dt if relax > 0 else args.relax_dt[:1])]
-    for n, relax, dt in runs:
+    runs = [(n, relax, dt, gap) for n in args.ns for relax in args.relax
+            for dt in (args.relax_dt if relax > 0 else args.relax_dt[:1])
+            for gap in (args.relax_gap if relax > 0 else [0.0])]
+    columns = np.hstack([vectors.T, waves])
+    for n, relax, dt, gap in runs:
         t = time.perf_counter()
         s = ReducedSampler(p, K, damping, kappa[:n], vectors[:n], md["B"], 11,
                            eta_n=float(a["eta_n"]), need_u=False, relax_time=relax,
-                           relax_dt=dt)
+                           relax_dt=dt, relax_gap=gap)
         setup = time.perf_counter() - t
-        full, half = s.quadratic(np.hstack([vectors.T, waves]))
+        full, half = s.quadratic(columns)
         m = len(kappa)
         kl = 0.5 * full[:m]
         sv = full[m:].sum() / (3 * p.n)
         t = time.perf_counter()
-        psi = []
+        psi, sv_samples, k_samples = [], [], []
         for i in range(args.samples):
             s.sample(i)
             psi.append(float(comm.allreduce(align.sample(s.v).sum())) / p.n)
+            proj = np.array(comm.allreduce(columns.T @ s.v.getArray(readonly=True)))
+            k_samples.append(thirds(0.5 * proj[:m] ** 2))
+            sv_samples.append(float((proj[m:] ** 2).sum()) / (3 * p.n))
         per = (time.perf_counter() - t) / args.samples
         s.destroy()
-        row = dict(n=n, relax_time=relax, relax_dt=dt, K_thirds=thirds(kl), sv_low=float(sv),
-                   psi=float(np.mean(psi)),
-                   psi_err=float(np.std(psi) / np.sqrt(len(psi))),
+
+        def batched(values):  # mean and its error from batch means (samples may be a chain)
+            values = np.asarray(values, dtype=np.float64)
+            b = max(1, min(args.batch, len(values) // 2))
+            means = values[:len(values) // b * b].reshape(-1, b, *values.shape[1:]).mean(axis=1)
+            return values.mean(axis=0), means.std(axis=0, ddof=1) / np.sqrt(len(means))
+
+        sv_mean, sv_err = batched(sv_samples)
+        k_mean, k_err = batched(k_samples)
+        psi_mean, psi_err = batched(psi)
+        row = dict(n=n, relax_time=relax, relax_dt=dt, relax_gap=gap, K_thirds=thirds(kl),
+                   sv_low=float(sv), psi=float(psi_mean), psi_err=float(psi_err),
                    K_ratio=[x / y for x, y in zip(thirds(kl), md["K_thirds"])],
-                   sv_ratio=float(sv) / md["sv_low"], psi_ratio=float(np.mean(psi)) / md["psi"],
+                   sv_ratio=float(sv) / md["sv_low"], psi_ratio=float(psi_mean) / md["psi"],
+                   psi_ratio_err=float(psi_err) / md["psi"],
+                   sv_samples_ratio=float(sv_mean) / md["sv_low"],
+                   sv_samples_ratio_err=float(sv_err) / md["sv_low"],
+                   K_samples_ratio=[float(x / y) for x, y in zip(k_mean, md["K_thirds"])],
+                   K_samples_ratio_err=[float(x / y) for x, y in zip(k_err, md["K_thirds"])],
+                   batch=args.batch, samples=args.samples,
                    setup_seconds=setup, seconds_per_sample=per)
         rows.append(row)
         if comm.Get_rank() == 0:

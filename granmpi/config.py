@@ -68,7 +68,4 @@ class ExactConfig:
     """
 
     def check(self):
-        if self.reduced_gap > 0 and self.reduced_relax <= 0:
-            raise InputError("--reduced-gap needs --reduced-relax > 0: the chain's first sample "
-                             "is relaxed by it")
         return self

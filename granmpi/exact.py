@@ -319,6 +319,7 @@ class ExactRun(Run):
         c, p = self.config, self.packing
         n_dofs = 3 * p.n
         need_u = bool({"energy", "contacts"} & set(c.observe))
+        gap = c.reduced_gap if c.reduced_relax > 0 else 0.0  # no dynamics, no chain
         stored = 0 if self.vectors is None else len(self.vectors)
         n = min(c.reduced_modes or max(64, 2 * stored), n_dofs - 3)
         columns = self._check_columns()
@@ -331,7 +332,7 @@ class ExactRun(Run):
                 kappa, vectors = found.eigenvalues, found.vectors
             sampler = ReducedSampler(p, self.H, self.damping, kappa, vectors, c.B, c.seed,
                                      eta_n=c.eta_n, eta_t=c.eta_t, rtol=c.rtol, need_u=need_u,
-                                     relax_time=c.reduced_relax, relax_gap=c.reduced_gap)
+                                     relax_time=c.reduced_relax, relax_gap=gap)
             raw = sampler.quadratic(columns, complement=True)
             full, half, rest = (self._checked_values(x) for x in raw)
             parts = [max(ESTIMATE_FACTOR * relative_change(full[sel], half[sel]),
@@ -353,7 +354,8 @@ class ExactRun(Run):
         m = self._n_check_modes
         self._stored_quadratic = raw[0][:m], raw[1][:m]  # the stored modes': K_l needs them
         self.reduced = dict(reduced_n=n, reduced_kappa_n=float(kappa[-1]),
-                            reduced_error_estimate=estimate, reduced_tol=c.reduced_tol)
+                            reduced_error_estimate=estimate, reduced_tol=c.reduced_tol,
+                            reduced_sampling="chain" if gap > 0 else "independent")
         return sampler
 
     def _check_columns(self):

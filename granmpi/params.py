@@ -287,10 +287,10 @@ SPEC = (
           "the full stressed dynamics (DPD-VV, dt = 0.1) before it is observed, so its fast, "
           "local part (Psi) relaxes to the true steady state; 0: none", ("sample",),
           toml="exact.reduced_relax", check=(lambda v: v >= 0, "non-negative")),
-    Param("reduced_gap", float, 0.0, "reduced method: 0 draws every sample afresh and "
-          "relaxes it by --reduced-relax; a time > 0 makes the samples one chain: the first "
-          "relaxed by --reduced-relax, each next one the trajectory's state with the reduced "
-          "block drawn afresh, evolved by this time", ("sample",), toml="exact.reduced_gap",
+    Param("reduced_gap", float, 5.0, "reduced method with --reduced-relax > 0: the samples "
+          "are one chain, the first relaxed by --reduced-relax, each next one the trajectory's "
+          "state with the reduced block drawn afresh, evolved by this time; 0: every sample "
+          "drawn afresh and relaxed by --reduced-relax", ("sample",), toml="exact.reduced_gap",
           check=(lambda v: v >= 0, "non-negative")),
     Param("reduced_max_modes", int, 2048, "reduced method: the largest n tried before the "
           "tolerance is declared out of reach", ("sample",), toml="exact.reduced_max_modes",

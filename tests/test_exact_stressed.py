@@ -191,18 +191,24 @@ def test_a_chain_resumes_bitwise(stressed, module_tmp):
     b = run_exact(COMM, parts, cfg, LOG, resume=True)
     for key in a["data"]:
         assert np.array_equal(a["data"][key], b["data"][key], equal_nan=True), key
-    assert a["attrs"]["reduced_gap"] == 1.0
+    assert a["attrs"]["reduced_gap"] == 1.0 and a["attrs"]["reduced_sampling"] == "chain"
     # independent draws (no gap) are another set of samples
     other = copy_shared(stressed["path"], module_tmp, "chain-none.h5")
     c = run_exact(COMM, other, _config(stressed_method="reduced", reduced_modes=8,
-                                       reduced_tol=0.99, samples=16, reduced_relax=3.0), LOG)
+                                       reduced_tol=0.99, samples=16, reduced_relax=3.0,
+                                       reduced_gap=0.0), LOG)
     assert not np.array_equal(a["data"]["kinetic_energy"], c["data"]["kinetic_energy"])
 
 
-def test_a_gap_without_relaxation_is_refused(stressed, module_tmp):
-    path = copy_shared(stressed["path"], module_tmp, "gap-only.h5")
-    code = main(["sample", path, "--model", "normal", "--hessian-model", "stressed",
-                 "--stressed-method", "reduced", "--reduced-relax", "0", "--reduced-gap", "2"])
-    assert code == 2
-    with h5py.File(path, "r") as f:
-        assert "results" not in f
+def test_without_relaxation_the_draws_are_independent(stressed, module_tmp):
+    """--reduced-relax 0: no dynamics, so no chain whatever --reduced-gap says: the same
+    samples as with --reduced-gap 0."""
+    out = []
+    for gap in (5.0, 0.0):
+        path = copy_shared(stressed["path"], module_tmp, f"no-relax-{gap}.h5")
+        out.append(run_exact(COMM, path, _config(stressed_method="reduced", reduced_modes=8,
+                                                 reduced_tol=0.99, samples=6, reduced_relax=0.0,
+                                                 reduced_gap=gap), LOG))
+    assert out[0]["attrs"]["reduced_sampling"] == "independent"
+    for key in out[1]["data"]:
+        assert np.array_equal(out[0]["data"][key], out[1]["data"][key], equal_nan=True), key

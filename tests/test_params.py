@@ -84,7 +84,7 @@ EXACT_FIELDS = [("model", "normal"), ("samples", 100), ("B", 1e-4), ("eta_s", 0.
                 ("expected_sv", params.EXPECTED_SV_DEFAULT),  # a choice of the runs' owner
                 ("snapshot", False), ("hessian_model", "unstressed"), ("stressed_method", "auto"),
                 ("reduced_tol", 0.01), ("reduced_modes", 0), ("reduced_relax", 30.0),
-                ("reduced_gap", 0.0), ("reduced_max_modes", 2048),
+                ("reduced_gap", 5.0), ("reduced_max_modes", 2048),
                 ("petsc_options", "{}")]
 
 
