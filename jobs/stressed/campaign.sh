@@ -2,8 +2,8 @@
 # The stressed campaign: the mini campaign's packings (jobs/mini, same packing keys and
 # seeds, so the same packings bit for bit) in the stressed limit, the exact steady state
 # of m u'' + Gamma u' + K u = F^R with K the full Hessian (prestress kept), the small-B
-# limit of eq. 1: 7 sizes from N = 1000 to 64000 (8 packings up to N = 16000, 3 at
-# 32000, 2 at 64000), each with K's lowest modes (200 at N = 1000), moduli, and
+# limit of eq. 1: 7 sizes from N = 1000 to 64000 (8 packings up to N = 16000, 2 at
+# 32000 and 2 at 64000), each with K's lowest modes (200 at N = 1000), moduli, and
 # exact samples of the Stokes and normal models (the normal model by the dense Lyapunov
 # solve up to N = 500, the reduced Lyapunov method above it, reduced_tol = 0.3); then
 # the summary, the figures and the report, overlaid on the paper's model where its
@@ -25,5 +25,6 @@ set -uo pipefail
 cd "$(dirname "$0")/../.."
 OUT=${1:-out/stressed}
 export JOBS=${JOBS:-jobs/stressed} NAME=${NAME:-stressed}
+export SIZES=${SIZES:-"64000:2 32000:2 16000:8 8000:8 4000:8 2000:8 1000:8"}
 export OVERLAY=${OVERLAY-out/mini/summary.h5}
 exec bash jobs/mini/campaign.sh "$OUT"
