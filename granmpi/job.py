@@ -187,6 +187,17 @@ def _stages(comm, job, logger, resume, force, folder, command):
         with h5_open(comm, path, "r") as f:
             return group in f
 
+    def modes_done():
+        """/modes there with every pair asked for (a stage that stopped short of them
+        stores the converged ones and fails: a resumed job computes them again)."""
+        if not done("modes"):
+            return False
+        from .io.hdf5 import h5_open
+
+        with h5_open(comm, path, "r") as f:
+            a = f["modes"].attrs
+            return int(a.get("n_converged", 0)) >= int(a.get("n_requested", 0))
+
     def has_checkpoint(model, kind):
         return comm.bcast(os.path.exists(checkpoint_path(path, model, kind))
                           if comm.Get_rank() == 0 else None)
@@ -203,7 +214,7 @@ def _stages(comm, job, logger, resume, force, folder, command):
         _record_job(comm, path, job)
         resume = False
     need_modes, need_vectors, need_elastic = _needs(job)
-    if need_modes and not (resume and done("modes")):
+    if need_modes and not (resume and modes_done()):
         from .modes import ModesConfig
 
         config = config_from_job(ModesConfig, job, nev=job["modes"]["nev"] or "all",

@@ -117,6 +117,26 @@ def test_a_job_runs_only_what_it_asks_and_resumes(shared_tmp, comm):
     assert not [name for name in os.listdir(shared_tmp) if ".grp-" in name]
 
 
+def test_a_resumed_job_computes_modes_that_stopped_short_again(shared_tmp, comm):
+    """A modes stage that stored fewer pairs than asked (it failed) is not done: --resume
+    computes the modes again, and then the rest."""
+    job_file = write_on_root(comm, os.path.join(shared_tmp, "short.toml"),
+                             '[job]\noutput = "short_s{seed}.h5"\n[packing]\nn = 100\n'
+                             '[modes]\nnev = 6\n[observe]\nquantities = ["modes"]\n'
+                             'q_max = 4.0\n[exact]\nmodels = ["stokes"]\nsamples = 4\n')
+    assert main(["run", job_file, "--seed", "1", "--output-dir", shared_tmp]) == 0
+    path = os.path.join(shared_tmp, "short_s1.h5")
+    if comm.rank == 0:  # what a stage that converged 2 of 6 pairs leaves, without results
+        with h5py.File(path, "a") as f:
+            del f["results"]
+            f["modes"].attrs["n_converged"] = 2
+    comm.Barrier()
+    assert main(["run", job_file, "--seed", "1", "--output-dir", shared_tmp, "--resume"]) == 0
+    with h5py.File(path, "r") as f:
+        assert f["modes"].attrs["n_converged"] == 6 and len(f["modes/eigenvalues"]) == 6
+        assert "exact" in f["results/stokes"]
+
+
 def test_a_consolidated_job_leaves_one_self_contained_file(shared_tmp, comm):
     """[job] consolidate: the same datasets as the job without it, in one file."""
     from granmpi.io.generations import generation_files
