@@ -13,7 +13,7 @@ From a summary (``aggregate.py``) and the result files it names:
 - the mean instantaneous Psi per N and model, and the fraction of contacts
   open at a sample (the linear model's own check);
 - the seconds per stage summed over each size's packings, read from the
-  files (FIRE minimisation, the eigensolve, exact sampling with its expected
+  files (FIRE minimisation, the eigensolve, exact sampling with its set-up and expected
   values), and the jobs' wall time from ``--times`` (tab-separated N, seed,
   seconds as ``jobs/mini/campaign.sh`` writes them; a row ``all`` is the
   whole campaign's wall time): the rest of a job's time is start-up, the
@@ -347,7 +347,8 @@ def stage_seconds(paths):
                 row["modes"] += float(json.loads(f["modes"].attrs["settings"]).get("seconds", 0))
             for _, _, g in result_groups(f, ("exact",)):
                 row["exact"] += float(g.attrs["wall_seconds"]) + float(
-                    g.attrs.get("expected_seconds", 0.0))
+                    g.attrs.get("expected_seconds", 0.0)) + float(
+                    g.attrs.get("setup_seconds", 0.0))
     return out
 
 

@@ -286,6 +286,7 @@ class ExactRun(Run):
 
     def prepare(self):
         c, p = self.config, self.packing
+        start = time.perf_counter()
         stressed = c.hessian_model == "stressed"
         self.H = assemble_hessian(p, stressed=stressed)
         self.damping = damping_operator(c.model, self.H, p, eta_s=c.eta_s, eta_n=c.eta_n,
@@ -307,6 +308,8 @@ class ExactRun(Run):
         else:
             self.sampler = self._reduced_sampler()
         self.next, self.wall, self.total = 0, 0.0, c.samples
+        # the operators and the sampler (the reduced method's modes of K and solves included)
+        self.setup_seconds = time.perf_counter() - start
         self.logger.info("sample: %s model, N = %d, %d samples, B = %g, seed %d", c.model, p.n,
                          c.samples, c.B, c.seed)
         if self.resume:
@@ -433,6 +436,7 @@ class ExactRun(Run):
         attrs.update(observe=",".join(c.observe), mass=p.attrs["mass"],
                      spring_constant=p.attrs["spring_constant"], wall_seconds=self.wall,
                      expected_seconds=time.perf_counter() - start,
+                     setup_seconds=self.setup_seconds,
                      seconds_per_sample=self.wall / c.samples, n_ranks=self.comm.Get_size(),
                      cg_iterations_mean=float(its.mean()) if len(its) else 0.0,
                      cg_iterations_max=int(its.max()) if len(its) else 0,

@@ -104,6 +104,7 @@ def test_reduced_path_lies_within_its_estimate(stressed, module_tmp):
     data, attrs = _result(path)
     assert attrs["method"] == "reduced Lyapunov"
     assert attrs["reduced_n"] == 48 and attrs["reduced_error_estimate"] <= 0.5
+    assert attrs["setup_seconds"] > 0  # the modes and solves of the set-up, recorded
     E = stressed["E"]
     exact = 0.5 * np.einsum("al,ab,bl->l", E, stressed["cvv"], E)
     # the largest relative error is below the recorded estimate (the largest relative change
