@@ -12,10 +12,9 @@
 # Launch:   make stressed-campaign     (or: bash jobs/stressed/campaign.sh [OUT])
 #           Run make mini-campaign first (into out/mini) to overlay the paper's model
 #           on the same packings; OVERLAY=PATH names another summary, OVERLAY= none.
-# Cost:     N = 1000 to 16000 (SIZES="16000:8 8000:8 4000:8 2000:8 1000:8", 40 packings):
-#           96 CPU minutes on a 2-core machine (docs/campaign-stressed.md); the
-#           stressed Stokes sampler is most of it at 16000 and is too dear at 32000 and
-#           64000 for one machine (46 s a sample at 32000).
+# Cost:     58 minutes of wall time on a 2-core, 24 GiB machine for the default SIZES (44
+#           packings; docs/campaign-stressed.md), most of it the two N = 64000 jobs
+#           (about 10 GiB each at their 512 modes of K, side by side).
 # Resume:   run it again: finished jobs are skipped, unfinished ones resume
 #           (granmpi run --resume), and the summary is rebuilt.
 # Settings: those of jobs/mini/campaign.sh, which this runs (PARALLEL, RANKS, SIZES):
