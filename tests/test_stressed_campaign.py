@@ -258,12 +258,19 @@ def test_stressed_jobs_mirror_the_mini_jobs():
         # reduced method's n would otherwise be the whole spectrum)
         assert job["modes"]["nev"] == (200 if n == 1000 else mini["modes"]["nev"])
         assert job["exact"]["samples"] == mini["exact"]["samples"]
-        assert job["exact"]["reduced_tol"] == 0.3 and job["exact"]["expected_sv"] == "lowest"
+        # 0.35 at N = 64000, where 512 modes of K reach 0.32 and 0.35 and 1024 do not fit
+        # two jobs side by side in 24 GiB
+        assert job["exact"]["reduced_tol"] == (0.35 if n == 64000 else 0.3)
+        assert job["exact"]["expected_sv"] == "lowest"
         assert set(job["exact"]["models"]) == {"stokes", "normal"}
         assert "modes" in job["observe"]["quantities"]  # K's vectors are stored
         assert job["job"]["output"].startswith("stressed_N{n}")
     wrapper = open(os.path.join(ROOT, "jobs", "stressed", "campaign.sh")).read()
     assert "jobs/mini/campaign.sh" in wrapper and "JOBS=" in wrapper and "NAME=" in wrapper
+    # its own sizes: every size of the mini campaign, fewer packings at 32000
+    line = next(ln for ln in wrapper.splitlines() if ln.startswith("export SIZES="))
+    own = [int(e.split(":")[0]) for e in line.split('"')[1].split()]
+    assert sorted(own) == sorted(sizes)
     for word in ("Launch:", "Cost:", "Resume:"):
         assert word in wrapper
     assert "stressed-campaign:" in open(os.path.join(ROOT, "Makefile")).read()
