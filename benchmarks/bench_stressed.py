@@ -40,13 +40,24 @@ def _load():
     return [f"{x:.2f}" for x in harness.loadavg()]
 
 
+def _packing_and_modes(comm, args):
+    """(packing, H, K, the args.modes lowest modes of K, their seconds)."""
+    from granmpi.io import read_packing
+    from granmpi.modes import lowest_modes
+    from granmpi.operators import assemble_hessian
+
+    p = read_packing(comm, args.packing)
+    H, K = assemble_hessian(p), assemble_hessian(p, stressed=True)
+    t = time.perf_counter()
+    modes = lowest_modes(comm, K, args.modes, positions=p.positions, box=p.box)
+    return p, H, K, modes, time.perf_counter() - t
+
+
 def sample_cost(args):
     import numpy as np
     from mpi4py import MPI
 
-    from granmpi.io import read_packing
-    from granmpi.modes import lowest_modes
-    from granmpi.operators import assemble_hessian, damping_operator, destroying
+    from granmpi.operators import damping_operator, destroying
     from granmpi.reduced import ReducedSampler
     from granmpi.sampling import ExactSampler
 
@@ -54,11 +65,7 @@ def sample_cost(args):
     if args.smoke:
         args.modes, args.rounds, args.relax = 8, 1, 1.0
     load_before = _load()
-    p = read_packing(comm, args.packing)
-    H, K = assemble_hessian(p), assemble_hessian(p, stressed=True)
-    t = time.perf_counter()
-    modes = lowest_modes(comm, K, args.modes, positions=p.positions, box=p.box)
-    t_modes = time.perf_counter() - t
+    p, H, K, modes, t_modes = _packing_and_modes(comm, args)
     with destroying(H, K), damping_operator("normal", H, p) as d_h, \
             damping_operator("normal", K, p) as d_k:
         plain = ExactSampler(p, H, d_h, 1e-4, 1)
@@ -103,20 +110,14 @@ def stokes_cost(args):
     import numpy as np
     from mpi4py import MPI
 
-    from granmpi.io import read_packing
-    from granmpi.modes import lowest_modes
-    from granmpi.operators import assemble_hessian, damping_operator, destroying
+    from granmpi.operators import damping_operator, destroying
     from granmpi.sampling import ExactSampler
 
     comm = MPI.COMM_WORLD
     if args.smoke:
         args.modes, args.rounds = 4, 1
     load_before = _load()
-    p = read_packing(comm, args.packing)
-    H, K = assemble_hessian(p), assemble_hessian(p, stressed=True)
-    t = time.perf_counter()
-    modes = lowest_modes(comm, K, args.modes, positions=p.positions, box=p.box)
-    t_modes = time.perf_counter() - t
+    p, H, K, modes, t_modes = _packing_and_modes(comm, args)
     with destroying(H, K), damping_operator("stokes", H, p) as d_h, \
             damping_operator("stokes", K, p) as d_k:
         samplers = dict(
