@@ -40,6 +40,16 @@ def _load():
     return [f"{x:.2f}" for x in harness.loadavg()]
 
 
+def _sampling(sampler):
+    """One sample with ``sampler`` per call, each with the next sample index."""
+    index = [0]  # the sampler's own sample counter
+
+    def one():
+        sampler.sample(index[0])
+        index[0] += 1
+    return one
+
+
 def _packing_and_modes(comm, args):
     """(packing, H, K, the args.modes lowest modes of K, their seconds)."""
     from granmpi.io import read_packing
@@ -78,16 +88,8 @@ def sample_cost(args):
         t_setup = (time.perf_counter() - t) / len(reduced)
         samplers = dict(unstressed=plain, **reduced)
 
-        def sampling(s):
-            index = [0]  # each sampler's own sample counter
-
-            def one():
-                s.sample(index[0])
-                index[0] += 1
-            return one
-
         # interleaved: each round samples with each, in turn
-        times = harness.interleaved({name: sampling(s) for name, s in samplers.items()},
+        times = harness.interleaved({name: _sampling(s) for name, s in samplers.items()},
                                     args.rounds, comm=comm)
         for s in samplers.values():
             s.destroy()
@@ -126,15 +128,7 @@ def stokes_cost(args):
             stressed_series=ExactSampler(p, K, d_k, 1e-4, 1,
                                          modes=(modes.eigenvalues, modes.vectors)))
 
-        def sampling(s):
-            index = [0]
-
-            def one():
-                s.sample(index[0])
-                index[0] += 1
-            return one
-
-        times = harness.interleaved({name: sampling(s) for name, s in samplers.items()},
+        times = harness.interleaved({name: _sampling(s) for name, s in samplers.items()},
                                     args.rounds, comm=comm)
         # the two routes to K^(-1/2) give the same u (same random numbers)
         a, b = samplers["stressed_lanczos"].u, samplers["stressed_series"].u

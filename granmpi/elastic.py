@@ -68,7 +68,8 @@ C_aacc / 3) / 10``): :func:`wave_speeds` of H gives the c_L and c_T of
 import numpy as np
 
 from .errors import ConvergenceError
-from .operators import _incidences, cg_solver, compatibility_matrix, contact_geometry
+from .operators import (cg_solver, compatibility_matrix, contact_geometry, incidences,
+                        prestress_stiffness)
 from .parallel import exact_sum
 
 __all__ = ["shear_strains", "BULK_STRAIN", "strain_energies", "elastic_moduli", "wave_tensor",
@@ -154,7 +155,7 @@ def _contact_blocks(packing):
     vectors n' = (x_p - x_q) / r, the distances r and the blocks K_c of the stressed
     Hessian's form, ``k n n^T - k (sigma - r) / r (I - n n^T)`` (collective)."""
     k, sigma = packing.attrs["spring_constant"], packing.attrs["diameter"]
-    p, q, n, r = _incidences(packing)
+    p, q, n, r = incidences(packing)
     n = np.where((p < q)[:, None], n, -n)  # n is (x_i - x_j) / r with i < j
     nn = n[:, :, None] * n[:, None, :]
     return p, q, n, r, nn, k, sigma
@@ -172,7 +173,7 @@ def wave_tensor(packing, hessian, rtol=1e-10, max_it=50_000):
     """
     stressed = bool(hessian.getAttr("granmpi_stressed"))
     p, q, n, r, nn, k, sigma = _contact_blocks(packing)
-    transverse = -k * (sigma - r) / r if stressed else np.zeros_like(r)
+    transverse = prestress_stiffness(r, k, sigma) if stressed else np.zeros_like(r)
     blocks = k * nn + transverse[:, None, None] * (np.eye(3) - nn)
     # K_c d_c for F = e_a e_b^T, d_c = r n'_b e_a: r n'_b (K_c)[:, a], per incidence (m, 3, a, b)
     force = r[:, None, None, None] * blocks[:, :, :, None] * n[:, None, None, :]

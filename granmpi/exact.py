@@ -294,7 +294,7 @@ class ExactRun(Run):
         self.obs = Observers(self.comm, p, self.vectors, c.observe, c.q_max, c.sv_shells,
                              c.sv_per_bin, (1, 1, 1), potential=self.H if stressed else None,
                              extra=self.extra_observables)
-        need_u = bool({"energy", "contacts"} & set(c.observe))
+        need_u = self.need_u = bool({"energy", "contacts"} & set(c.observe))  # what reads u
         if self.method == "commuting":
             modes = None
             if stressed and need_u and self.vectors is not None \
@@ -321,7 +321,6 @@ class ExactRun(Run):
 
         c, p = self.config, self.packing
         n_dofs = 3 * p.n
-        need_u = bool({"energy", "contacts"} & set(c.observe))
         gap = c.reduced_gap if c.reduced_relax > 0 else 0.0  # no dynamics, no chain
         stored = 0 if self.vectors is None else len(self.vectors)
         n = min(c.reduced_modes or max(64, 2 * stored), n_dofs - 3)
@@ -334,7 +333,7 @@ class ExactRun(Run):
                                      logger=self.logger)
                 kappa, vectors = found.eigenvalues, found.vectors
             sampler = ReducedSampler(p, self.H, self.damping, kappa, vectors, c.B, c.seed,
-                                     eta_n=c.eta_n, eta_t=c.eta_t, rtol=c.rtol, need_u=need_u,
+                                     eta_n=c.eta_n, eta_t=c.eta_t, rtol=c.rtol, need_u=self.need_u,
                                      relax_time=c.reduced_relax, relax_gap=gap)
             raw = sampler.quadratic(columns, complement=True)
             full, half, rest = (self._checked_values(x) for x in raw)

@@ -59,7 +59,7 @@ __all__ = ["Destroyable", "contact_geometry", "assemble_hessian", "contact_hessi
            "compatibility_matrix", "contact_laplacian", "translation_nullspace",
            "translation_vectors", "damping_operator", "Damping", "DAMPING_MODELS",
            "to_dense", "destroying", "DENSE_LIMIT", "floppiness", "require_rigid",
-           "cg_solver"]
+           "cg_solver", "incidences", "prestress_stiffness"]
 
 DAMPING_MODELS = MODELS
 
@@ -121,7 +121,13 @@ def _kind(mat, prefix, allowed=("sbaij", "baij", "aij")):
     raise InputError(f"-{prefix}mat_type {kind} is not supported: use one of {', '.join(allowed)}")
 
 
-def _incidences(packing):
+def prestress_stiffness(r, k, sigma):
+    """The transverse coefficient of the stressed K's contact blocks, ``-k (sigma - r) / r``:
+    K_c = k n n^T + this (I - n n^T) (the unstressed H has none)."""
+    return -k * (sigma - r) / r
+
+
+def incidences(packing):
     """Each contact once per owned end: (p, q, n, r), p the owned particle, q its
     partner (global indices), sorted by (p, q), so every row lists its partners
     in the order of their global indices (collective)."""
@@ -142,7 +148,7 @@ def _pair_operator(packing, prefix, normal, transverse):
     ``normal`` and ``transverse`` map the contact distances r to per-contact
     coefficients. Diagonal blocks are minus the sum of the row's others.
     """
-    p, q, n, r = _incidences(packing)
+    p, q, n, r = incidences(packing)
     lo, n_own = packing.offset, len(packing.positions)
     hi = lo + n_own
     nn = n[:, :, None] * n[:, None, :]
@@ -224,7 +230,7 @@ def assemble_hessian(packing, stressed=False, prefix="granmpi_hessian_"):
     semi-definite: solve with it only on the complement of the translations.
     """
     k, sigma = packing.attrs["spring_constant"], packing.attrs["diameter"]
-    transverse = (lambda r: -k * (sigma - r) / r) if stressed else np.zeros_like
+    transverse = (lambda r: prestress_stiffness(r, k, sigma)) if stressed else np.zeros_like
     mat = _pair_operator(packing, prefix, lambda r: np.full_like(r, k), transverse)
     if not stressed and mat.getType() != PETSc.Mat.Type.MPIBAIJ:  # 3.18 MPIBAIJ refuses MAT_SPD
         mat.setOption(_Opt.SPD, True)
@@ -319,10 +325,10 @@ def contact_hessian(packing, stressed=False):
     collective; the caller destroys it.
     """
     k, sigma = packing.attrs["spring_constant"], packing.attrs["diameter"]
-    p, q, n, r = _incidences(packing)
+    p, q, n, r = incidences(packing)
     lo, n_own = packing.offset, len(packing.positions)
     # blocks -(k n n^T + b (I - n n^T)), b = -k (sigma - r) / r for K
-    b = -k * (sigma - r) / r if stressed else np.zeros(0)
+    b = prestress_stiffness(r, k, sigma) if stressed else np.zeros(0)
     comm = packing.comm
     n_total = comm.allreduce(n_own)
     ctx = _ContactProduct(comm, lo, n_own, p, q, n, k, b)

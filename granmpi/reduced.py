@@ -56,7 +56,8 @@ from .modes import not_at_minimum
 from .noise import normal_forces
 from .operators import Destroyable, cg_solver, damping_factor
 from .params import default
-from .sampling import InverseSqrtSeries, chebyshev_inverse_sqrt, mean_free
+from .sampling import (SERIES_TOL, InverseSqrtSeries, chebyshev_inverse_sqrt, mean_free,
+                       rank_dots)
 
 __all__ = ["ReducedSampler", "reduced_lyapunov", "PREFIX", "chebyshev_inverse_sqrt"]
 
@@ -65,7 +66,6 @@ PREFIX = "granmpi_reduced_"
 # complement term (it would be the difference of two nearly equal numbers)
 IN_V = 1e-6
 SIGN_SEED = 0x5EED  # the key of the vector that fixes the modes' signs
-SERIES_TOL = 1e-8   # largest relative error of the series for x^(-1/2) on its interval
 RELAX_DT = 0.1      # DPD-VV step of the optional relaxation (omega_max dt about 0.27)
 RELAX_KEY = 0x9E3779B97F4A7C15  # added to the seed for the relaxation's noise
 
@@ -211,10 +211,7 @@ class ReducedSampler(Destroyable):
 
     def _dots(self, a, x):
         """a^T x over every rank's rows (a: columns, x: a vector or columns)."""
-        local = a.T @ x
-        out = np.empty_like(local)
-        self.comm.Allreduce(local, out)
-        return out
+        return rank_dots(self.comm, a, x)
 
     def _solve(self, rhs, out):
         out.set(0.0)

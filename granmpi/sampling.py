@@ -57,7 +57,7 @@ from .operators import Destroyable, cg_solver, compatibility_matrix
 from .params import default
 
 __all__ = ["ExactSampler", "COMMUTING_MODELS", "PREFIX", "inverse_sqrt", "mean_free",
-           "InverseSqrtSeries", "chebyshev_inverse_sqrt"]
+           "InverseSqrtSeries", "chebyshev_inverse_sqrt", "rank_dots"]
 
 COMMUTING_MODELS = ("stokes", "normal", "mixed")
 PREFIX = "granmpi_sampler_"
@@ -102,6 +102,7 @@ class ExactSampler(Destroyable):
         self.A = compatibility_matrix(packing)
         self.m_own = self.A.getOwnershipRange()
         self.u, self.v = H.createVecs()
+        self.u.set(0.0)  # and so it stays when u is not asked for (need_u False)
         self._x, self._y = H.createVecs()
         self._z = self.A.createVecLeft()  # contacts
         self.iterations = []
@@ -166,8 +167,6 @@ class ExactSampler(Destroyable):
         """Fill u and v with steady-state sample ``index`` (collective)."""
         B, m, k = self.B, self.mass, self.k
         x, y, u, v = self._x, self._y, self.u, self.v
-        if not self.need_u:
-            u.set(0.0)
         if self.model == "stokes" and self.stressed:
             self._particles(index, 0, v)
             v.scale(math.sqrt(B / (m * self.eta_s)))
@@ -217,9 +216,18 @@ class ExactSampler(Destroyable):
             return
         series = self._series
         z = x.getArray(readonly=True).copy()
-        exact = series.V @ (series.dots(series.V, z) / np.sqrt(self._kappa))
+        exact = series.V @ (rank_dots(series.comm, series.V, z) / np.sqrt(self._kappa))
         u.setArray(series(z) + exact)
         self.iterations.append(series.products)
+
+
+def rank_dots(comm, a, x):
+    """a^T x summed over every rank's rows (a: this rank's columns, x: a vector or columns;
+    collective)."""
+    local = a.T @ x
+    out = np.empty_like(local)
+    comm.Allreduce(local, out)
+    return out
 
 
 def mean_free(comm, a, n_total):
@@ -252,10 +260,7 @@ def inverse_sqrt(K, rhs, out, rtol=1e-10, max_it=None, constraints=None):
     def deflate(x):
         mean_free(comm, x, n_total)
         if constraints is not None:
-            local = constraints.T @ x
-            coef = np.empty_like(local)
-            comm.Allreduce(local, coef)
-            x -= constraints @ coef
+            x -= constraints @ rank_dots(comm, constraints, x)
 
     b = rhs.getArray(readonly=True).copy()
     deflate(b)
@@ -331,17 +336,10 @@ class InverseSqrtSeries(Destroyable):
         self._x, self._y = K.createVecRight(), K.createVecLeft()
         self.products = 0
 
-    def dots(self, a, x):
-        """a^T x over every rank's rows (a: columns, x: a vector or columns)."""
-        local = a.T @ x
-        out = np.empty_like(local)
-        self.comm.Allreduce(local, out)
-        return out
-
     def deflate(self, x):
         """x less its translations and its part in span V (in place)."""
         mean_free(self.comm, x, self.n_total)
-        x -= self.V @ self.dots(self.V, x)
+        x -= self.V @ rank_dots(self.comm, self.V, x)
         return x
 
     def _coefficients(self):
