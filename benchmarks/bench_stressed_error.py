@@ -6,8 +6,9 @@
 
 One process, one rank (the reference is dense). The reference: the
 stationary covariance of ``m u'' + Gamma u' + K u = F^R`` (normal damping,
-the paper's eta_n and B) from LAPACK's Schur-based Lyapunov solve of order
-2 (3N - 3) in the eigenbasis of the stressed K (``--cache PREFIX`` keeps
+the paper's eta_n and B), the Lyapunov equation of order 2 (3N - 3) solved
+in the eigenbasis of the stressed K (:func:`granmpi.lyapunov.modal_lyapunov`,
+its residual recorded) (``--cache PREFIX`` keeps
 it in PREFIX_{kap,E,S}.npy). For each n: K_l of the lowest ``--modes`` modes
 and S_v of the lowest shell from the sampler's exact quadratic forms, Psi
 (the mean cosine between touching particles' velocities, paper eq. 16)
@@ -30,24 +31,26 @@ import harness  # benchmarks/ is the script's folder
 B, ETA = 1e-4, 0.158
 
 
-def reference(K, damping, cache):
+def reference(K, damping, cache, restart=20):
+    from granmpi.lyapunov import modal_lyapunov
     from granmpi.operators import to_dense
-    from granmpi.reduced import reduced_lyapunov
 
     if cache and os.path.exists(cache + "_S.npy"):
         return (np.load(cache + "_kap.npy"), np.load(cache + "_E.npy"),
-                np.load(cache + "_S.npy"), 0.0)
+                np.load(cache + "_S.npy"), dict(seconds=0.0, cached=True))
     t = time.perf_counter()
     kap, E = np.linalg.eigh(to_dense(K))
     kap, E = kap[3:], E[:, 3:]
     g = E.T @ to_dense(damping.matrix) @ E
-    S = reduced_lyapunov(kap, g, 1.0, B)
-    seconds = time.perf_counter() - t
+    eig_seconds = time.perf_counter() - t
+    S, info = modal_lyapunov(kap, g, 1.0, B, restart=restart)
+    info.update(seconds=time.perf_counter() - t, eigh_seconds=eig_seconds)
+    print(f"[bench] reference: {info}", flush=True)
     if cache:
         np.save(cache + "_kap.npy", kap)
         np.save(cache + "_E.npy", E)
         np.save(cache + "_S.npy", S)
-    return kap, E, S, seconds
+    return kap, E, S, info
 
 
 def main():
@@ -59,6 +62,9 @@ def main():
     ap.add_argument("--relax", type=float, nargs="+", default=[0.0],
                     help="relaxation times of the sampler (0: none), each with every n")
     ap.add_argument("--cache", default=None)
+    ap.add_argument("--restart", type=int, default=20,
+                    help="GMRES restart of the reference's Lyapunov solve (memory: restart + 12 "
+                         "blocks of (3N)^2 doubles)")
     args = ap.parse_args()
     if args.smoke:
         args.ns, args.modes, args.samples = [8, 16], 4, 3
@@ -77,7 +83,7 @@ def main():
     p = read_packing(comm, args.packing)
     K = assemble_hessian(p, stressed=True)
     damping = damping_operator("normal", K, p, eta_n=ETA)
-    kap, E, S, ref_seconds = reference(K, damping, args.cache)
+    kap, E, S, ref_info = reference(K, damping, args.cache, args.restart)
     r = len(kap)
     cvv = E @ S[r:, r:] @ E.T
     m = args.modes
@@ -126,7 +132,7 @@ def main():
         rows.append(row)
         print(harness.append_record(None, row), flush=True)
     record = dict(revision=rev, packing=os.path.basename(args.packing), n_particles=p.n,
-                  modes=m, samples=args.samples, reference_seconds=ref_seconds,
+                  modes=m, samples=args.samples, reference=ref_info,
                   exact_kl=exact_kl.tolist(), exact_sv=float(exact_sv), rows=rows)
     harness.append_record(args.out, record)
 

@@ -47,6 +47,7 @@ from .errors import ConvergenceError, InputError
 from .io.hdf5 import (check_checkpoint, check_group_free, check_same_config, h5_open,
                       read_modes_for, read_modes_hessian, read_packing, write_group)
 from .log import Progress
+from .lyapunov import modal_lyapunov
 from .noise import normal_forces
 from .config import ExactConfig
 from .observables import Observers
@@ -158,26 +159,22 @@ def expected_sv(packing, H, damping, B, waves, groups, rtol=default("rtol"), log
 def dense_lyapunov(H_dense, gamma_dense, mass, B):
     """Stationary covariance of (u, v) on the complement of the translations.
 
-    Returns (Q, S): Q (3N, 3N - 3) an orthonormal basis of the complement,
-    S (2 (3N - 3)) square the covariance of (Q^T u, Q^T v), from
-    ``A S + S A^T + D = 0`` with the noise's mean removed (the translations are
-    undamped in the tangential model, as in the normal one).
+    Returns (Q, S): Q (3N, 3N - 3) an orthonormal basis of the complement (the
+    eigenvectors of H there, ascending), S (2 (3N - 3)) square the covariance
+    of (Q^T u, Q^T v), from ``A S + S A^T + D = 0`` with the noise's mean
+    removed (the translations are undamped in the tangential model, as in the
+    normal one), solved in H's modes (:func:`granmpi.lyapunov.modal_lyapunov`).
     """
-    import scipy.linalg
-
     n3 = len(H_dense)
     t = np.zeros((n3, 3))
     for a in range(3):
         t[a::3, a] = 1.0 / math.sqrt(n3 // 3)
     q_full, _ = np.linalg.qr(np.concatenate([t, np.eye(n3)], axis=1))
     Q = q_full[:, 3:n3]
-    h, g = Q.T @ H_dense @ Q, Q.T @ gamma_dense @ Q
-    r = n3 - 3
-    A = np.block([[np.zeros((r, r)), np.eye(r)], [-h / mass, -g / mass]])
-    D = np.zeros((2 * r, 2 * r))
-    D[r:, r:] = 2.0 * B / mass**2 * np.eye(r)
-    S = scipy.linalg.solve_continuous_lyapunov(A, -D)
-    return Q, 0.5 * (S + S.T)
+    kappa, E = np.linalg.eigh(Q.T @ H_dense @ Q)
+    Q = Q @ E
+    S, _ = modal_lyapunov(kappa, Q.T @ gamma_dense @ Q, mass, B)
+    return Q, S
 
 
 class _DenseSampler:

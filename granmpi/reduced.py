@@ -4,8 +4,9 @@
 K the stressed Hessian (prestress kept: the small-B limit of eq. 1) and Gamma
 the normal, tangential or mixed damping. None of these Gamma commutes with K,
 so the stationary covariance does not split into K's modes: it solves a
-Lyapunov equation of order 6N. Densely (``granmpi.exact.dense_lyapunov``)
-that is O(N^3) and stops near N = 2000; this module reaches any N.
+Lyapunov equation of order 6N. Densely (``granmpi.exact.dense_lyapunov``,
+in K's modes by :mod:`granmpi.lyapunov`) that is O(N^3) and stops near
+N = 2000; this module reaches any N.
 
 **Reduced Lyapunov.** V (3N x n, orthonormal) holds the lowest n eigenvectors
 of K (eigenvalues kappa), the soft band where the prestress cancels most of H
@@ -52,6 +53,7 @@ import numpy as np
 
 from .dynamics import Integrator
 from .errors import ConvergenceError, InputError
+from .lyapunov import modal_lyapunov
 from .modes import not_at_minimum
 from .noise import normal_forces
 from .operators import Destroyable, cg_solver, damping_factor
@@ -72,15 +74,9 @@ RELAX_KEY = 0x9E3779B97F4A7C15  # added to the seed for the relaxation's noise
 
 def reduced_lyapunov(kappa, g, mass, B):
     """Stationary covariance S (2n x 2n) of (a, a') with ``m a'' + g a' + diag(kappa) a = f``,
-    ``<f f^T> = 2 B I delta``: the solution of ``A S + S A^T + D = 0`` (LAPACK, on every rank)."""
-    import scipy.linalg
-
-    n = len(kappa)
-    A = np.block([[np.zeros((n, n)), np.eye(n)], [-np.diag(kappa) / mass, -g / mass]])
-    D = np.zeros((2 * n, 2 * n))
-    D[n:, n:] = 2.0 * B / mass**2 * np.eye(n)
-    S = scipy.linalg.solve_continuous_lyapunov(A, -D)
-    return 0.5 * (S + S.T)
+    ``<f f^T> = 2 B I delta``: the solution of ``A S + S A^T + D = 0``
+    (:func:`granmpi.lyapunov.modal_lyapunov`, on every rank)."""
+    return modal_lyapunov(kappa, g, mass, B)[0]
 
 
 def _cholesky(S):

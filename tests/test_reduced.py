@@ -17,7 +17,8 @@ from granmpi.modes import FloppyError, lowest_modes
 from granmpi.operators import (assemble_hessian, damping_factor, damping_operator, destroying,
                                to_dense)
 from granmpi.packing import make_packing
-from granmpi.reduced import ReducedSampler, reduced_lyapunov, relative_change
+from granmpi.lyapunov import bartels_stewart
+from granmpi.reduced import ReducedSampler, relative_change
 
 from conftest import gather_rows
 
@@ -47,7 +48,7 @@ def _dense_truth(Kd, Gd):
     """Velocity covariance (3N x 3N) on the complement of the translations, every mode."""
     kap, E = np.linalg.eigh(Kd)
     kap, E = kap[3:], E[:, 3:]
-    S = reduced_lyapunov(kap, E.T @ Gd @ E, 1.0, B)
+    S = bartels_stewart(kap, E.T @ Gd @ E, 1.0, B)
     r = len(kap)
     return E @ S[r:, r:] @ E.T
 
@@ -56,7 +57,7 @@ def _reduced_reference(Kd, Gd, n, damped_translations):
     """The reduced approximation with an explicit complement basis Q."""
     kap, E = np.linalg.eigh(Kd)
     V = E[:, 3:3 + n]
-    S = reduced_lyapunov(kap[3:3 + n], V.T @ Gd @ V, 1.0, B)
+    S = bartels_stewart(kap[3:3 + n], V.T @ Gd @ V, 1.0, B)
     Q = E[:, 3 + n:] if not damped_translations else np.hstack([E[:, :3], E[:, 3 + n:]])
     return V @ S[n:, n:] @ V.T + B * Q @ np.linalg.inv(Q.T @ Gd @ Q) @ Q.T
 
