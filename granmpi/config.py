@@ -52,6 +52,12 @@ class MDConfig:
             if needed and value > self.steps:
                 raise InputError(f"--{name.replace('_', '-')} must lie in [1, --steps = "
                                  f"{self.steps}], got {value}")
+        if self.quench_every and self.dynamics != "nonlinear":
+            raise InputError("--quench-every counts hops of the nonlinear run: it needs "
+                             "--dynamics nonlinear")
+        if self.quench_every > self.steps:
+            raise InputError(f"--quench-every must lie in [0, --steps = {self.steps}], got "
+                             f"{self.quench_every}")
         if self.model == "stokes" and self.eta_s == 0 or self.model == "normal" and \
                 self.eta_n == 0 or self.model == "tangential" and self.eta_t == 0:
             raise InputError(f"the {self.model} model needs a positive damping coefficient")

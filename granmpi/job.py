@@ -229,7 +229,10 @@ def _stages(comm, job, logger, resume, force, folder, command):
             continue
         again = resume and has_checkpoint(model, kind)
         logger.info("job: md, %s model, %s dynamics", model, dynamics)
-        config = dataclasses.replace(md_config, model=model, dynamics=dynamics)
+        config = dataclasses.replace(md_config, model=model, dynamics=dynamics,
+                                     # hops are counted in the nonlinear runs only
+                                     quench_every=md_config.quench_every
+                                     if dynamics == "nonlinear" else 0)
         finished(stages.md(comm, path, config, logger, resume=again, force=not again,
                            command=command))
     for model in job["exact"]["models"]:

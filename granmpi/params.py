@@ -301,6 +301,12 @@ SPEC = (
     Param("petsc_options", dict, {}, "PETSc options of each exact run (names without the "
           "dash, starting granmpi_), recorded in its results", ("sample",), flag=None,
           toml="exact.petsc_options"),
+    Param("quench_every", int, 0, "steps between FIRE quenches of the nonlinear state, "
+          "which count hops between inherent structures (--dynamics nonlinear; 0: none)",
+          ("md",), toml="md.quench_every", check=_NONNEG),
+    Param("hop_distance", float, 0.05, "a particle has hopped when its quenched position "
+          "moved more than this between two quenches, sigma", ("md",), toml="md.hop_distance",
+          check=_POS),
     Param("checkpoint", str, None, "checkpoint file", _DYN, field=False,
           shown="FILE-stem.<model>-<md|nonlinear|exact>.ckpt.h5"),
     Param("checkpoint_every", float, 600.0, "seconds of wall time between checkpoints", _DYN,

@@ -36,6 +36,25 @@ import numpy as np
 
 OBS = ("K_low", "K_mid", "K_high", "sv_low", "kinetic", "psi")
 KINDS = ("unstressed", "stressed", "nonlinear")
+PHI = 0.74          # the paper's packing fraction, and a record's without one
+NOISE_SEED = 7      # the noise seed of a record without one
+THRESHOLDS = (0.05,)
+HOP_KEYS = ("hops", "hop_time", "hop_rate", "hop_rate_err", "hop_rate_upper", "hop_quenches",
+            "hop_quench_every", "hop_distance", "hop_transitions", "transition_rate",
+            "displaced_from_R")
+
+
+def _key(rec):
+    """What identifies a record: packing (N, phi, seed), noise seed, model, B, dt."""
+    return (rec["N"], rec.get("phi", PHI), rec["seed"], rec.get("noise_seed", NOISE_SEED),
+            rec["model"], rec["B"], rec.get("dt", 0.005))
+
+
+def _save(comm, path, records):
+    if comm.Get_rank() == 0:
+        with open(path + ".tmp", "w") as f:
+            json.dump(records, f, indent=1)
+        os.replace(path + ".tmp", path)
 
 
 def _summary(out):
@@ -50,7 +69,7 @@ def _summary(out):
     rec["psi"] = (a["psi_mean"], a["psi_mean_err"])
     for key in ("contacts_open_fraction_mean", "contacts_opened_fraction", "rearranged",
                 "rms_displacement", "new_contacts_per_contact", "quench_max_displacement",
-                "wall_seconds", "equil_steps"):
+                "wall_seconds", "equil_steps", "steps") + HOP_KEYS:
         if key in a:
             rec[key] = a[key].item() if hasattr(a[key], "item") else a[key]
     return rec
@@ -61,7 +80,7 @@ def run(args):
 
     from granmpi.io import write_modes, write_packing
     from granmpi.log import get_logger
-    from granmpi.dynamics import MDConfig, run_md
+    from granmpi.dynamics import EXIT_INTERRUPTED, MDConfig, checkpoint_path, run_md
     from granmpi.modes import lowest_modes
     from granmpi.operators import assemble_hessian, destroying
     from granmpi.packing import make_packing
@@ -69,14 +88,15 @@ def run(args):
     comm = MPI.COMM_WORLD
     log = get_logger(comm)
     os.makedirs(args.work, exist_ok=True)
-    files = {kind: os.path.join(args.work, f"N{args.n}_s{args.seed}_{kind}.h5")
+    tag = f"N{args.n}" + (f"_phi{args.phi:g}" if args.phi != PHI else "") + f"_s{args.seed}"
+    files = {kind: os.path.join(args.work, f"{tag}_{kind}.h5")
              for kind in ("unstressed", "stressed")}
     packing = None
     for kind, stressed in (("unstressed", False), ("stressed", True)):
         path = files[kind]
         if not os.path.exists(path):
             if packing is None:
-                packing = make_packing(comm, args.n, 0.74, seed=args.seed)
+                packing = make_packing(comm, args.n, args.phi, seed=args.seed)
             write_packing(comm, path[:-3] + ".part.h5", packing, force=True)
             with destroying(assemble_hessian(packing, stressed=stressed)) as H:
                 if args.nev == 0:
@@ -93,23 +113,35 @@ def run(args):
     if comm.Get_rank() == 0 and os.path.exists(args.output):
         with open(args.output) as f:
             records = json.load(f)
+    records = comm.bcast(records)
 
-    def one(kind, B):
+    def one(kind, B, noise_seed):
+        """One md run on its own copy of the packing; resumed from its checkpoint if a
+        killed invocation left one."""
         on_k = kind == "stressed" and args.stressed_modes == "stressed"
         src = files["stressed" if on_k else "unstressed"]
-        path = os.path.join(args.work, f"run_N{args.n}_s{args.seed}_{args.model}_{B:g}_{kind}"
-                                       f"{'' if on_k else '_Hmodes'}.h5")
-        if comm.Get_rank() == 0:
+        path = os.path.join(args.work, f"run_{tag}_{args.model}_{B:g}_{kind}"
+                                       f"{'' if on_k else '_Hmodes'}_noise{noise_seed}.h5")
+        dynamics = "nonlinear" if kind == "nonlinear" else "linear"
+        ckpt = checkpoint_path(path, args.model, "nonlinear" if kind == "nonlinear" else "md")
+        resume = os.path.exists(path) and os.path.exists(ckpt)
+        if comm.Get_rank() == 0 and not resume:
             shutil.copyfile(src, path)
         comm.Barrier()
         cfg = MDConfig(model=args.model, B=B, dt=args.dt, steps=args.steps, equil=args.equil,
                        sample_every=args.sample_every, sv_every=args.sv_every,
-                       psi_every=args.sv_every, q_max=args.q_max, seed=args.noise_seed,
+                       psi_every=args.sv_every, q_max=args.q_max, seed=noise_seed,
                        hessian_model="stressed" if kind == "stressed" else "unstressed",
-                       dynamics="nonlinear" if kind == "nonlinear" else "linear")
-        log.info("scan: N = %d, seed %d, %s model, B = %g, %s", args.n, args.seed, args.model,
-                 B, kind)
-        out = _summary(run_md(comm, path, cfg, log, force=True))
+                       dynamics=dynamics,
+                       quench_every=args.quench_every if kind == "nonlinear" else 0,
+                       hop_distance=args.hop_distance)
+        log.info("scan: N = %d, phi = %g, seed %d, noise seed %d, %s model, B = %g, %s%s",
+                 args.n, args.phi, args.seed, noise_seed, args.model, B, kind,
+                 " (resumed)" if resume else "")
+        result = run_md(comm, path, cfg, log, resume=resume, force=not resume)
+        if result is None:  # interrupted: the checkpoint stays for the next invocation
+            raise SystemExit(EXIT_INTERRUPTED)
+        out = _summary(result)
         out["modes"] = "stressed" if on_k else "unstressed"
         comm.Barrier()
         if comm.Get_rank() == 0:
@@ -118,46 +150,54 @@ def run(args):
 
     if args.redo_stressed:
         # the stressed linear run again, projected on the modes of H (those of the others)
-        lin = one("stressed", args.linear_B)
+        lin = one("stressed", args.linear_B, args.noise_seeds[0])
         for rec in records:
-            if (rec["N"], rec["seed"], rec["model"], rec.get("dt")) == (args.n, args.seed,
-                                                                        args.model, args.dt):
+            if (rec["N"], rec.get("phi", PHI), rec["seed"], rec["model"], rec.get("dt"),
+                    rec.get("noise_seed", NOISE_SEED)) == (args.n, args.phi, args.seed,
+                                                           args.model, args.dt,
+                                                           args.noise_seeds[0]):
                 if rec["stressed"].get("modes", "stressed") == "stressed":
                     rec["stressed_on_K_modes"] = rec["stressed"]
                 rec["stressed"] = _rescaled(lin, rec["B"] / args.linear_B)
                 rec["stressed"]["rescaled_from_B"] = args.linear_B
-        if comm.Get_rank() == 0:
-            with open(args.output + ".tmp", "w") as f:
-                json.dump(records, f, indent=1)
-            os.replace(args.output + ".tmp", args.output)
+        _save(comm, args.output, records)
         return
-    linear = {}
     kinds = ("nonlinear",) if args.nonlinear_only else tuple(args.kinds)
-    if args.linear_from:
-        with open(args.linear_from) as f:
-            linear = linear_from(json.load(f), args.n, args.seed, args.model, args.dt, kinds,
-                                 args.linear_B)
-        if not linear:
-            raise SystemExit(f"{args.linear_from}: no linear run of N = {args.n}, seed "
-                             f"{args.seed}, {args.model} model, dt = {args.dt}")
-    if not (args.linear_each or args.nonlinear_only):  # the rest once, rescaled to every B
-        for kind in KINDS[:2]:
-            if kind in kinds and kind not in linear:
-                linear[kind] = one(kind, args.linear_B)
-    for B in args.B:
-        rec = dict(N=args.n, seed=args.seed, model=args.model, B=B, steps=args.steps,
-                   dt=args.dt, nev=args.nev)
-        for kind in kinds:
-            if kind in linear:
-                rec[kind] = _rescaled(linear[kind], B / args.linear_B)
-                rec[kind].setdefault("rescaled_from_B", args.linear_B)
-            else:
-                rec[kind] = one(kind, B)
-        records.append(rec)
-        if comm.Get_rank() == 0:
-            with open(args.output + ".tmp", "w") as f:
-                json.dump(records, f, indent=1)
-            os.replace(args.output + ".tmp", args.output)
+    for noise_seed in args.noise_seeds:
+        here = dict(N=args.n, phi=args.phi, seed=args.seed, noise_seed=noise_seed,
+                    model=args.model, dt=args.dt)
+        done = {_key(r) for r in records if all(k in r for k in kinds)}
+        todo = [B for B in args.B if _key(dict(here, B=B)) not in done]
+        if not todo:
+            continue
+        # the linear runs: from -o's records of this packing and noise, or --linear-from
+        linear = linear_from([r for r in records if r.get("noise_seed", NOISE_SEED)
+                              == noise_seed and r.get("phi", PHI) == args.phi],
+                             args.n, args.seed, args.model, args.dt, kinds, args.linear_B)
+        if args.linear_from:
+            with open(args.linear_from) as f:
+                given = [r for r in json.load(f) if r.get("noise_seed", NOISE_SEED) == noise_seed
+                         and r.get("phi", PHI) == args.phi]
+            linear.update(linear_from(given, args.n, args.seed, args.model, args.dt, kinds,
+                                      args.linear_B))
+            if not linear:
+                raise SystemExit(f"{args.linear_from}: no linear run of N = {args.n}, phi = "
+                                 f"{args.phi:g}, seed {args.seed}, noise seed {noise_seed}, "
+                                 f"{args.model} model, dt = {args.dt}")
+        if not (args.linear_each or args.nonlinear_only):  # the rest once, rescaled to every B
+            for kind in KINDS[:2]:
+                if kind in kinds and kind not in linear:
+                    linear[kind] = one(kind, args.linear_B, noise_seed)
+        for B in todo:
+            rec = dict(here, B=B, steps=args.steps, nev=args.nev)
+            for kind in kinds:
+                if kind in linear:
+                    rec[kind] = _rescaled(linear[kind], B / args.linear_B)
+                    rec[kind].setdefault("rescaled_from_B", args.linear_B)
+                else:
+                    rec[kind] = one(kind, B, noise_seed)
+            records = [r for r in records if _key(r) != _key(rec)] + [rec]
+            _save(comm, args.output, records)
 
 
 def linear_from(records, n, seed, model, dt, kinds, linear_B):
@@ -225,26 +265,28 @@ def combine_psi(recs, kind):
     return float(x[:, 0].mean()), err
 
 
-def departs(recs, o, ref):
-    """Whether nonlinear / ref departs from 1 by more than 5 % beyond twice its error.
+def departs(recs, o, ref, threshold=0.05):
+    """Whether nonlinear / ref departs from 1 by more than ``threshold`` beyond twice its
+    error (Psi: the difference beyond twice its error exceeds threshold (|Psi_ref| + 0.2),
+    at 5 % that is 5 % of the linear value plus 0.01).
 
     None where the ratio is not defined (K_l on different mode sets)."""
     if o == "psi":
         (a, ea), (b, eb) = combine_psi(recs, "nonlinear"), combine_psi(recs, ref)
         if math.isnan(b):
             return None
-        return abs(a - b) - 2 * math.hypot(ea, eb) > 0.05 * abs(b) + 0.01
+        return abs(a - b) - 2 * math.hypot(ea, eb) > threshold * (abs(b) + 0.2)
     q, e = combine(recs, o, ref)
     if math.isnan(q):
         return None
-    return abs(q - 1) - 2 * e > 0.05
+    return abs(q - 1) - 2 * e > threshold
 
 
-def b_star(by_b, o, ref):
+def b_star(by_b, o, ref, threshold=0.05):
     """The smallest B from which on (scanning down from the largest) the ratio departs."""
     star = None
     for B in sorted(by_b, reverse=True):
-        off = departs(by_b[B], o, ref)
+        off = departs(by_b[B], o, ref, threshold)
         if off is None:
             return "n/a"
         if not off:
@@ -253,11 +295,31 @@ def b_star(by_b, o, ref):
     return star
 
 
+def hop_rate(recs):
+    """Hops per particle and unit time of the nonlinear runs at one B: (rate, error, bound,
+    hops, exposure N T). With hops: the mean of the runs' rates and its standard error over
+    runs (the Poisson error of the pooled count when there is one run); without: rate 0
+    and the 95 % bound -ln(0.05) / (N T) of the pooled exposure. None without quenches."""
+    runs = [r["nonlinear"] for r in recs if r["nonlinear"].get("hop_quenches")]
+    if not runs:
+        return None
+    hops = sum(x["hops"] for x in runs)
+    exposure = sum(r["N"] * r["nonlinear"]["hop_time"] for r in recs
+                   if r["nonlinear"].get("hop_quenches"))
+    if not hops:
+        return 0.0, math.nan, -math.log(0.05) / exposure, 0, exposure
+    rates = np.array([x["hop_rate"] for x in runs])
+    err = float(rates.std(ddof=1)) / math.sqrt(len(rates)) if len(rates) > 1 else \
+        math.sqrt(hops) / exposure
+    return float(rates.mean()), err, math.nan, hops, exposure
+
+
 def merged(records):
-    """Records of one (N, seed, model, B, dt) from separate invocations (``--kinds``) joined."""
+    """Records of one packing, noise seed, model, B and dt from separate invocations
+    (``--kinds``) joined."""
     out = {}
     for r in records:
-        key = (r["N"], r["seed"], r["model"], r["B"], r.get("dt", 0.005))
+        key = _key(r)
         if key in out:
             out[key].update({k: v for k, v in r.items() if k in KINDS or k not in out[key]})
         else:
@@ -266,9 +328,10 @@ def merged(records):
 
 
 def grouped(records):
+    """{(N, phi, model, dt): {B: records}}: every packing and noise seed of a point together."""
     groups = {}
     for r in records:
-        key = (r["N"], r["model"], r.get("dt", 0.005))
+        key = (r["N"], r.get("phi", PHI), r["model"], r.get("dt", 0.005))
         groups.setdefault(key, {}).setdefault(r["B"], []).append(r)
     return dict(sorted(groups.items()))
 
@@ -288,10 +351,15 @@ def report(args):
         records = [r for r in records if "nonlinear" in r]
     alone = [r for r in records if "unstressed" not in r]
     groups = grouped([r for r in records if "unstressed" in r])
-    for (n, model, dt), by_b in groups.items():
+    thresholds = tuple(getattr(args, "thresholds", None) or THRESHOLDS)
+    stars_out = []
+    for (n, phi, model, dt), by_b in groups.items():
         seeds = sorted({r["seed"] for recs in by_b.values() for r in recs})
-        lines.append(f"\n### N = {n}, {model} model, dt = {dt:g} (packing seeds {seeds})\n")
-        lines.append("| B | packings | open (mean) | opened once | rearranged | rms \\|r - R\\| | "
+        noises = sorted({r.get("noise_seed", NOISE_SEED) for recs in by_b.values() for r in recs})
+        where = f"N = {n}, " + (f"phi = {phi:g}, " if phi != PHI else "")
+        lines.append(f"\n### {where}{model} model, dt = {dt:g} (packing seeds {seeds}, noise "
+                     f"seeds {noises})\n")
+        lines.append("| B | runs | open (mean) | opened once | rearranged | rms \\|r - R\\| | "
                      + " | ".join(f"{o} nl/str" for o in QUAD)
                      + " | Psi unstr / str / nl | K_low nl/unstr | sv_low nl/unstr |")
         lines.append("|" + "---|" * (6 + len(QUAD) + 3))
@@ -309,12 +377,35 @@ def report(args):
             cells += [_fmt(*combine(recs, o, "unstressed")) for o in ("K_low", "sv_low")]
             lines.append("| " + " | ".join(cells) + " |")
         for ref in ("stressed", "unstressed"):
-            stars = []
-            for o in OBS:
-                star = b_star(by_b, o, ref)
-                stars.append(f"{o}: " + ("none" if star is None else star if isinstance(star, str)
-                                         else f"{star:.0e}"))
-            lines.append(f"\nB* against the {ref} linearisation: " + ", ".join(stars))
+            for threshold in thresholds:
+                stars = []
+                for o in OBS:
+                    star = b_star(by_b, o, ref, threshold)
+                    stars.append(f"{o}: " + ("none" if star is None else star
+                                             if isinstance(star, str) else f"{star:.0e}"))
+                    stars_out.append(dict(N=n, phi=phi, model=model, dt=dt, ref=ref,
+                                          threshold=threshold, observable=o,
+                                          B_star=star if not isinstance(star, str) else None,
+                                          B_scanned=sorted(by_b)))
+                lines.append(f"\nB* against the {ref} linearisation "
+                             f"({threshold:.0%}): " + ", ".join(stars))
+        hops = {B: hop_rate(recs) for B, recs in sorted(by_b.items())}
+        if any(h is not None for h in hops.values()):
+            lines.append("\n| B | runs | hops | particle-time N T | hops per particle and "
+                         "unit time | transitions |")
+            lines.append("|---|---|---|---|---|---|")
+            for B, h in hops.items():
+                if h is None:
+                    continue
+                rate, err, bound, count, exposure = h
+                recs = [r for r in by_b[B] if r["nonlinear"].get("hop_quenches")]
+                moves = sum(r["nonlinear"]["hop_transitions"] for r in recs)
+                cell = f"< {bound:.2g} (95 %)" if count == 0 else f"{rate:.3g} ± {err:.2g}"
+                lines.append(f"| {B:.0e} | {len(recs)} | {count} | {exposure:.3g} | {cell} | "
+                             f"{moves} |")
+    if getattr(args, "stars", None):
+        with open(args.stars, "w") as f:
+            json.dump(stars_out, f, indent=1)
     if alone:
         lines.append("\n### Nonlinear runs against the same runs at another dt\n")
         lines.append("| N | seed | B | dt | " + " | ".join(OBS)
@@ -333,6 +424,8 @@ def report(args):
     print(text)
     if args.figure:
         _figure(groups, args.figure)
+    if getattr(args, "hop_figure", None):
+        _hop_figure(groups, args.hop_figure)
 
 
 def _fmt(x, e):
@@ -347,19 +440,19 @@ def _figure(groups, path):
 
     # one panel per (N, model): the B of every dt with linear runs (the main dt first)
     panels, dts = {}, {}
-    for (n, model, dt), by_b in sorted(groups.items(), key=lambda kv: -kv[0][2]):
+    for (n, phi, model, dt), by_b in sorted(groups.items(), key=lambda kv: -kv[0][3]):
         if not any("stressed" in r for recs in by_b.values() for r in recs):
             continue  # a nonlinear-only check (dt): in the tables, not in the figure
-        panel = panels.setdefault((n, model), {})
+        panel = panels.setdefault((n, phi, model), {})
         for b, recs in by_b.items():
             if b not in panel:
                 panel[b] = recs
-                dts.setdefault((n, model), {}).setdefault(dt, []).append(b)
+                dts.setdefault((n, phi, model), {}).setdefault(dt, []).append(b)
     keys = list(panels)
     fig, axes = plt.subplots(1, len(keys), figsize=(4.6 * len(keys), 3.8), squeeze=False,
                              sharey=True)
     for ax, key in zip(axes[0], keys):
-        n, model = key
+        n, phi, model = key
         by_b = panels[key]
         B = np.array(sorted(by_b))
         for o, mark in zip(QUAD, "osd^v"):
@@ -378,10 +471,42 @@ def _figure(groups, path):
         steps = dts[key]
         other = "".join(f"; B = {', '.join(f'{b:g}' for b in sorted(bs))} at dt = {dt:g}"
                         for dt, bs in sorted(steps.items())[:-1]) if len(steps) > 1 else ""
-        ax.set_title(f"N = {n}, {model}, {seeds} packing{'s' if seeds > 1 else ''}{other}",
+        where = f"N = {n}" + (f", phi = {phi:g}" if phi != PHI else "")
+        ax.set_title(f"{where}, {model}, {seeds} packing{'s' if seeds > 1 else ''}{other}",
                      fontsize=9)
     axes[0][0].set_ylabel("nonlinear / linear")
     axes[0][0].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def _hop_figure(groups, path):
+    """Hops per particle and unit time against B, one line per (N, phi, model); 95 % bounds
+    (no hop seen) as open triangles."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.2, 3.8))
+    for (n, phi, model, dt), by_b in groups.items():
+        pts = [(B, hop_rate(recs)) for B, recs in sorted(by_b.items())]
+        pts = [(B, h) for B, h in pts if h is not None]
+        if not pts:
+            continue
+        label = f"N = {n}" + (f", phi = {phi:g}" if phi != PHI else "") + f", {model}"
+        seen = [(B, h) for B, h in pts if h[3]]
+        line = ax.errorbar([B for B, _ in seen], [h[0] for _, h in seen],
+                           [h[1] for _, h in seen], marker="o", ms=4, capsize=2, label=label)
+        bound = [(B, h[2]) for B, h in pts if not h[3]]
+        if bound:
+            ax.plot([B for B, _ in bound], [b for _, b in bound], "v", mfc="none",
+                    color=line[0].get_color())
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("B")
+    ax.set_ylabel("hops per particle per unit time")
+    ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
@@ -392,7 +517,13 @@ def main(argv=None):
     r = sub.add_parser("run")
     r.add_argument("-n", type=int, default=500)
     r.add_argument("--seed", type=int, default=1)
-    r.add_argument("--noise-seed", type=int, default=7)
+    r.add_argument("--phi", type=float, default=PHI, help="packing fraction")
+    r.add_argument("--noise-seeds", type=int, nargs="+", default=[NOISE_SEED],
+                   help="noise seeds: each is a run of every kind at every B")
+    r.add_argument("--quench-every", type=int, default=0,
+                   help="steps between the nonlinear run's FIRE quenches that count hops")
+    r.add_argument("--hop-distance", type=float, default=0.05,
+                   help="a hop: a quenched particle moved more than this, sigma")
     r.add_argument("--model", default="normal")
     r.add_argument("--B", type=float, nargs="+", required=True)
     r.add_argument("--steps", type=int, default=100_000)
@@ -424,6 +555,10 @@ def main(argv=None):
     p = sub.add_parser("report")
     p.add_argument("files", nargs="+")
     p.add_argument("--figure")
+    p.add_argument("--hop-figure", help="hop rate against B")
+    p.add_argument("--thresholds", type=float, nargs="+", default=list(THRESHOLDS),
+                   help="B* thresholds (relative departure beyond twice the error)")
+    p.add_argument("--stars", help="write every B* as JSON here")
     args = parser.parse_args(argv)
     (run if args.what == "run" else report)(args)
 

@@ -18,7 +18,7 @@ LAYERS = [
     ["params"],
     ["config", "log", "kernels"],
     ["parallel", "noise"],
-    ["decomposition", "structure", "theory"],
+    ["decomposition", "structure", "theory", "lyapunov"],
     ["contacts", "cost"],
     ["operators", "minimize"],
     ["packing"],

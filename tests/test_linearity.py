@@ -157,3 +157,48 @@ def test_report_leaves_out_linear_records_without_their_nonlinear_run(tmp_path, 
     assert "1 records without a nonlinear run left out: N = 64 seed 1 normal B = 1e-05" in out
     assert "| 1e-06 | 1 |" in out and "| 1e-05 |" not in out
     assert "1.000 ± 0.0" in out  # the complete record's ratio nonlinear / stressed
+
+
+def test_scan_counts_hops_over_noise_seeds_and_skips_what_is_done(module_tmp, capsys):
+    """The scan on a small packing: two noise seeds, hops counted at a B where the packing
+    rearranges and none at a small B; a second invocation with one more B runs only that
+    B; the report gives B* at each threshold and the hop table."""
+    scan = _scan_module()
+    work = os.path.join(module_tmp, "scan-work")
+    out = os.path.join(module_tmp, "scan.json")
+    common = ["run", "-n", "64", "--seed", "5", "--nev", "0", "--model", "normal", "--steps",
+              "600", "--equil", "0", "--dt", "0.01", "--sv-every", "100", "--q-max", "3.0",
+              "--quench-every", "200", "--noise-seeds", "7", "8", "--linear-B", "1e-4",
+              "--work", work, "-o", out]
+    scan.main(common + ["--B", "1e-9"])
+    with open(out) as f:
+        first = json.load(f)
+    assert sorted((r["noise_seed"], r["B"]) for r in first) == [(7, 1e-9), (8, 1e-9)]
+    for r in first:
+        assert r["phi"] == 0.74 and r["nonlinear"]["hops"] == 0
+        assert r["nonlinear"]["hop_quenches"] == 3
+        assert r["nonlinear"]["hop_rate_upper"] == pytest.approx(
+            -np.log(0.05) / (64 * 3 * 200 * 0.01))
+    scan.main(common + ["--B", "1e-9", "3e-2"])
+    with open(out) as f:
+        second = json.load(f)
+    assert len(second) == 4
+    old = [r for r in second if r["B"] == 1e-9]
+    assert old == first  # done before: not run again
+    loud = [r["nonlinear"] for r in second if r["B"] == 3e-2]
+    assert all(x["hops"] > 0 and x["hop_rate"] > 0 for x in loud)
+    # the linear runs were made once per noise seed and rescaled
+    assert all(r["stressed"]["rescaled_from_B"] == 1e-4 for r in second)
+    figure = os.path.join(module_tmp, "hops.png")
+    stars = os.path.join(module_tmp, "stars.json")
+    capsys.readouterr()
+    scan.main(["report", out, "--thresholds", "0.05", "0.02", "--hop-figure", figure,
+               "--stars", stars])
+    text = capsys.readouterr().out
+    assert "noise seeds [7, 8]" in text and "(5%)" in text and "(2%)" in text
+    assert "| 1e-09 | 2 | 0 |" in text and "< " in text
+    assert os.path.getsize(figure) > 1000
+    with open(stars) as f:
+        got = json.load(f)
+    assert {g["threshold"] for g in got} == {0.05, 0.02}
+    assert all(g["B_scanned"] == [1e-9, 3e-2] for g in got)

@@ -379,6 +379,60 @@ def test_same_trajectory_on_any_rank_count(packing, R, model):
     assert opened > 0
 
 
+def _other_minimum(R, box):
+    """A second inherent structure: R with two touching particles exchanged (the spheres
+    are equal, so it is a minimum of the same energy), and the numpy displacements of
+    every particle from R (less their mean)."""
+    d = R[1:] - R[0]
+    d -= box * np.rint(d / box)
+    j = 1 + int(np.argmin((d * d).sum(axis=1)))
+    R2 = R.copy()
+    R2[[0, j]] = R[[j, 0]]
+    d = R2 - R
+    d -= box * np.rint(d / box)
+    d -= d.mean(axis=0)
+    return R2, np.sqrt((d * d).sum(axis=1))
+
+
+@pytest.mark.invariance
+def test_hops_count_the_particles_of_a_known_hop_on_any_rank_count(packing, R):
+    """A state in the basin of a second minimum R2: one quench counts the particles that
+    R2 moves by more than the hop distance (the two exchanged), a second one none, a
+    state back in R's basin the same two again."""
+    from types import SimpleNamespace
+
+    from granmpi.dynamics.nonlinear import Hops, POISSON_UPPER
+
+    R2, moved = _other_minimum(R, packing.box)
+    expected = int((moved > 0.05).sum())
+    assert expected == 2
+    noise = 1e-4 * np.random.default_rng(5).standard_normal(R.shape)
+    back = noise
+    contacts = gather_rows(COMM, packing.contacts)
+    same = Packing(MPI.COMM_SELF, packing.box, R, 0, packing.n, contacts, packing.n_contacts,
+                   dict(packing.attrs))
+    outs = []
+    for p in (packing, same):
+        with NonlinearIntegrator(p, "normal", 0.01, 0.0, 1, **ETA) as integ:
+            hops = Hops(SimpleNamespace(integ=integ, comm=p.comm, packing=p), 10, 0.05, 0.01)
+            for u in (R2 - R + noise, R2 - R, back):
+                d = u - p.box * np.rint(u / p.box)
+                _start(integ, p, d, np.zeros_like(d))
+                hops.sample(None)
+            data, attrs, _ = hops.result()
+        outs.append((list(data["hop_counts"]), data["hop_max_displacement"], attrs))
+    (counts, tops, attrs), (counts1, tops1, attrs1) = outs
+    assert counts == counts1 == [expected, 0, expected]
+    np.testing.assert_allclose(tops[[0, 2]], moved.max(), rtol=1e-5)
+    assert tops[1] < 1e-6 and np.allclose(tops, tops1, rtol=1e-6, atol=1e-9)
+    assert attrs["hops"] == 2 * expected and attrs["hop_transitions"] == 2
+    assert attrs["hop_quenches"] == 3 and attrs["hop_time"] == pytest.approx(0.3)
+    assert attrs["hop_rate"] == pytest.approx(2 * expected / (packing.n * 0.3))
+    assert attrs["hop_rate_err"] == pytest.approx(np.sqrt(2 * expected) / (packing.n * 0.3))
+    assert np.isnan(attrs["hop_rate_upper"]) and attrs["displaced_from_R"] == 0
+    assert POISSON_UPPER == pytest.approx(-np.log(0.05))
+
+
 # ------------------------------------------------------------------ granmpi md --dynamics nonlinear
 
 @pytest.fixture(scope="module")
@@ -433,9 +487,24 @@ def test_small_B_observables_match_the_linear_run(base, module_tmp):
     assert 0 < a["rms_displacement"] < 1e-4
 
 
+def test_no_hops_at_small_B_give_an_upper_bound(base, module_tmp):
+    path = copy_shared(base[0], module_tmp, "nohops.h5")
+    cfg = MDConfig(model="normal", B=1e-12, steps=600, equil=0, sample_every=10,
+                   observe=("energy",), dynamics="nonlinear", quench_every=200)
+    a = run_md(COMM, path, cfg, LOG)["attrs"]
+    assert a["hops"] == 0 and a["hop_transitions"] == 0 and a["hop_quenches"] == 3
+    T = 3 * 200 * cfg.dt
+    assert a["hop_time"] == pytest.approx(T) and a["hop_rate"] == 0
+    assert a["hop_rate_upper"] == pytest.approx(-np.log(0.05) / (N * T))
+    with pytest.raises(InputError, match="nonlinear"):
+        MDConfig(model="normal", quench_every=10).check()
+
+
 def test_interrupted_and_resumed_equals_uninterrupted(base, module_tmp):
-    cfg = MDConfig(model="normal", B=1e-3, steps=1500, equil=200, sample_every=10,
-                   sv_every=100, psi_every=100, q_max=3.0, dynamics="nonlinear")
+    # B = 1e-2: the packing rearranges within the run, so the hop count restored matters
+    cfg = MDConfig(model="normal", B=1e-2, steps=1500, equil=200, sample_every=10,
+                   sv_every=100, psi_every=100, q_max=3.0, dynamics="nonlinear",
+                   quench_every=100)
     whole = copy_shared(base[0], module_tmp, "whole.h5")
     parts = copy_shared(base[0], module_tmp, "parts.h5")
     a = run_md(COMM, whole, cfg, LOG)
@@ -444,7 +513,8 @@ def test_interrupted_and_resumed_equals_uninterrupted(base, module_tmp):
     b = run_md(COMM, parts, cfg, LOG, resume=True)
     assert_same_run(a, b, ("kinetic_energy_per_particle", "contacts_opened_fraction",
                            "psi_current_mean", "rms_displacement", "quench_max_displacement",
-                           "max_new_contacts"))
+                           "max_new_contacts", "hops", "hop_transitions", "displaced_from_R"))
+    assert a["attrs"]["hop_quenches"] == 15 and a["attrs"]["hops"] > 0
     with h5py.File(whole, "r") as f, h5py.File(parts, "r") as g:
         for key in ("psi", "psi_current"):
             assert np.array_equal(f["results/normal/nonlinear"][key][()],

@@ -76,7 +76,8 @@ MD_FIELDS = [("model", "normal"), ("dt", 0.005), ("steps", 100_000), ("equil", -
              ("observe", ("modes", "energy", "sv", "psi")), ("q_max", 6.283185307179586),
              ("sv_shells", 10), ("sv_per_bin", 64), ("snapshot_every", 0),
              ("open_threshold", 1e-3), ("remove_mean_force", None), ("hessian", "contacts"),
-             ("hessian_model", "unstressed"), ("dynamics", "linear"), ("petsc_options", "{}")]
+             ("hessian_model", "unstressed"), ("dynamics", "linear"), ("petsc_options", "{}"),
+             ("quench_every", 0), ("hop_distance", 0.05)]  # added later: at the end
 EXACT_FIELDS = [("model", "normal"), ("samples", 100), ("B", 1e-4), ("eta_s", 0.158),
                 ("eta_n", 0.158), ("eta_t", 0.158), ("seed", 0),
                 ("observe", ("modes", "energy", "sv", "psi")), ("q_max", 6.283185307179586),

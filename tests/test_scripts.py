@@ -48,6 +48,29 @@ def test_job_templates_are_valid_bash(script, command):
     assert "Launch:" in text and "Cost:" in text and command in text
 
 
+def test_bstar_scan_job_lines(tmp_path):
+    """The B* scan's streams: the points the docs name, overridable, bad streams refused."""
+    path = os.path.join(ROOT, "jobs", "linearity", "bstar.sh")
+    assert subprocess.run(["bash", "-n", path]).returncode == 0
+
+    def lines(stream, **env):
+        out = subprocess.run(["bash", path, str(tmp_path), stream], capture_output=True,
+                             text=True, env=dict(os.environ, DRY="1", **env))
+        return out.returncode, out.stdout.splitlines()
+
+    rc, got = lines("n2000")
+    assert rc == 0 and len(got) == 3
+    assert all(" -n 2000 " in g and "--noise-seeds 7 8" in g and "--quench-every 5000" in g
+               and "--B 1e-10 3e-10 1e-9" in g and g.endswith(f"n2000_s{i}.json")
+               for i, g in zip((1, 2, 3), got))
+    rc, got = lines("phi8000")
+    assert rc == 0 and len(got) == 6 and sum("--phi 0.66" in g for g in got) == 3
+    rc, got = lines("n32000", RANKS="3", SEEDS="2", BS="1e-8")
+    assert rc == 0 and got == [g for g in got if g.startswith("mpirun --oversubscribe -n 3 ")]
+    assert len(got) == 1 and "--B 1e-8 -o" in got[0] and "--noise-seeds 7 --nev" in got[0]
+    assert lines("n999")[0] == 2
+
+
 @pytest.mark.serial_only
 def test_mpirun_template_makes_distinct_samples(tmp_path):
     env = dict(os.environ, N="200", SAMPLES="2", RANKS="2", OMPI_ALLOW_RUN_AS_ROOT="1",

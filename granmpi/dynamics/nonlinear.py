@@ -62,18 +62,20 @@ from ..noise import normal_forces
 from ..observables import (CurrentPsi, NonlinearContacts, NonlinearEnergy, Observable,
                            Observers, current_psi)
 from ..operators import Destroyable
-from ..parallel import exact_sum, global_max, row_means
+from ..parallel import allreduce_sum_int, exact_sum, global_max, row_means
 from ..params import ETA, MODELS
 from .md import MDRun
 
 __all__ = ["NonlinearIntegrator", "NonlinearObservers", "NonlinearRun", "NonlinearContacts",
-           "NonlinearEnergy", "CurrentPsi", "Quench", "current_psi", "quench",
-           "SKIN", "MAX_STEP_MOVE", "REARRANGED"]
+           "NonlinearEnergy", "CurrentPsi", "Quench", "Hops", "current_psi", "quench",
+           "poisson_upper", "SKIN", "MAX_STEP_MOVE", "REARRANGED", "HOP_FTOL"]
 
 SKIN = 0.2            # sigma: pair-list skin; rebuilt after a move of half of it
 MAX_STEP_MOVE = 0.05  # sigma: a larger move in one step means the run is unstable
 REARRANGED = 1e-4     # sigma: a quench farther than this from R is a rearrangement
 QUENCH_FTOL = 1e-12   # k sigma: FIRE tolerance of the final quench
+HOP_FTOL = 1e-10      # k sigma: FIRE tolerance of the periodic quenches (positions to ~1e-7)
+POISSON_UPPER = 2.995732273553991  # -ln(0.05): the 95 % upper bound on a mean when none is seen
 
 
 # ---------------------------------------------------------------- the integrator
@@ -370,6 +372,93 @@ class Quench(Observable):
         return {}, quench(self.integ), {}
 
 
+class Hops(Observable):
+    """Hops between inherent structures, counted by periodic FIRE quenches (``quench_every``).
+
+    Every ``every`` steps a copy of the state is FIRE-minimised (``HOP_FTOL``;
+    the trajectory is untouched) and its minimum compared with the previous
+    one (at first R, the packing): displacements by the minimum image, less
+    their mean. A particle that moved more than ``distance`` (sigma) has
+    *hopped*; an interval in which the minimum moved more than ``REARRANGED``
+    anywhere is a *transition*. Results: ``hops`` (particle hops summed over
+    intervals), ``hop_transitions``, ``hop_quenches``, the observed time
+    ``hop_time`` = quenches x every x dt, ``hop_rate`` = hops / (N hop_time)
+    per particle and unit time with its Poisson error ``hop_rate_err``
+    (hops of one cascade are not independent: the scan's error over packings
+    and seeds is the one to quote), ``hop_rate_upper`` (the 95 % bound,
+    3 / (N hop_time) when none was seen, else nan), ``transition_rate`` per
+    unit time; ``displaced_from_R``: particles farther than ``distance``
+    from R at the last quench; datasets ``hop_counts``, ``hop_max_displacement``
+    (sigma) per quench. The last minimum is checkpointed (rows
+    ``hop_last``), so a resumed run counts the same hops.
+    """
+
+    name = "hops"
+    ROWS = {"hop_last": "particles"}
+
+    def __init__(self, setup, every, distance, dt):
+        self.integ, self.comm = setup.integ, setup.comm
+        self.every = int(every)
+        self.distance, self.dt = float(distance), float(dt)
+        self.n = setup.packing.n
+        self.last = self.integ.R.copy()
+        self.counts, self.tops = [], []
+
+    def _from(self, x, ref):
+        box = self.integ.packing.box
+        d = x - ref
+        d -= box * np.rint(d / box)
+        d -= np.array(self.comm.allreduce(d.sum(axis=0))) / self.n
+        return np.sqrt((d * d).sum(axis=1))
+
+    def sample(self, now):
+        from ..minimize import fire
+
+        it = self.integ
+        x = fire(self.comm, it.gid, it.R + it.u_a, it.packing.box, HOP_FTOL, sigma=it.sigma,
+                 k=it.k, mass=it.mass).x
+        moved = self._from(x, self.last)
+        self.counts.append(allreduce_sum_int(self.comm, int((moved > self.distance).sum())))
+        self.tops.append(float(global_max(self.comm, [float(moved.max(initial=0.0))])[0]))
+        self.last = np.ascontiguousarray(x)
+
+    def state(self):
+        return dict(hop_counts=np.array(self.counts, dtype=np.int64),
+                    hop_max_displacement=np.array(self.tops, dtype=np.float64)), \
+            dict(hop_last=self.last)
+
+    def restore(self, data, rows):
+        self.counts = [int(c) for c in np.asarray(data["hop_counts"])]
+        self.tops = [float(t) for t in np.asarray(data["hop_max_displacement"])]
+        self.last = np.asarray(rows["hop_last"], dtype=np.float64).reshape(-1, 3).copy()
+
+    def result(self):
+        counts, tops = np.array(self.counts, dtype=np.int64), np.array(self.tops)
+        time = len(counts) * self.every * self.dt
+        hops, moves = int(counts.sum()), int((tops > REARRANGED).sum())
+        exposure = self.n * time
+        away = self._from(self.last, self.integ.R)
+        attrs = dict(hop_quench_every=self.every, hop_distance=self.distance,
+                     hop_quenches=len(counts), hop_time=time, hops=hops,
+                     hop_transitions=moves,
+                     displaced_from_R=allreduce_sum_int(self.comm,
+                                                        int((away > self.distance).sum())))
+        nan = float("nan")
+        attrs["hop_rate"] = hops / exposure if exposure else nan
+        attrs["hop_rate_err"] = math.sqrt(hops) / exposure if exposure else nan
+        attrs["hop_rate_upper"] = poisson_upper(0) / exposure if exposure and not hops else nan
+        attrs["transition_rate"] = moves / time if time else nan
+        attrs["transition_rate_err"] = math.sqrt(moves) / time if time else nan
+        return dict(hop_counts=counts, hop_max_displacement=tops), attrs, {}
+
+
+def poisson_upper(count):
+    """The 95 % upper bound on a Poisson mean after ``count`` = 0 events (-ln 0.05, about 3)."""
+    if count:
+        raise ValueError("the bound is for no events seen")
+    return POISSON_UPPER
+
+
 class NonlinearObservers(Observers):
     """md's observers on the nonlinear state, and what only the nonlinear run has (collective).
 
@@ -439,7 +528,10 @@ class NonlinearRun(MDRun):
 
     def _observers(self):
         c = self.config
+        extra = list(self.extra_observables)
+        if c.quench_every:
+            extra.insert(0, lambda setup: Hops(setup, c.quench_every, c.hop_distance, c.dt))
         return NonlinearObservers(self.comm, self.packing, self.vectors, c.observe, c.q_max,
                                   c.sv_shells, c.sv_per_bin,
                                   (c.sample_every, c.sv_every, c.psi_every), self.integ,
-                                  extra=self.extra_observables)
+                                  extra=extra)
