@@ -13,7 +13,7 @@ of K (eigenvalues kappa), the soft band where the prestress cancels most of H
 and where the modes' damping couples them most. The modal amplitudes
 ``(a_u, a_v) = (V^T u, V^T v)`` are given the exact stationary covariance S
 (2n x 2n) of ``m a'' + g a' + kappa a = V^T F^R`` with the full damping block
-``g = V^T Gamma V`` (a dense Lyapunov solve of order 2n). The complement of V
+``g = V^T Gamma V`` (:func:`granmpi.lyapunov.modal_lyapunov`). The complement of V
 carries the velocity covariance that the commuting models have,
 
     (B/m) Q (Q^T Gamma Q)^-1 Q^T = (B/m) (Gamma^+ - G Sg^-1 G^T),

@@ -406,6 +406,8 @@ def report(args):
     if getattr(args, "stars", None):
         with open(args.stars, "w") as f:
             json.dump(stars_out, f, indent=1)
+    if getattr(args, "bstar_figure", None):
+        _bstar_figure(stars_out, args.bstar_figure)
     if alone:
         lines.append("\n### Nonlinear runs against the same runs at another dt\n")
         lines.append("| N | seed | B | dt | " + " | ".join(OBS)
@@ -476,6 +478,35 @@ def _figure(groups, path):
                      fontsize=9)
     axes[0][0].set_ylabel("nonlinear / linear")
     axes[0][0].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def _bstar_figure(stars, path):
+    """B* against N (phi = 0.74, against the stressed linearisation), one line per
+    observable and threshold; a point with no B* in the scanned range is drawn at the
+    smallest B scanned, open, as an upper bound."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.2, 3.8))
+    mine = [s for s in stars if s["ref"] == "stressed" and s["phi"] == PHI]
+    for (o, threshold), mark in zip(sorted({(s["observable"], s["threshold"]) for s in mine}),
+                                    "osd^v<>ph*XD"):
+        pts = sorted((s["N"], s["B_star"], min(s["B_scanned"])) for s in mine
+                     if (s["observable"], s["threshold"]) == (o, threshold))
+        line = ax.plot([n for n, b, _ in pts if b], [b for _, b, _ in pts if b], marker=mark,
+                       ms=4, ls="-" if threshold >= 0.05 else "--", label=f"{o}, {threshold:.0%}")
+        low = [(n, lo) for n, b, lo in pts if b is None]
+        if low:
+            ax.plot(*zip(*low), marker=mark, mfc="none", ls="none", color=line[0].get_color())
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("N")
+    ax.set_ylabel("B* (eq. 1 against the stressed linearisation)")
+    ax.legend(fontsize=6, ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
@@ -559,6 +590,7 @@ def main(argv=None):
     p.add_argument("--thresholds", type=float, nargs="+", default=list(THRESHOLDS),
                    help="B* thresholds (relative departure beyond twice the error)")
     p.add_argument("--stars", help="write every B* as JSON here")
+    p.add_argument("--bstar-figure", help="B* against N")
     args = parser.parse_args(argv)
     (run if args.what == "run" else report)(args)
 

@@ -192,12 +192,13 @@ def test_scan_counts_hops_over_noise_seeds_and_skips_what_is_done(module_tmp, ca
     figure = os.path.join(module_tmp, "hops.png")
     stars = os.path.join(module_tmp, "stars.json")
     capsys.readouterr()
+    bstar = os.path.join(module_tmp, "bstar.png")
     scan.main(["report", out, "--thresholds", "0.05", "0.02", "--hop-figure", figure,
-               "--stars", stars])
+               "--stars", stars, "--bstar-figure", bstar])
     text = capsys.readouterr().out
     assert "noise seeds [7, 8]" in text and "(5%)" in text and "(2%)" in text
     assert "| 1e-09 | 2 | 0 |" in text and "< " in text
-    assert os.path.getsize(figure) > 1000
+    assert os.path.getsize(figure) > 1000 and os.path.getsize(bstar) > 1000
     with open(stars) as f:
         got = json.load(f)
     assert {g["threshold"] for g in got} == {0.05, 0.02}
