@@ -5,9 +5,9 @@
 # of the Stokes and normal models; then the summary, the figures and the report.
 #
 # Launch:   make mini-campaign        (or: bash jobs/mini/campaign.sh [OUT])
-# Cost:     19.4 minutes on the 2 cores while other work shared them (28.5 idle with
-#           older code; docs/campaign-mini.md has the
-#           time per stage); peak memory about 6 GiB per job at N = 64000.
+# Cost:     8.7 minutes on the 2 cores with 2 packings at N = 32000, 19.4 with 3 and
+#           older code (docs/campaign-mini.md has the time per stage); peak memory
+#           about 6 GiB per job at N = 64000.
 # Resume:   run it again: finished jobs are skipped, unfinished ones resume
 #           (granmpi run --resume), and the summary is rebuilt.
 # Settings: PARALLEL jobs side by side (default 2), each on RANKS MPI ranks
