@@ -52,14 +52,14 @@ import math
 import numpy as np
 
 from .dynamics import Integrator
-from .errors import ConvergenceError, InputError
+from .errors import InputError
 from .lyapunov import modal_lyapunov
 from .modes import not_at_minimum
 from .noise import normal_forces
 from .operators import Destroyable, cg_solver, damping_factor
 from .params import default
-from .sampling import (SERIES_TOL, InverseSqrtSeries, chebyshev_inverse_sqrt, mean_free,
-                       rank_dots)
+from .sampling import (SERIES_TOL, InverseSqrtSeries, checked_solve, chebyshev_inverse_sqrt,
+                       mean_free, rank_dots)
 
 __all__ = ["ReducedSampler", "reduced_lyapunov", "PREFIX", "chebyshev_inverse_sqrt"]
 
@@ -210,15 +210,7 @@ class ReducedSampler(Destroyable):
         return rank_dots(self.comm, a, x)
 
     def _solve(self, rhs, out):
-        out.set(0.0)
-        self._ksp.solve(rhs, out)
-        reason = self._ksp.getConvergedReason()
-        if reason <= 0:
-            raise ConvergenceError(
-                f"the CG solve with Gamma did not converge (reason {reason}, "
-                f"{self._ksp.getIterationNumber()} iterations, rtol {self.rtol:g}); tune it "
-                f"with -{PREFIX}damping_pc_type or a looser tolerance")
-        self.iterations.append(self._ksp.getIterationNumber())
+        checked_solve(self._ksp, rhs, out, "Gamma", self.rtol, self.iterations)
 
     # -- sampling
 

@@ -57,12 +57,27 @@ from .operators import Destroyable, cg_solver, compatibility_matrix
 from .params import default
 
 __all__ = ["ExactSampler", "COMMUTING_MODELS", "PREFIX", "inverse_sqrt", "mean_free",
-           "InverseSqrtSeries", "chebyshev_inverse_sqrt", "rank_dots"]
+           "InverseSqrtSeries", "chebyshev_inverse_sqrt", "rank_dots", "checked_solve"]
 
 COMMUTING_MODELS = ("stokes", "normal", "mixed")
 PREFIX = "granmpi_sampler_"
 DEFLATE_EVERY = 8   # Chebyshev products between projections off V and the translations
 SERIES_TOL = 1e-8   # largest relative error of the series for x^(-1/2) on its interval
+
+
+def checked_solve(ksp, rhs, out, what, rtol, iterations):
+    """out = the CG solution from zero (collective); a solve that fails raises a
+    ConvergenceError naming ``what`` and the options prefix to tune; the iteration
+    count is appended to ``iterations``."""
+    out.set(0.0)
+    ksp.solve(rhs, out)
+    reason = ksp.getConvergedReason()
+    if reason <= 0:
+        raise ConvergenceError(
+            f"the CG solve with {what} did not converge (reason {reason}, "
+            f"{ksp.getIterationNumber()} iterations, rtol {rtol:g}); tune it with "
+            f"-{ksp.getOptionsPrefix()}pc_type or a looser tolerance")
+    iterations.append(ksp.getIterationNumber())
 
 
 class ExactSampler(Destroyable):
@@ -151,15 +166,7 @@ class ExactSampler(Destroyable):
     # -- solves
 
     def _solve(self, ksp, rhs, out, what):
-        out.set(0.0)
-        ksp.solve(rhs, out)
-        reason = ksp.getConvergedReason()
-        if reason <= 0:
-            raise ConvergenceError(
-                f"the CG solve with {what} did not converge (reason {reason}, "
-                f"{ksp.getIterationNumber()} iterations, rtol {self.rtol:g}); tune it with "
-                f"-{ksp.getOptionsPrefix()}pc_type or a looser tolerance")
-        self.iterations.append(ksp.getIterationNumber())
+        checked_solve(ksp, rhs, out, what, self.rtol, self.iterations)
 
     # -- one sample
 
