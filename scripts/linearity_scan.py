@@ -41,7 +41,7 @@ NOISE_SEED = 7      # the noise seed of a record without one
 THRESHOLDS = (0.05,)
 HOP_KEYS = ("hops", "hop_time", "hop_rate", "hop_rate_err", "hop_rate_upper", "hop_quenches",
             "hop_quench_every", "hop_distance", "hop_transitions", "transition_rate",
-            "displaced_from_R")
+            "displaced_from_R", "hop_max_displacement_max")
 
 
 def _key(rec):
@@ -72,6 +72,9 @@ def _summary(out):
                 "wall_seconds", "equil_steps", "steps") + HOP_KEYS:
         if key in a:
             rec[key] = a[key].item() if hasattr(a[key], "item") else a[key]
+    for key in ("hops_by_distance", "hop_ladder"):
+        if key in data:
+            rec[key] = np.asarray(data[key]).tolist()
     return rec
 
 
@@ -391,18 +394,27 @@ def report(args):
                              f"({threshold:.0%}): " + ", ".join(stars))
         hops = {B: hop_rate(recs) for B, recs in sorted(by_b.items())}
         if any(h is not None for h in hops.values()):
-            lines.append("\n| B | runs | hops | particle-time N T | hops per particle and "
-                         "unit time | transitions |")
-            lines.append("|---|---|---|---|---|---|")
+            distance = next(r["nonlinear"]["hop_distance"] for recs in by_b.values()
+                            for r in recs if r["nonlinear"].get("hop_quenches"))
+            ladder = next((r["nonlinear"]["hop_ladder"] for recs in by_b.values()
+                           for r in recs if "hop_ladder" in r["nonlinear"]), [])
+            lines.append(f"\n| B | runs | hops (> {distance:g} sigma) | particle-time N T | "
+                         "hops per particle and unit time | transitions | largest move "
+                         "[sigma] | " + " | ".join(f"> {d:g}" for d in ladder) + " |")
+            lines.append("|---|---|---|---|---|---|---|" + "---|" * len(ladder))
             for B, h in hops.items():
                 if h is None:
                     continue
                 rate, err, bound, count, exposure = h
                 recs = [r for r in by_b[B] if r["nonlinear"].get("hop_quenches")]
                 moves = sum(r["nonlinear"]["hop_transitions"] for r in recs)
+                top = max(r["nonlinear"].get("hop_max_displacement_max", math.nan)
+                          for r in recs)
                 cell = f"< {bound:.2g} (95 %)" if count == 0 else f"{rate:.3g} ± {err:.2g}"
+                rungs = [sum(r["nonlinear"]["hops_by_distance"][i] for r in recs
+                             if "hops_by_distance" in r["nonlinear"]) for i in range(len(ladder))]
                 lines.append(f"| {B:.0e} | {len(recs)} | {count} | {exposure:.3g} | {cell} | "
-                             f"{moves} |")
+                             f"{moves} | {top:.2g} | " + " | ".join(map(str, rungs)) + " |")
     if getattr(args, "stars", None):
         with open(args.stars, "w") as f:
             json.dump(stars_out, f, indent=1)

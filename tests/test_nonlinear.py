@@ -430,6 +430,9 @@ def test_hops_count_the_particles_of_a_known_hop_on_any_rank_count(packing, R):
     assert attrs["hop_rate"] == pytest.approx(2 * expected / (packing.n * 0.3))
     assert attrs["hop_rate_err"] == pytest.approx(np.sqrt(2 * expected) / (packing.n * 0.3))
     assert np.isnan(attrs["hop_rate_upper"]) and attrs["displaced_from_R"] == 0
+    assert attrs["hop_max_displacement_max"] == pytest.approx(moved.max(), rel=1e-5)
+    ladder = [2 * int((moved > d).sum()) for d in data["hop_ladder"]]  # two moves of R2 - R
+    assert list(data["hops_by_distance"]) == ladder and ladder[0] >= 2
     assert POISSON_UPPER == pytest.approx(-np.log(0.05))
 
 

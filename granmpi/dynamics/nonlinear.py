@@ -68,7 +68,7 @@ from .md import MDRun
 
 __all__ = ["NonlinearIntegrator", "NonlinearObservers", "NonlinearRun", "NonlinearContacts",
            "NonlinearEnergy", "CurrentPsi", "Quench", "Hops", "current_psi", "quench",
-           "poisson_upper", "SKIN", "MAX_STEP_MOVE", "REARRANGED", "HOP_FTOL"]
+           "poisson_upper", "SKIN", "MAX_STEP_MOVE", "REARRANGED", "HOP_FTOL", "HOP_LADDER"]
 
 SKIN = 0.2            # sigma: pair-list skin; rebuilt after a move of half of it
 MAX_STEP_MOVE = 0.05  # sigma: a larger move in one step means the run is unstable
@@ -76,6 +76,8 @@ REARRANGED = 1e-4     # sigma: a quench farther than this from R is a rearrangem
 QUENCH_FTOL = 1e-12   # k sigma: FIRE tolerance of the final quench
 HOP_FTOL = 1e-10      # k sigma: FIRE tolerance of the periodic quenches (positions to ~1e-7)
 POISSON_UPPER = 2.995732273553991  # -ln(0.05): the 95 % upper bound on a mean when none is seen
+# sigma: the distances at which hops are also counted, whatever --hop-distance is
+HOP_LADDER = (1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3)
 
 
 # ---------------------------------------------------------------- the integrator
@@ -388,9 +390,13 @@ class Hops(Observable):
     and seeds is the one to quote), ``hop_rate_upper`` (the 95 % bound,
     3 / (N hop_time) when none was seen, else nan), ``transition_rate`` per
     unit time; ``displaced_from_R``: particles farther than ``distance``
-    from R at the last quench; datasets ``hop_counts``, ``hop_max_displacement``
-    (sigma) per quench. The last minimum is checkpointed (rows
-    ``hop_last``), so a resumed run counts the same hops.
+    from R at the last quench; ``hop_max_displacement_max``, the largest
+    move of a quenched particle between two quenches; datasets
+    ``hop_counts``, ``hop_max_displacement`` (sigma) per quench, and
+    ``hops_by_distance``: the hops summed over intervals at each distance of
+    ``hop_ladder`` (``HOP_LADDER``, 1e-3 to 0.3 sigma), so that the rate's
+    dependence on the threshold is in every result. The last minimum is
+    checkpointed (rows ``hop_last``), so a resumed run counts the same hops.
     """
 
     name = "hops"
@@ -403,6 +409,7 @@ class Hops(Observable):
         self.n = setup.packing.n
         self.last = self.integ.R.copy()
         self.counts, self.tops = [], []
+        self.ladder = np.zeros(len(HOP_LADDER), dtype=np.int64)
 
     def _from(self, x, ref):
         box = self.integ.packing.box
@@ -419,16 +426,18 @@ class Hops(Observable):
                  k=it.k, mass=it.mass).x
         moved = self._from(x, self.last)
         self.counts.append(allreduce_sum_int(self.comm, int((moved > self.distance).sum())))
+        self.ladder += [allreduce_sum_int(self.comm, int((moved > d).sum())) for d in HOP_LADDER]
         self.tops.append(float(global_max(self.comm, [float(moved.max(initial=0.0))])[0]))
         self.last = np.ascontiguousarray(x)
 
     def state(self):
         return dict(hop_counts=np.array(self.counts, dtype=np.int64),
-                    hop_max_displacement=np.array(self.tops, dtype=np.float64)), \
-            dict(hop_last=self.last)
+                    hop_max_displacement=np.array(self.tops, dtype=np.float64),
+                    hops_by_distance=self.ladder.copy()), dict(hop_last=self.last)
 
     def restore(self, data, rows):
         self.counts = [int(c) for c in np.asarray(data["hop_counts"])]
+        self.ladder = np.asarray(data["hops_by_distance"], dtype=np.int64).copy()
         self.tops = [float(t) for t in np.asarray(data["hop_max_displacement"])]
         self.last = np.asarray(rows["hop_last"], dtype=np.float64).reshape(-1, 3).copy()
 
@@ -449,7 +458,10 @@ class Hops(Observable):
         attrs["hop_rate_upper"] = poisson_upper(0) / exposure if exposure and not hops else nan
         attrs["transition_rate"] = moves / time if time else nan
         attrs["transition_rate_err"] = math.sqrt(moves) / time if time else nan
-        return dict(hop_counts=counts, hop_max_displacement=tops), attrs, {}
+        attrs["hop_max_displacement_max"] = float(tops.max(initial=0.0))
+        return dict(hop_counts=counts, hop_max_displacement=tops,
+                    hops_by_distance=self.ladder.copy(),
+                    hop_ladder=np.array(HOP_LADDER)), attrs, {}
 
 
 def poisson_upper(count):
