@@ -51,10 +51,12 @@ def _key(rec):
 
 
 def _save(comm, path, records):
+    """Write the records atomically on rank 0; every rank returns once the file is there."""
     if comm.Get_rank() == 0:
         with open(path + ".tmp", "w") as f:
             json.dump(records, f, indent=1)
         os.replace(path + ".tmp", path)
+    comm.Barrier()
 
 
 def _summary(out):
