@@ -302,8 +302,8 @@ def b_star(by_b, o, ref, threshold=0.05):
 
 def hop_rate(recs):
     """Hops per particle and unit time of the nonlinear runs at one B: (rate, error, bound,
-    hops, exposure N T). With hops: the mean of the runs' rates and its standard error over
-    runs (the Poisson error of the pooled count when there is one run); without: rate 0
+    hops, exposure N T). With hops: the mean of the runs' rates, its error the larger of
+    their standard error and the Poisson error of the pooled count; without: rate 0
     and the 95 % bound -ln(0.05) / (N T) of the pooled exposure. None without quenches."""
     runs = [r["nonlinear"] for r in recs if r["nonlinear"].get("hop_quenches")]
     if not runs:
@@ -314,8 +314,9 @@ def hop_rate(recs):
     if not hops:
         return 0.0, math.nan, -math.log(0.05) / exposure, 0, exposure
     rates = np.array([x["hop_rate"] for x in runs])
-    err = float(rates.std(ddof=1)) / math.sqrt(len(rates)) if len(rates) > 1 else \
-        math.sqrt(hops) / exposure
+    err = math.sqrt(hops) / exposure  # Poisson, of the pooled count
+    if len(rates) > 1:  # runs that agree by chance do not make the error smaller than that
+        err = max(err, float(rates.std(ddof=1)) / math.sqrt(len(rates)))
     return float(rates.mean()), err, math.nan, hops, exposure
 
 

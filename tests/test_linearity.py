@@ -203,3 +203,21 @@ def test_scan_counts_hops_over_noise_seeds_and_skips_what_is_done(module_tmp, ca
         got = json.load(f)
     assert {g["threshold"] for g in got} == {0.05, 0.02}
     assert all(g["B_scanned"] == [1e-9, 3e-2] for g in got)
+
+
+def test_hop_rate_pools_runs_and_bounds_none():
+    scan = _scan_module()
+
+    def rec(hops, T=100.0, N=50):
+        return {"N": N, "nonlinear": {"hop_quenches": 4, "hops": hops, "hop_time": T,
+                                      "hop_rate": hops / (N * T)}}
+
+    rate, err, bound, hops, exposure = scan.hop_rate([rec(4), rec(4)])
+    assert rate == pytest.approx(4 / 5000) and exposure == 10000 and hops == 8
+    assert err == pytest.approx(np.sqrt(8) / 10000)  # equal runs: the Poisson error, not 0
+    rate, err, _, _, _ = scan.hop_rate([rec(1), rec(9)])
+    assert err == pytest.approx(np.std([1 / 5000, 9 / 5000], ddof=1) / np.sqrt(2))
+    rate, err, bound, hops, _ = scan.hop_rate([rec(0), rec(0)])
+    assert rate == 0 and hops == 0 and np.isnan(err)
+    assert bound == pytest.approx(-np.log(0.05) / 10000)
+    assert scan.hop_rate([{"N": 5, "nonlinear": {}}]) is None
