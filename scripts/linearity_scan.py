@@ -542,8 +542,11 @@ def _hop_figure(groups, path):
             continue
         label = f"N = {n}" + (f", phi = {phi:g}" if phi != PHI else "") + f", {model}"
         seen = [(B, h) for B, h in pts if h[3]]
+        # on a log axis an error as large as the rate is drawn down to 10 % of it
+        low = [min(h[1], 0.9 * h[0]) for _, h in seen]
         line = ax.errorbar([B for B, _ in seen], [h[0] for _, h in seen],
-                           [h[1] for _, h in seen], marker="o", ms=4, capsize=2, label=label)
+                           [low, [h[1] for _, h in seen]], marker="o", ms=4, capsize=2,
+                           label=label)
         bound = [(B, h[2]) for B, h in pts if not h[3]]
         if bound:
             ax.plot([B for B, _ in bound], [b for _, b in bound], "v", mfc="none",
