@@ -499,8 +499,8 @@ def _figure(groups, path):
 
 def _bstar_figure(stars, path):
     """B* against N (phi = 0.74, against the stressed linearisation), one line per
-    observable and threshold; a point with no B* in the scanned range is drawn at the
-    smallest B scanned, open, as an upper bound."""
+    observable and threshold; where even the largest B scanned does not depart, B* lies
+    above the scan: drawn open at the largest B scanned, a lower bound."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -510,7 +510,7 @@ def _bstar_figure(stars, path):
     mine = [s for s in stars if s["ref"] == "stressed" and s["phi"] == PHI]
     for (o, threshold), mark in zip(sorted({(s["observable"], s["threshold"]) for s in mine}),
                                     "osd^v<>ph*XD"):
-        pts = sorted((s["N"], s["B_star"], min(s["B_scanned"])) for s in mine
+        pts = sorted((s["N"], s["B_star"], max(s["B_scanned"])) for s in mine
                      if (s["observable"], s["threshold"]) == (o, threshold))
         line = ax.plot([n for n, b, _ in pts if b], [b for _, b, _ in pts if b], marker=mark,
                        ms=4, ls="-" if threshold >= 0.05 else "--", label=f"{o}, {threshold:.0%}")
