@@ -68,7 +68,7 @@ from .md import MDRun
 
 __all__ = ["NonlinearIntegrator", "NonlinearObservers", "NonlinearRun", "NonlinearContacts",
            "NonlinearEnergy", "CurrentPsi", "Quench", "Hops", "current_psi", "quench",
-           "poisson_upper", "SKIN", "MAX_STEP_MOVE", "REARRANGED", "HOP_FTOL", "HOP_LADDER"]
+           "POISSON_UPPER", "SKIN", "MAX_STEP_MOVE", "REARRANGED", "HOP_FTOL", "HOP_LADDER"]
 
 SKIN = 0.2            # sigma: pair-list skin; rebuilt after a move of half of it
 MAX_STEP_MOVE = 0.05  # sigma: a larger move in one step means the run is unstable
@@ -455,20 +455,13 @@ class Hops(Observable):
         nan = float("nan")
         attrs["hop_rate"] = hops / exposure if exposure else nan
         attrs["hop_rate_err"] = math.sqrt(hops) / exposure if exposure else nan
-        attrs["hop_rate_upper"] = poisson_upper(0) / exposure if exposure and not hops else nan
+        attrs["hop_rate_upper"] = POISSON_UPPER / exposure if exposure and not hops else nan
         attrs["transition_rate"] = moves / time if time else nan
         attrs["transition_rate_err"] = math.sqrt(moves) / time if time else nan
         attrs["hop_max_displacement_max"] = float(tops.max(initial=0.0))
         return dict(hop_counts=counts, hop_max_displacement=tops,
                     hops_by_distance=self.ladder.copy(),
                     hop_ladder=np.array(HOP_LADDER)), attrs, {}
-
-
-def poisson_upper(count):
-    """The 95 % upper bound on a Poisson mean after ``count`` = 0 events (-ln 0.05, about 3)."""
-    if count:
-        raise ValueError("the bound is for no events seen")
-    return POISSON_UPPER
 
 
 class NonlinearObservers(Observers):
