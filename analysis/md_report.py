@@ -87,7 +87,8 @@ def _report_observables(model, d, a):
     if "reduced_error_estimate" in a:
         print(f"  reduced Lyapunov: n = {a['reduced_n']} modes of K (kappa_n = "
               f"{a['reduced_kappa_n']:.4g}), estimated error {a['reduced_error_estimate']:.2g} "
-              f"(tolerance {a['reduced_tol']:g})")
+              f"(tolerance {a['reduced_tol']:g}; K_l of the lowest "
+              f"{a.get('reduced_checked_modes', '?')} stored modes checked)")
     if "sv" in d:
         line = ", ".join(f"{q:.3f}: {s:.4g}" for q, s in zip(d["sv_q"][:4], d["sv"][:4]))
         print(f"  S_v(q) lowest q: {line}")

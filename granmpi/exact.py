@@ -80,6 +80,15 @@ DENSE_STRESSED_AUTO = 500
 ESTIMATE_FACTOR = 2.0
 
 
+def checked_modes(stored, n):
+    """How many of the ``stored`` lowest modes the reduced method's error estimate checks at
+    n modes of K: all, unless every one lies in V but some not in the half solution's
+    n / 2 (their change from n / 2 to n is the half's error, not the estimate of n's); then
+    the lowest n / 2. Stored modes above n lie in both solutions' complement and stay
+    checked (their complement share is part of the estimate)."""
+    return n // 2 if n >= stored > n // 2 else stored
+
+
 def checkpoint_path(path, model):
     return _checkpoint_path(path, model, "exact")
 
@@ -334,13 +343,15 @@ class ExactRun(Run):
                                      relax_time=c.reduced_relax, relax_gap=gap)
             raw = sampler.quadratic(columns, complement=True)
             full, half, rest = (self._checked_values(x) for x in raw)
+            checked = checked_modes(self._n_check_modes, n)
             parts = [max(ESTIMATE_FACTOR * relative_change(full[sel], half[sel]),
                          float(np.max(np.abs(rest[sel] / full[sel]), initial=0.0)))
-                     for sel in (slice(0, -1), slice(-1, None))]  # K_l, S_v(q_1)
+                     for sel in (slice(0, checked), slice(-1, None))]  # K_l, S_v(q_1)
             estimate = max(parts)
             self.logger.info("sample: reduced Lyapunov on %d modes of K (kappa_n = %.4e): "
-                             "estimated error %.2e (K_l %.2e, S_v(q_1) %.2e; --reduced-tol %g)",
-                             n, kappa[-1], estimate, *parts, c.reduced_tol)
+                             "estimated error %.2e (K_l of %d modes %.2e, S_v(q_1) %.2e; "
+                             "--reduced-tol %g)", n, kappa[-1], estimate, checked, parts[0],
+                             parts[1], c.reduced_tol)
             if estimate <= c.reduced_tol or n >= n_dofs - 3:
                 break
             sampler.destroy()
@@ -352,7 +363,14 @@ class ExactRun(Run):
             n = min(2 * n, c.reduced_max_modes, n_dofs - 3)
         m = self._n_check_modes
         self._stored_quadratic = raw[0][:m], raw[1][:m]  # the stored modes': K_l needs them
+        if checked < m:
+            self.logger.warning("sample: the error estimate covers the lowest %d of the %d "
+                                "stored modes (those on both n = %d and n / 2); the K_l of "
+                                "the others has no estimate (their *_change is nan): store "
+                                "at most n / 2 modes for an estimate of every one", checked,
+                                m, n)
         self.reduced = dict(reduced_n=n, reduced_kappa_n=float(kappa[-1]),
+                            reduced_checked_modes=checked,
                             reduced_error_estimate=estimate, reduced_tol=c.reduced_tol,
                             reduced_sampling="chain" if gap > 0 else "independent")
         return sampler
@@ -489,8 +507,9 @@ class ExactRun(Run):
                                   p.attrs["spring_constant"])
         if self.method == "reduced":
             full, half = self._stored_quadratic  # computed with the last n's estimate
-            self.reduced["kinetic_energy_expected_change"] = 0.5 * p.attrs["mass"] * np.abs(
-                full - half)
+            change = 0.5 * p.attrs["mass"] * np.abs(full - half)
+            change[self.reduced["reduced_checked_modes"]:] = np.nan  # not estimated
+            self.reduced["kinetic_energy_expected_change"] = change
             return 0.5 * p.attrs["mass"] * full
         s_vv = self.sampler.sigma_vv()  # dense, on every rank (small N)
         full = np.concatenate(self.comm.allgather(self.vectors), axis=1)

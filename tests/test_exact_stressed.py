@@ -117,6 +117,27 @@ def test_reduced_path_lies_within_its_estimate(stressed, module_tmp):
     assert 0.7 < np.mean(ratio) < 1.3
 
 
+def test_n_equal_to_the_stored_modes_checks_the_lower_half(stressed, module_tmp):
+    """--reduced-modes n on n stored modes (one modes run used whole): the estimate covers
+    the n / 2 modes both solutions hold in their block, and bounds their true error; the
+    upper half has no estimate (nan), not one that measures the half solution's error."""
+    path = copy_shared(stressed["path"], module_tmp, "n-stored.h5")
+    run_exact(COMM, path, _config(stressed_method="reduced", reduced_modes=N_MODES,
+                                  reduced_max_modes=N_MODES, reduced_tol=0.99, samples=4),
+              LOG)
+    data, attrs = _result(path)
+    half = N_MODES // 2
+    assert attrs["reduced_n"] == N_MODES and attrs["reduced_checked_modes"] == half
+    change = data["kinetic_energy_expected_change"]
+    assert np.all(np.isfinite(change[:half])) and np.all(np.isnan(change[half:]))
+    E = stressed["E"]
+    exact = 0.5 * np.einsum("al,ab,bl->l", E, stressed["cvv"], E)
+    error = np.abs(data["kinetic_energy_expected"] / exact - 1)
+    estimate = attrs["reduced_error_estimate"]
+    assert np.max(error[:half]) <= estimate
+    assert abs(data["sv_expected"][0] / _lowest_shell(stressed) - 1) <= estimate
+
+
 def test_the_tolerance_doubles_n_until_it_holds(stressed, module_tmp):
     path = copy_shared(stressed["path"], module_tmp, "doubling.h5")
     run_exact(COMM, path, _config(stressed_method="reduced", reduced_modes=8,
