@@ -332,12 +332,14 @@ class ExactRun(Run):
         n = min(c.reduced_modes or max(64, 2 * stored), n_dofs - 3)
         columns = self._check_columns()
         while True:
+            self._check_memory(n, stored)
             if stored >= n:
                 kappa, vectors = self.eigenvalues[:n], self.vectors[:n]
             else:
                 found = lowest_modes(self.comm, self.H, n, positions=p.positions, box=p.box,
                                      logger=self.logger)
                 kappa, vectors = found.eigenvalues, found.vectors
+                found = None
             sampler = ReducedSampler(p, self.H, self.damping, kappa, vectors, c.B, c.seed,
                                      eta_n=c.eta_n, eta_t=c.eta_t, rtol=c.rtol, need_u=self.need_u,
                                      relax_time=c.reduced_relax, relax_gap=gap)
@@ -355,6 +357,7 @@ class ExactRun(Run):
             if estimate <= c.reduced_tol or n >= n_dofs - 3:
                 break
             sampler.destroy()
+            sampler = kappa = vectors = raw = None  # freed before the next n's modes
             if n >= c.reduced_max_modes:
                 raise ConvergenceError(
                     f"--reduced-tol {c.reduced_tol:g} cannot be met with at most "
@@ -374,6 +377,32 @@ class ExactRun(Run):
                             reduced_error_estimate=estimate, reduced_tol=c.reduced_tol,
                             reduced_sampling="chain" if gap > 0 else "independent")
         return sampler
+
+    def _check_memory(self, n, stored):
+        """Refuse an n whose floor of memory (K's modes, then the sampler's blocks) exceeds
+        what this node has free for each of its ranks (collective), before it starts."""
+        from .modes import default_method
+        from .modes.estimate import memory_floor
+        from .parallel import available_bytes
+
+        p, rows = self.packing, 3 * len(self.packing.positions)
+        column = 8.0 * rows
+        # the sampler: V (the modes' transpose) and G = Gamma^+ V, and modes found here
+        need = 2 * n * column
+        if stored < n:
+            need += n * column
+            method = default_method(3 * p.n, self.comm.Get_size(), n, True, True)
+            need = max(need, memory_floor(method, n, 3 * p.n, rows) + n * column)
+        free = available_bytes(self.comm)
+        gib = 2.0**30
+        self.logger.info("sample: reduced Lyapunov on %d modes of K needs at least %.2f GiB a "
+                         "rank; %.2f GiB free a rank", n, need / gib, free / gib)
+        if need > free:
+            raise InputError(
+                f"the reduced method on n = {n} modes of K needs at least {need / gib:.2f} GiB "
+                f"a rank (K's modes and the sampler's 3N x n blocks), {free / gib:.2f} GiB is "
+                f"free a rank on this node: run on more ranks or nodes, or lower "
+                f"--reduced-max-modes (or --reduced-modes)")
 
     def _check_columns(self):
         """The vectors whose expected values the error estimate follows: the stored modes and

@@ -19,7 +19,7 @@ from mpi4py import MPI
 from . import kernels
 
 __all__ = ["exact_sum", "global_max", "row_means", "allreduce_sum_int", "exscan_int",
-           "abort_on_error", "inject_fault"]
+           "abort_on_error", "inject_fault", "available_bytes"]
 
 # Bits of headroom kept free so that adding up to 2**_HEADROOM terms never
 # overflows int64. 2**24 terms per reduction is 16 million per call.
@@ -89,6 +89,29 @@ def exscan_int(comm, value):
     """Exclusive prefix sum of an integer over ranks (0 on rank 0)."""
     offset = comm.exscan(int(value), op=MPI.SUM)
     return 0 if offset is None else int(offset)
+
+
+def available_bytes(comm):
+    """The memory a rank may still take: its node's MemAvailable (/proc/meminfo; where
+    there is none, the free pages) shared equally by the node's ranks, the smallest
+    over the nodes (collective)."""
+    node = comm.Split_type(MPI.COMM_TYPE_SHARED)
+    try:
+        ranks = node.Get_size()
+    finally:
+        node.Free()
+    free = None
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    free = 1024.0 * float(line.split()[1])
+    except OSError:
+        pass
+    if free is None:
+        import os
+        free = float(os.sysconf("SC_AVPHYS_PAGES")) * os.sysconf("SC_PAGE_SIZE")
+    return comm.allreduce(free / ranks, op=MPI.MIN)
 
 
 @contextmanager

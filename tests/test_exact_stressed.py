@@ -138,6 +138,37 @@ def test_n_equal_to_the_stored_modes_checks_the_lower_half(stressed, module_tmp)
     assert abs(data["sv_expected"][0] / _lowest_shell(stressed) - 1) <= estimate
 
 
+def test_an_n_whose_memory_is_not_free_is_refused_before_it_starts(stressed, module_tmp,
+                                                                  monkeypatch, capsys):
+    """The reduced method's floor of memory (K's modes' basis, the 3N x n blocks) against
+    the node's free memory: more than is free stops the stage, exit 2, nothing written."""
+    import granmpi.parallel
+
+    path = copy_shared(stressed["path"], module_tmp, "memory.h5")
+    rows = 3 * N // COMM.Get_size()
+    # room for n = 8 (V and G: 2 blocks of 8 columns; the 24 stored modes are loaded) but
+    # not for the n = 16 the doubling goes to next (the estimate of n = 8 is far above 1e-9)
+    monkeypatch.setattr(granmpi.parallel, "available_bytes", lambda comm: 8.0 * rows * 17)
+    code = main(["sample", path, "--model", "normal", "--hessian-model", "stressed",
+                 "--stressed-method", "reduced", "--reduced-modes", "8",
+                 "--reduced-tol", "1e-9", "--samples", "3"])
+    assert code == 2
+    if COMM.Get_rank() == 0:
+        assert "n = 16 modes of K needs at least" in capsys.readouterr().err
+    with h5py.File(path, "r") as f:
+        assert "results" not in f
+
+
+def test_the_node_reports_free_memory_below_its_total():
+    from granmpi.parallel import available_bytes
+
+    with open("/proc/meminfo") as f:
+        total = next(1024.0 * float(line.split()[1]) for line in f
+                     if line.startswith("MemTotal:"))
+    free = available_bytes(COMM)
+    assert 0 < free <= total
+
+
 def test_the_tolerance_doubles_n_until_it_holds(stressed, module_tmp):
     path = copy_shared(stressed["path"], module_tmp, "doubling.h5")
     run_exact(COMM, path, _config(stressed_method="reduced", reduced_modes=8,

@@ -10,6 +10,11 @@ take after it, each at ``LATER_FRACTION`` of the first's
 measured count: their iteration limit is used, an upper bound logged as
 "at most". ``dense`` is estimated from n^3 at a measured rate, nothing timed.
 The results are the same with or without the estimate.
+
+:func:`memory_floor` is the other estimate: the bytes a rank needs at least for
+a method's basis and the returned vectors (a factorisation or preconditioner
+not counted), so that a caller can refuse a size that cannot fit before it
+starts.
 """
 
 import time
@@ -17,10 +22,14 @@ import time
 from mpi4py import MPI
 
 from ..log import Estimate, seconds_text
-from .constants import (DENSE_SECONDS_PER_N3, EXPECTED_ITERATIONS, KRYLOV_METHODS,
-                        LATER_FRACTION, SINVERT_METHODS)
+from .constants import (CHEBYSHEV_BLOCK, CHEBYSHEV_SIZES, DENSE_SECONDS_PER_N3,
+                        EXPECTED_ITERATIONS, KRYLOV_METHODS, LATER_FRACTION, SINVERT_METHODS)
 
-__all__ = ["IterationEstimate", "dense_estimate"]
+__all__ = ["IterationEstimate", "dense_estimate", "memory_floor"]
+
+# columns a rank holds, per wanted mode, in the methods without a Krylov basis (block
+# LOBPCG's X, W and P blocks and the returned vectors; SLEPc's bases are of this order)
+OTHER_COLUMNS_PER_MODE = 4
 
 
 class IterationEstimate:
@@ -68,3 +77,22 @@ def dense_estimate(comm, logger, n):
     logger.info("modes (dense): 1 LAPACK eigh of order %d (an estimate from n^3 at %.2g ns, "
                 "measured on one core), one takes about %s s", n, DENSE_SECONDS_PER_N3 * 1e9,
                 seconds_text(seconds))
+
+
+def memory_floor(method, nev, n_dofs, rows_own):
+    """Bytes a rank holds at least to find ``nev`` modes by ``method`` (not ``auto``) with
+    ``rows_own`` of the ``n_dofs`` rows: dense, the gathered matrix and its eigenvectors;
+    the block Krylov-Schur methods, their basis (granmpi.modes.checked.krylov_sizes) and
+    the returned vectors; the others OTHER_COLUMNS_PER_MODE columns a mode. A factor or a
+    preconditioner comes on top: a floor, never an over-estimate."""
+    from .checked import krylov_sizes
+
+    if method == "dense":
+        return 2 * 8 * float(n_dofs) ** 2
+    if method in KRYLOV_METHODS:
+        block, basis, _ = (krylov_sizes(nev, n_dofs, CHEBYSHEV_BLOCK, CHEBYSHEV_SIZES)
+                           if method == "chebyshev" else krylov_sizes(nev, n_dofs))
+        columns = basis + block + nev
+    else:
+        columns = OTHER_COLUMNS_PER_MODE * nev
+    return 8 * float(rows_own) * columns
