@@ -39,6 +39,10 @@ KINDS = ("unstressed", "stressed", "nonlinear")
 PHI = 0.74          # the paper's packing fraction, and a record's without one
 NOISE_SEED = 7      # the noise seed of a record without one
 THRESHOLDS = (0.05,)
+# the hop-rate laws: points where more than this fraction of the particles hop in a quench
+# interval are saturated (left out); the size and run length their linear B is quoted for
+SATURATED = 0.05
+TARGET_N, TARGET_TIME = 512000, 1e4
 HOP_KEYS = ("hops", "hop_time", "hop_rate", "hop_rate_err", "hop_rate_upper", "hop_quenches",
             "hop_quench_every", "hop_distance", "hop_transitions", "transition_rate",
             "displaced_from_R", "hop_max_displacement_max")
@@ -320,6 +324,66 @@ def hop_rate(recs):
     return float(rates.mean()), err, math.nan, hops, exposure
 
 
+def hop_laws(points, n_target, t_target):
+    """Two laws of the hop rate r against B, fitted by weighted least squares in ln r
+    (weights (r / error)^2) to ``points`` (B, rate, error) with hops counted: activated,
+    r = A exp(-E / B) (hops over barriers E in units of B), and a power law,
+    r = c B^alpha. For each, ``B_linear``: the B below which a packing of ``n_target``
+    particles expects fewer than one hop in a run of ``t_target`` time units,
+    n_target t_target r(B) = 1. None for fewer than two points."""
+    pts = [(B, r, e) for B, r, e in points if r > 0]
+    if len({B for B, _, _ in pts}) < 2:
+        return None
+    B, r, e = (np.array(x, dtype=np.float64) for x in zip(*pts))
+    w = np.sqrt(np.where(e > 0, (r / np.where(e > 0, e, 1.0)) ** 2, 1.0))
+    exposure = math.log(n_target * t_target)
+
+    def fit(x):
+        """(intercept, slope) and their covariance from the points' errors."""
+        design = np.column_stack([np.ones_like(x), x]) * w[:, None]
+        coef, *_ = np.linalg.lstsq(design, np.log(r) * w, rcond=None)
+        return coef, np.linalg.pinv(design.T @ design)
+
+    def spread(grad, cov):  # the error of ln B_linear, to first order
+        return float(np.sqrt(max(grad @ cov @ grad, 0.0)))
+
+    (a, slope), cov = fit(1.0 / B)  # ln r = ln A - E / B
+    E, d = -slope, a + exposure
+    act = dict(A=math.exp(a), E=E, B_linear=E / d if d > 0 else math.nan,
+               ln_err=spread(np.array([-1.0 / d, -1.0 / E]), cov) if d > 0 else math.nan)
+    (c, alpha), cov = fit(np.log(B))  # ln r = ln c + alpha ln B
+    ln_b = -(exposure + c) / alpha
+    power = dict(c=math.exp(c), alpha=alpha, B_linear=math.exp(ln_b),
+                 ln_err=spread(np.array([-1.0 / alpha, -ln_b / alpha]), cov))
+    return dict(activated=act, power=power, points=len(pts))
+
+
+def _law_lines(by_b, hops, n_target, t_target):
+    """The report's lines on the hop-rate laws of one (N, phi): fitted on the B with hops
+    whose rate is not saturated (fewer than SATURATED of the particles hop in a quench
+    interval, where one quench sees at most one move a particle)."""
+    points, left = [], []
+    for B, h in hops.items():
+        if h is None or not h[3]:
+            continue
+        recs = [r["nonlinear"] for r in by_b[B] if r["nonlinear"].get("hop_quenches")]
+        interval = float(np.mean([x["hop_time"] / x["hop_quenches"] for x in recs]))
+        (left if h[0] * interval >= SATURATED else points).append((B, h[0], h[1]))
+    laws = hop_laws(points, n_target, t_target)
+    if laws is None:
+        return []
+    act, power = laws["activated"], laws["power"]
+    used = ", ".join(f"{B:.0e}" for B, _, _ in points)
+    out = ", ".join(f"{B:.0e}" for B, _, _ in left) or "none"
+    return [f"\nHop-rate laws on B = {used} (saturated, left out: {out}): activated "
+            f"r = {act['A']:.3g} exp(-{act['E']:.3g} / B), power r = {power['c']:.3g} "
+            f"B^{power['alpha']:.2f}. A packing of {n_target} particles expects fewer than "
+            f"one hop in {t_target:g} time units below B = {act['B_linear']:.2g} "
+            f"(x/ {math.exp(act['ln_err']):.2g}, activated) or {power['B_linear']:.2g} "
+            f"(x/ {math.exp(power['ln_err']):.2g}, power law); the factors from the rates' "
+            "errors only."]
+
+
 def merged(records):
     """Records of one packing, noise seed, model, B and dt from separate invocations
     (``--kinds``) joined."""
@@ -418,6 +482,8 @@ def report(args):
                              if "hops_by_distance" in r["nonlinear"]) for i in range(len(ladder))]
                 lines.append(f"| {B:.0e} | {len(recs)} | {count} | {exposure:.3g} | {cell} | "
                              f"{moves} | {top:.2g} | " + " | ".join(map(str, rungs)) + " |")
+            lines += _law_lines(by_b, hops, getattr(args, "target_n", TARGET_N),
+                                getattr(args, "target_time", TARGET_TIME))
     if getattr(args, "stars", None):
         with open(args.stars, "w") as f:
             json.dump(stars_out, f, indent=1)
@@ -609,6 +675,10 @@ def main(argv=None):
                    help="B* thresholds (relative departure beyond twice the error)")
     p.add_argument("--stars", help="write every B* as JSON here")
     p.add_argument("--bstar-figure", help="B* against N")
+    p.add_argument("--target-n", type=int, default=TARGET_N,
+                   help="the hop-rate laws' linear B: for a packing of this many particles")
+    p.add_argument("--target-time", type=float, default=TARGET_TIME,
+                   help="... and a run of this many time units")
     args = parser.parse_args(argv)
     (run if args.what == "run" else report)(args)
 

@@ -221,3 +221,29 @@ def test_hop_rate_pools_runs_and_bounds_none():
     assert rate == 0 and hops == 0 and np.isnan(err)
     assert bound == pytest.approx(-np.log(0.05) / 10000)
     assert scan.hop_rate([{"N": 5, "nonlinear": {}}]) is None
+
+
+def test_hop_laws_recover_an_exact_law_and_its_linear_B():
+    """Both fits of the hop rate against B on points of an exact law: the activated one
+    (r = A exp(-E / B)) and the power law (r = c B^alpha) give back their parameters, and
+    the B below which a packing of N particles expects less than one hop in a time T
+    is the law's own: E / (ln A + ln(N T)), (N T c)^(-1 / alpha)."""
+    scan = _scan_module()
+    A, E = 3e-4, 8e-7
+    Bs = np.array([1e-7, 2e-7, 3e-7])
+    points = [(B, A * np.exp(-E / B), 0.1 * A * np.exp(-E / B)) for B in Bs]
+    laws = scan.hop_laws(points, 512000, 1e4)
+    act = laws["activated"]
+    assert act["E"] == pytest.approx(E, rel=1e-10) and act["A"] == pytest.approx(A, rel=1e-10)
+    assert act["B_linear"] == pytest.approx(E / (np.log(A) + np.log(512000 * 1e4)), rel=1e-10)
+    assert A * np.exp(-E / act["B_linear"]) * 512000 * 1e4 == pytest.approx(1.0, rel=1e-8)
+    c, alpha = 2e15, 3.0
+    points = [(B, c * B**alpha, 0.2 * c * B**alpha) for B in Bs]
+    power = scan.hop_laws(points, 512000, 1e4)["power"]
+    assert power["alpha"] == pytest.approx(alpha, rel=1e-10)
+    assert power["B_linear"] == pytest.approx((512000 * 1e4 * c) ** (-1 / alpha), rel=1e-10)
+    # the error of ln B_linear follows the rates' errors: half of them, half of it
+    tighter = scan.hop_laws([(B, r, e / 2) for B, r, e in points], 512000, 1e4)["power"]
+    assert 0 < tighter["ln_err"] == pytest.approx(power["ln_err"] / 2, rel=1e-8)
+    # fewer than two points with hops: no law
+    assert scan.hop_laws(points[:1], 512000, 1e4) is None
