@@ -358,6 +358,33 @@ def hop_laws(points, n_target, t_target):
     return dict(activated=act, power=power, points=len(pts))
 
 
+def bstar_laws(stars, phi=PHI):
+    """B*(N) = b N^beta per (reference, threshold, observable) over the sizes at ``phi``
+    with a B*: weighted least squares in ln B*, each point's sigma the scan's resolution,
+    gap / sqrt(12) with gap = ln(B* / the B scanned below it) (B* lies in between); a size
+    whose B* is the smallest B scanned (it departs at every B) gives a bound only. Returns
+    {(ref, threshold, observable): dict(beta, beta_err, b, sizes)} for two sizes or more."""
+    out = {}
+    for s in stars:
+        below = [B for B in s["B_scanned"] if B < (s["B_star"] or 0.0)]
+        if s["phi"] != phi or not s["B_star"] or not below:
+            continue  # none, n/a, or departing at every B scanned: a bound, not a point
+        gap = math.log(s["B_star"] / max(below))
+        out.setdefault((s["ref"], s["threshold"], s["observable"]), []).append(
+            (s["N"], s["B_star"], gap / math.sqrt(12.0)))
+    laws = {}
+    for key, pts in out.items():
+        if len({n for n, _, _ in pts}) < 2:
+            continue
+        n, b, sigma = (np.array(x, dtype=np.float64) for x in zip(*sorted(pts)))
+        design = np.column_stack([np.ones_like(n), np.log(n)]) / sigma[:, None]
+        coef, *_ = np.linalg.lstsq(design, np.log(b) / sigma, rcond=None)
+        cov = np.linalg.inv(design.T @ design)
+        laws[key] = dict(beta=float(coef[1]), beta_err=float(np.sqrt(cov[1, 1])),
+                         b=float(np.exp(coef[0])), sizes=[int(x) for x in n], cov=cov.tolist())
+    return laws
+
+
 def _law_lines(by_b, hops, n_target, t_target):
     """The report's lines on the hop-rate laws of one (N, phi): fitted on the B with hops
     whose rate is not saturated (fewer than SATURATED of the particles hop in a quench
@@ -484,6 +511,17 @@ def report(args):
                              f"{moves} | {top:.2g} | " + " | ".join(map(str, rungs)) + " |")
             lines += _law_lines(by_b, hops, getattr(args, "target_n", TARGET_N),
                                 getattr(args, "target_time", TARGET_TIME))
+    laws = bstar_laws(stars_out)
+    if laws:
+        lines.append(f"\n### B*(N) = b N^beta (phi = {PHI:g})\n")
+        lines.append("| reference | threshold | observable | sizes | beta | B* at 512000 |")
+        lines.append("|---|---|---|---|---|---|")
+        for (ref, threshold, o), fit in sorted(laws.items()):
+            at = np.array([1.0, math.log(TARGET_N)])
+            factor = math.exp(math.sqrt(at @ np.array(fit["cov"]) @ at))
+            lines.append(f"| {ref} | {threshold:.0%} | {o} | {', '.join(map(str, fit['sizes']))} "
+                         f"| {fit['beta']:.2f} ± {fit['beta_err']:.2f} | "
+                         f"{fit['b'] * TARGET_N ** fit['beta']:.1g} (x/ {factor:.2g}) |")
     if getattr(args, "stars", None):
         with open(args.stars, "w") as f:
             json.dump(stars_out, f, indent=1)

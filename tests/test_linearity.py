@@ -247,3 +247,29 @@ def test_hop_laws_recover_an_exact_law_and_its_linear_B():
     assert 0 < tighter["ln_err"] == pytest.approx(power["ln_err"] / 2, rel=1e-8)
     # fewer than two points with hops: no law
     assert scan.hop_laws(points[:1], 512000, 1e4) is None
+
+
+def test_bstar_power_law_over_sizes_weights_by_the_scan_resolution():
+    """B*(N) = b N^beta through the sizes' B*, each known to lie between the B scanned
+    below it and itself (ln B* uniform there: sigma = gap / sqrt(12)); exact points of a
+    law give its exponent back, and the error is that of a weighted two-point fit."""
+    scan = _scan_module()
+    grid = [3e-9, 1e-8, 3e-8, 1e-7, 3e-7, 1e-6]
+
+    def star(n, b):
+        return dict(N=n, phi=0.74, model="normal", dt=0.1, ref="stressed", threshold=0.05,
+                    observable="K_low", B_star=b, B_scanned=grid)
+
+    fits = scan.bstar_laws([star(2000, 1e-6), star(8000, 1e-7), star(32000, 1e-8)])
+    (key, fit), = fits.items()
+    assert key == ("stressed", 0.05, "K_low")
+    assert fit["beta"] == pytest.approx(np.log(1e-8 / 1e-6) / np.log(16), rel=1e-10)
+    assert fit["sizes"] == [2000, 8000, 32000]
+    # two points: the gaps below 1e-6 (3e-7 .. 1e-6) and below 1e-7 (3e-8 .. 1e-7)
+    sigma = np.log(1e-6 / 3e-7) / np.sqrt(12)
+    two = scan.bstar_laws([star(2000, 1e-6), star(8000, 1e-7)])[key]
+    assert two["beta_err"] == pytest.approx(np.sqrt(2) * sigma / np.log(4), rel=1e-10)
+    # a size without a B* (none, or n/a), or one departing at every B scanned (a bound), is
+    # no point; one size is no law
+    assert scan.bstar_laws([star(2000, 1e-6), star(8000, None)]) == {}
+    assert scan.bstar_laws([star(2000, 1e-6), star(8000, grid[0])]) == {}
