@@ -42,7 +42,9 @@ def runs(path):
 def report(path, model, method, d, a):
     print(f"{path}: /results/{model}/{method}  ({a['n_ranks']} ranks, {a['wall_seconds']:.1f} s)")
     if method == "exact":
-        print(f"  {a['samples']} independent samples ({a['method']}), B = {a['B']:g}, "
+        kind = ("samples of one chain" if a.get("reduced_sampling") == "chain"
+                else "independent samples")
+        print(f"  {a['samples']} {kind} ({a['method']}), B = {a['B']:g}, "
               f"{a['seconds_per_sample']:.3g} s each, CG iterations {a['cg_iterations_mean']:.1f}")
     else:
         report_md_lengths(a)
