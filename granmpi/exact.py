@@ -387,12 +387,12 @@ class ExactRun(Run):
 
         p, rows = self.packing, 3 * len(self.packing.positions)
         column = 8.0 * rows
-        # the sampler: V (the modes' transpose) and G = Gamma^+ V, and modes found here
+        # the sampler: V (the modes' transpose) and G = Gamma^+ V, beside the modes found
+        # here; before it the eigensolver, whose floor holds those modes too
         need = 2 * n * column
         if stored < n:
-            need += n * column
             method = default_method(3 * p.n, self.comm.Get_size(), n, True, True)
-            need = max(need, memory_floor(method, n, 3 * p.n, rows) + n * column)
+            need = max(need + n * column, memory_floor(method, n, 3 * p.n, rows))
         free = available_bytes(self.comm)
         gib = 2.0**30
         self.logger.info("sample: reduced Lyapunov on %d modes of K needs at least %.2f GiB a "

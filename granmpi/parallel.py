@@ -9,6 +9,7 @@ integers are added exactly. The result is the same for any split of the terms.
 """
 
 import math
+import os
 import sys
 import traceback
 from contextlib import contextmanager
@@ -109,7 +110,6 @@ def available_bytes(comm):
     except OSError:
         pass
     if free is None:
-        import os
         free = float(os.sysconf("SC_AVPHYS_PAGES")) * os.sysconf("SC_PAGE_SIZE")
     return comm.allreduce(free / ranks, op=MPI.MIN)
 
