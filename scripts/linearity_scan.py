@@ -324,6 +324,14 @@ def hop_rate(recs):
     return float(rates.mean()), err, math.nan, hops, exposure
 
 
+def _weighted_line(x, y, sigma):
+    """y = intercept + slope x by least squares with errors ``sigma``: ((intercept, slope),
+    their covariance)."""
+    design = np.column_stack([np.ones_like(x), x]) / sigma[:, None]
+    coef, *_ = np.linalg.lstsq(design, y / sigma, rcond=None)
+    return coef, np.linalg.pinv(design.T @ design)
+
+
 def hop_laws(points, n_target, t_target):
     """Two laws of the hop rate r against B, fitted by weighted least squares in ln r
     (weights (r / error)^2) to ``points`` (B, rate, error) with hops counted: activated,
@@ -335,23 +343,17 @@ def hop_laws(points, n_target, t_target):
     if len({B for B, _, _ in pts}) < 2:
         return None
     B, r, e = (np.array(x, dtype=np.float64) for x in zip(*pts))
-    w = np.sqrt(np.where(e > 0, (r / np.where(e > 0, e, 1.0)) ** 2, 1.0))
+    sigma = np.where(e > 0, e / r, 1.0)  # the error of ln r; 1 where none is known
     exposure = math.log(n_target * t_target)
-
-    def fit(x):
-        """(intercept, slope) and their covariance from the points' errors."""
-        design = np.column_stack([np.ones_like(x), x]) * w[:, None]
-        coef, *_ = np.linalg.lstsq(design, np.log(r) * w, rcond=None)
-        return coef, np.linalg.pinv(design.T @ design)
 
     def spread(grad, cov):  # the error of ln B_linear, to first order
         return float(np.sqrt(max(grad @ cov @ grad, 0.0)))
 
-    (a, slope), cov = fit(1.0 / B)  # ln r = ln A - E / B
+    (a, slope), cov = _weighted_line(1.0 / B, np.log(r), sigma)  # ln r = ln A - E / B
     E, d = -slope, a + exposure
     act = dict(A=math.exp(a), E=E, B_linear=E / d if d > 0 else math.nan,
                ln_err=spread(np.array([-1.0 / d, -1.0 / E]), cov) if d > 0 else math.nan)
-    (c, alpha), cov = fit(np.log(B))  # ln r = ln c + alpha ln B
+    (c, alpha), cov = _weighted_line(np.log(B), np.log(r), sigma)  # ln r = ln c + alpha ln B
     ln_b = -(exposure + c) / alpha
     power = dict(c=math.exp(c), alpha=alpha, B_linear=math.exp(ln_b),
                  ln_err=spread(np.array([-1.0 / alpha, -ln_b / alpha]), cov))
@@ -377,9 +379,7 @@ def bstar_laws(stars, phi=PHI):
         if len({n for n, _, _ in pts}) < 2:
             continue
         n, b, sigma = (np.array(x, dtype=np.float64) for x in zip(*sorted(pts)))
-        design = np.column_stack([np.ones_like(n), np.log(n)]) / sigma[:, None]
-        coef, *_ = np.linalg.lstsq(design, np.log(b) / sigma, rcond=None)
-        cov = np.linalg.inv(design.T @ design)
+        coef, cov = _weighted_line(np.log(n), np.log(b), sigma)
         laws[key] = dict(beta=float(coef[1]), beta_err=float(np.sqrt(cov[1, 1])),
                          b=float(np.exp(coef[0])), sizes=[int(x) for x in n], cov=cov.tolist())
     return laws
@@ -513,15 +513,16 @@ def report(args):
                                 getattr(args, "target_time", TARGET_TIME))
     laws = bstar_laws(stars_out)
     if laws:
+        target = getattr(args, "target_n", TARGET_N)
         lines.append(f"\n### B*(N) = b N^beta (phi = {PHI:g})\n")
-        lines.append("| reference | threshold | observable | sizes | beta | B* at 512000 |")
+        lines.append(f"| reference | threshold | observable | sizes | beta | B* at {target} |")
         lines.append("|---|---|---|---|---|---|")
         for (ref, threshold, o), fit in sorted(laws.items()):
-            at = np.array([1.0, math.log(TARGET_N)])
+            at = np.array([1.0, math.log(target)])
             factor = math.exp(math.sqrt(at @ np.array(fit["cov"]) @ at))
             lines.append(f"| {ref} | {threshold:.0%} | {o} | {', '.join(map(str, fit['sizes']))} "
                          f"| {fit['beta']:.2f} ± {fit['beta_err']:.2f} | "
-                         f"{fit['b'] * TARGET_N ** fit['beta']:.1g} (x/ {factor:.2g}) |")
+                         f"{fit['b'] * target ** fit['beta']:.1g} (x/ {factor:.2g}) |")
     if getattr(args, "stars", None):
         with open(args.stars, "w") as f:
             json.dump(stars_out, f, indent=1)
