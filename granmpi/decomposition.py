@@ -219,3 +219,41 @@ class Halo:
         np.take(own_values, self.send_index, axis=0, out=send, mode="clip")
         self.comm.Alltoallv([send, *slayout], [recv, *rlayout])
         return recv
+
+    def exchange_many(self, arrays, outs):
+        """The ghost rows of several per-particle arrays in one Alltoallv.
+
+        ``arrays``: (n_own, ...) arrays of one row shape and dtype; ``outs``: for
+        each an array (n_ghost, ...) of that row shape and dtype (e.g. the ghost
+        rows of a local array) that receives its ghosts. One message per
+        neighbour instead of one per array: DPD-VV's step 3 needs the ghosts'
+        displacements and velocities at once."""
+        arrays = [np.asarray(a) for a in arrays]
+        if len(arrays) != len(outs) or not arrays:
+            raise ValueError("exchange_many needs one out per array, and at least one")
+        shape, dtype = arrays[0].shape[1:], arrays[0].dtype
+        for a, out in zip(arrays, outs):
+            if a.shape[1:] != shape or a.dtype != dtype or out.shape != (self.n_ghost,) + shape \
+                    or out.dtype != dtype:
+                raise ValueError(f"exchange_many: every array must be (n_own, {shape}) "
+                                 f"{dtype} and every out ({self.n_ghost}, {shape}) {dtype}")
+        if self.comm.Get_size() == 1:
+            return outs
+        k = len(arrays)
+        key = ("many", k, shape, dtype.char)
+        plan = self._plans.get(key)
+        if plan is None:
+            width = k * int(np.prod(shape, dtype=np.int64))
+            mpitype = MPI._typedict[dtype.char]
+            plan = self._plans[key] = (
+                np.empty((len(self.send_index), k) + shape, dtype=dtype),
+                np.empty((self.n_ghost, k) + shape, dtype=dtype),
+                (self.scounts * width, _displs(self.scounts) * width, mpitype),
+                (self.rcounts * width, _displs(self.rcounts) * width, mpitype))
+        send, recv, slayout, rlayout = plan
+        for j, a in enumerate(arrays):
+            send[:, j] = a[self.send_index]
+        self.comm.Alltoallv([send, *slayout], [recv, *rlayout])
+        for j, out in enumerate(outs):
+            out[...] = recv[:, j]
+        return outs

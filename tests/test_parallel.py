@@ -67,3 +67,14 @@ def test_halo_ghosts_are_every_other_ranks_particle_within_the_cutoff(comm):
         assert len(near) > 0
     with pytest.raises(ValueError, match="C-contiguous"):
         halo.exchange(x_all[lo:hi], out=np.empty((halo.n_ghost + 1, 3)))
+    # several arrays in one message: each out holds its array's ghost rows, as one by one
+    v_all = np.random.default_rng(4).standard_normal((n, 3))
+    local_u, local_v = (np.full((hi - lo + halo.n_ghost, 3), np.nan) for _ in range(2))
+    outs = [local_u[hi - lo:], local_v[hi - lo:]]
+    assert halo.exchange_many([x_all[lo:hi], v_all[lo:hi]], outs) is outs
+    assert np.array_equal(local_u[hi - lo:], x_all[ghosts])
+    assert np.array_equal(local_v[hi - lo:], v_all[ghosts])
+    with pytest.raises(ValueError, match="exchange_many"):
+        halo.exchange_many([x_all[lo:hi], v_all[lo:hi]], outs[:1])
+    with pytest.raises(ValueError, match="exchange_many"):
+        halo.exchange_many([x_all[lo:hi], v_all[lo:hi, :2]], outs)

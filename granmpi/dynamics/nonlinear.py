@@ -135,8 +135,14 @@ class NonlinearIntegrator(Destroyable):
         self.products_per_step = 2 if self.damped else 1  # passes over the pairs
         # the force terms that are zero in this model (not read by the kicks)
         self._zero = (not (self.damped or self.eta_s), self.B == 0.0)
-        self._uf, self._vf = np.zeros(3 * n_own), np.zeros(3 * n_own)
-        self.u_a, self.v_a = self._uf.reshape(-1, 3), self._vf.reshape(-1, 3)
+        # u and v are the first rows of (capacity, 3) buffers whose next rows take the
+        # ghosts, so the passes read own and ghost rows without copying the own ones; a
+        # rebuild with more ghosts than the capacity falls back to separate local arrays
+        halo = Halo(comm, wrap(self.R, p.box), p.box, self.sigma + self.skin)
+        capacity = n_own + (halo.n_ghost + max(64, halo.n_ghost // 2) if halo.n_ghost else 0)
+        self._ubuf, self._vbuf = np.zeros((capacity, 3)), np.zeros((capacity, 3))
+        self.u_a, self.v_a = self._ubuf[:n_own], self._vbuf[:n_own]
+        self._uf, self._vf = self.u_a.reshape(-1), self.v_a.reshape(-1)  # views
         size = (3 * n_own, 3 * self.n_total)
         self.u = PETSc.Vec().createWithArray(self._uf, size=size, comm=comm)
         self.v = PETSc.Vec().createWithArray(self._vf, size=size, comm=comm)
@@ -144,7 +150,7 @@ class NonlinearIntegrator(Destroyable):
         self.rebuilds = 0
         self.step_count = 0
         self._ref_keys = self._reference_keys()
-        self._build()
+        self._build(halo)
         self.energy_R = self._listed_R  # u = 0: the list holds every contact of R
         self._draw(0)
         self._forces(conservative=True)
@@ -156,12 +162,13 @@ class NonlinearIntegrator(Destroyable):
         keys = c[:, 0] * self.n_total + c[:, 1]
         return np.sort(keys)
 
-    def _build(self):
-        """Ghosts and the pair list within sigma + skin of the current positions."""
+    def _build(self, halo=None):
+        """Ghosts and the pair list within sigma + skin of the current positions
+        (``halo``: the Halo of these positions, if made already)."""
         box, n_own = self.packing.box, self.n_own
         x = self.R + self.u_a  # R need not be wrapped: shifts from these, not wrapped ones
         cutoff = self.sigma + self.skin
-        self.halo = Halo(self.comm, wrap(x, box), box, cutoff)
+        self.halo = halo if halo is not None else Halo(self.comm, wrap(x, box), box, cutoff)
         gid_l = np.concatenate([self.gid, self.halo.exchange(self.gid)])
         xl = np.concatenate([x, self.halo.exchange(x)])
         Rl = np.concatenate([self.R, self.halo.exchange(self.R)])
@@ -179,8 +186,11 @@ class NonlinearIntegrator(Destroyable):
         n_local = len(xl)
         if self.comm.Get_size() == 1 and n_local == n_own:  # no ghosts: the state itself
             self.u_l, self.v_l = self.u_a, self.v_a
+        elif n_local <= len(self._ubuf):  # own rows the state, ghosts after them
+            self.u_l, self.v_l = self._ubuf[:n_local], self._vbuf[:n_local]
         else:
             self.u_l, self.v_l = np.zeros((n_local, 3)), np.zeros((n_local, 3))
+        self._own_rows_shared = np.shares_memory(self.u_l, self.u_a)
         # pairs counted on this rank (first partner owned), and the reference contacts among them
         self.counted = a < n_own
         keys = self.gid_a * self.n_total + self.gid_b
@@ -204,11 +214,16 @@ class NonlinearIntegrator(Destroyable):
         n_own = self.n_own
         if self.u_l is self.u_a:
             return  # no ghosts (one rank: pairs take the minimum image)
-        if with_u:
-            self.u_l[:n_own] = self.u_a
+        if not self._own_rows_shared:
+            if with_u:
+                self.u_l[:n_own] = self.u_a
+            if with_v:
+                self.v_l[:n_own] = self.v_a
+        if with_u and with_v:  # one message for both
+            self.halo.exchange_many([self.u_a, self.v_a], [self.u_l[n_own:], self.v_l[n_own:]])
+        elif with_u:
             self.halo.exchange(self.u_a, out=self.u_l[n_own:])
-        if with_v:
-            self.v_l[:n_own] = self.v_a
+        elif with_v:
             self.halo.exchange(self.v_a, out=self.v_l[n_own:])
 
     def _forces(self, conservative):
