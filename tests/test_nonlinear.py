@@ -264,11 +264,17 @@ def _numpy_dpdvv(R, u, v, box, model, dt, B, seed, n_steps, remove_mean, mass=1.
     return u, v
 
 
-@pytest.mark.parametrize("model", MODELS)
-def test_step_for_step_against_an_independent_numpy_integrator(packing, R, model):
+@pytest.mark.parametrize("model,spare", [(m, True) for m in MODELS] + [("normal", False)])
+def test_step_for_step_against_an_independent_numpy_integrator(packing, R, model, spare,
+                                                                monkeypatch):
+    """``spare`` False: no room for ghosts after the own rows, so every build with
+    ghosts (on several ranks) takes the separate local arrays."""
     dt, B, seed, steps = 0.01, 2e-3, 17, 150
     u0, v0 = _random_state(packing.n, 0.01, 0.05, seed=2)
+    if not spare:
+        monkeypatch.setattr(NonlinearIntegrator, "_capacity", staticmethod(lambda n, g: n))
     with NonlinearIntegrator(packing, model, dt, B, seed, **ETA) as integ:
+        shared = integ._own_rows_shared
         _start(integ, packing, u0, v0)
         trail = []
         integ.run(steps, callback=lambda s, u, v: trail.append(s) if s % 50 == 0 else None)
@@ -282,6 +288,7 @@ def test_step_for_step_against_an_independent_numpy_integrator(packing, R, model
     opened, formed = _contact_changes(R, ref_u, packing.box)
     assert opened > 0 and formed > 0, (opened, formed)
     assert rebuilds >= 2 and trail == [50, 100, 150]
+    assert shared == (spare or COMM.Get_size() == 1)
 
 
 # ------------------------------------------------------------------ conservation

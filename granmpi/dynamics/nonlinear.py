@@ -139,7 +139,7 @@ class NonlinearIntegrator(Destroyable):
         # ghosts, so the passes read own and ghost rows without copying the own ones; a
         # rebuild with more ghosts than the capacity falls back to separate local arrays
         halo = Halo(comm, wrap(self.R, p.box), p.box, self.sigma + self.skin)
-        capacity = n_own + (halo.n_ghost + max(64, halo.n_ghost // 2) if halo.n_ghost else 0)
+        capacity = self._capacity(n_own, halo.n_ghost)
         self._ubuf, self._vbuf = np.zeros((capacity, 3)), np.zeros((capacity, 3))
         self.u_a, self.v_a = self._ubuf[:n_own], self._vbuf[:n_own]
         self._uf, self._vf = self.u_a.reshape(-1), self.v_a.reshape(-1)  # views
@@ -156,6 +156,12 @@ class NonlinearIntegrator(Destroyable):
         self._forces(conservative=True)
 
     # -- pairs and ghosts
+
+    @staticmethod
+    def _capacity(n_own, n_ghost):
+        """Rows of the local buffers: the own ones, the first build's ghosts and half as
+        many again (a later build with more ghosts uses separate local arrays)."""
+        return n_own + (n_ghost + max(64, n_ghost // 2) if n_ghost else 0)
 
     def _reference_keys(self):
         c = np.asarray(self.packing.contacts, dtype=np.int64).reshape(-1, 2)
