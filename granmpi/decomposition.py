@@ -187,6 +187,13 @@ class Halo:
         self.send_index, self.scounts = kernels.halo_sends(cid, mine, all_cells, owner, ncell,
                                                            rank, size)
 
+    def _layouts(self, shape, dtype):
+        """The Alltoallv (counts, displacements, type) of rows of ``shape``: send, receive."""
+        width = int(np.prod(shape, dtype=np.int64))
+        mpitype = MPI._typedict[np.dtype(dtype).char]
+        return ((self.scounts * width, _displs(self.scounts) * width, mpitype),
+                (self.rcounts * width, _displs(self.rcounts) * width, mpitype))
+
     def exchange(self, own_values, out=None):
         """Ghost values (n_ghost, ...) of per-particle ``own_values`` (n_own, ...).
 
@@ -207,12 +214,9 @@ class Halo:
         key = (shape, own_values.dtype.char)
         plan = self._plans.get(key)
         if plan is None:
-            width = int(np.prod(shape, dtype=np.int64))
-            mpitype = MPI._typedict[own_values.dtype.char]
             plan = self._plans[key] = (
                 np.empty((len(self.send_index),) + shape, dtype=own_values.dtype),
-                (self.scounts * width, _displs(self.scounts) * width, mpitype),
-                (self.rcounts * width, _displs(self.rcounts) * width, mpitype))
+                *self._layouts(shape, own_values.dtype))
         send, slayout, rlayout = plan
         # (mode "clip": with the default "raise" numpy buffers the output; the indices are
         # this rank's own rows by construction)
@@ -243,13 +247,10 @@ class Halo:
         key = ("many", k, shape, dtype.char)
         plan = self._plans.get(key)
         if plan is None:
-            width = k * int(np.prod(shape, dtype=np.int64))
-            mpitype = MPI._typedict[dtype.char]
             plan = self._plans[key] = (
                 np.empty((len(self.send_index), k) + shape, dtype=dtype),
                 np.empty((self.n_ghost, k) + shape, dtype=dtype),
-                (self.scounts * width, _displs(self.scounts) * width, mpitype),
-                (self.rcounts * width, _displs(self.rcounts) * width, mpitype))
+                *self._layouts((k,) + shape, dtype))
         send, recv, slayout, rlayout = plan
         for j, a in enumerate(arrays):
             send[:, j] = a[self.send_index]
