@@ -150,16 +150,20 @@ def _inputs(name):
         add = rng.normal(size=(n_own, 3))
         return (indptr, q.astype(np.int32), nrm, 1.7, rng.normal(size=len(p)), x[:n_own],
                 x[n_own:], add, True, np.arange(n_own)[1::2], np.full((n_own, 3), np.nan))
-    if name in ("contact_pass", "damping_pass"):
-        u, vv, a, b, c, n_own = _nonlinear_input(rng)
-        fc, fd = np.full((n_own, 3), 7.0), np.full((n_own, 3), 7.0)
-        act, nrm = np.zeros(len(a), np.int64), np.zeros((len(a), 3))
-        if name == "contact_pass":
-            return u, vv, a, b, c, n_own, 1.0, 1.3, 0.4, 0.15, True, True, fc, fd, act, nrm
+    if name == "candidates":
+        u, _, a, b, c, _ = _nonlinear_input(rng)
+        ci, cj = np.full(len(a), -5, np.int32), np.full(len(a), -5, np.int32)
+        return u, a, b, c, 1.0, ci, cj, np.ones((len(a), 3))
+    if name == "contact_geometry":
+        u, _, a, b, c, _ = _nonlinear_input(rng)
+        nd = c + (u[a] - u[b])
+        return a.copy(), b.copy(), nd, len(a) - 3, 1.0, 1.3, np.full(len(a), 7.0)
+    if name == "pair_sum":
+        _, vv, a, b, _, n_own = _nonlinear_input(rng)
         count = len(a) // 2
-        act[:count] = np.sort(rng.choice(len(a), count, replace=False))
-        nrm[:count] = rng.normal(size=(count, 3))
-        return vv, a, b, act, nrm, count, n_own, 0.4, 0.15, True, fd
+        nrm = rng.normal(size=(len(a), 3))
+        return (vv, a, b, nrm, rng.normal(size=len(a)), count, n_own, 0.4, 0.15, True,
+                np.full((n_own, 3), 7.0))
     if name in ("kick_drift", "kick"):
         fc, fd, fr, ub = (rng.normal(size=(50, 3)) for _ in range(4))
         if name == "kick":
@@ -201,6 +205,33 @@ def test_kernel_equals_its_numpy_twin(name):
                      tuple(out_t) if isinstance(out_t, tuple) else out_t, k.bitwise), "result"
     for i, (x, y) in enumerate(zip(arrays_c, arrays_t)):
         assert _same(x, y, k.bitwise), f"array argument {i}"
+
+
+@jit
+@pytest.mark.parametrize("last_touches", [True, False])
+@pytest.mark.parametrize("name", ["candidates", "contact_geometry"])
+def test_compactions_equal_their_twins_whether_or_not_the_last_pair_is_kept(name, last_touches):
+    """The branch-free compactions store every pair at the next free row: the twin
+    reproduces the row after the kept ones in both cases (and with none kept)."""
+    k = KERNELS[name]
+    for none_kept in (False, True):
+        args = list(_inputs(name))
+        sep = 3 if name == "candidates" else 2  # the pairs' separations (c, or nd)
+        if name == "candidates":
+            args[0] = np.zeros_like(args[0])  # u = 0: the separation is c
+        d = args[sep]
+        last = len(d) - 1 if name == "candidates" else args[3] - 1
+        if none_kept:
+            d *= 2.0 / np.linalg.norm(d, axis=1)[:, None]
+        else:
+            d[last] *= (0.9 if last_touches else 1.1) / np.linalg.norm(d[last])
+        runs = []
+        for fn in (k.compiled, k.twin):
+            mine = copy.deepcopy(args)
+            runs.append((fn(*mine), [a for a in mine if isinstance(a, np.ndarray)]))
+        assert runs[0][0] == runs[1][0] == (0 if none_kept else runs[0][0]) >= 0
+        for x, y in zip(runs[0][1], runs[1][1]):
+            assert _same(x, y, True)
 
 
 def test_every_kernel_is_registered_once_with_its_bitwise_flag():

@@ -22,7 +22,7 @@ from granmpi.dynamics import Integrator, MDConfig, NonlinearIntegrator, checkpoi
 from granmpi.errors import InputError
 from granmpi.io import write_packing
 from granmpi.kernels import (ActivePairs, contact_forces, kick, kick_drift, numba_enabled,
-                             numpy_twins)
+                             numpy_twins, recorded_forces)
 from granmpi.log import get_logger
 from granmpi.noise import normal_forces
 from granmpi.operators import contact_hessian, damping_operator, destroying
@@ -111,13 +111,22 @@ def test_forces_and_damping_against_brute_force(packing, R, model):
     assert opened > 10 and formed > 3  # contacts open and close in this state
     with NonlinearIntegrator(packing, model, 0.005, 0.0, 0, **ETA) as integ:
         _start(integ, packing, u, v)
-        fc = gather_rows(COMM, integ.fc)
-        fd = gather_rows(COMM, integ.fd)
+        total = gather_rows(COMM, integ.f_pair + integ.f_drag)  # what the kicks add
+        drag = gather_rows(COMM, integ.f_drag)
+        integ._locals()
+        fc = np.zeros_like(integ.f_pair)  # the contact forces alone: a pass without dashpots
+        contact_forces(integ.u_l, integ.v_l, integ.pairs, integ.n_own, 1.0, 1.0, 0.0, 0.0,
+                       False, fc, ActivePairs(len(integ.a)))
+        fc = gather_rows(COMM, fc)
         change = integ.potential_change()
     ref_c, ref_d, ref_e = _brute(R + u, v, packing.box, model)
     ref_change = ref_e - _brute(R, v, packing.box, model)[2]
     assert np.abs(fc - ref_c).max() < 1e-13 * np.abs(ref_c).max()
-    assert np.abs(fd - ref_d).max() < 1e-13 * np.abs(ref_d).max()
+    assert np.abs(total - (ref_c + ref_d)).max() < 1e-13 * np.abs(ref_c + ref_d).max()
+    assert np.abs(total - ref_c).max() > 1e-3 * np.abs(ref_d).max()  # the dashpots are in
+    c = _coefficients(model)
+    assert np.array_equal(drag, -c["eta_s"] * gather_rows(COMM, integ.v_a)) if c["eta_s"] \
+        else not drag.any()
     assert abs(change - ref_change) < 1e-11 * ref_e
 
 
@@ -156,8 +165,9 @@ def _loops(compiled):
 
 
 def test_contact_passes_compiled_and_twin_record_and_reuse_the_contacts(packing):
-    """Whole passes, compiled and twin bit for bit; the damping-only pass over the recorded
-    pairs equals a full pass (every kernel against its twin: tests/test_kernels.py)."""
+    """Whole passes, compiled and twin bit for bit; the pass over the recorded contacts at
+    new velocities equals a full pass at them (every kernel against its twin:
+    tests/test_kernels.py); the contacts recorded are those with r < sigma."""
     if not numba_enabled():
         pytest.skip("numba not in use")
     u, v = _random_state(packing.n, 0.03, 0.1, seed=9)
@@ -165,31 +175,32 @@ def test_contact_passes_compiled_and_twin_record_and_reuse_the_contacts(packing)
         _start(integ, packing, u, v)
         integ._locals()
         ul, vl = integ.u_l, integ.v_l
-        args = (ul, vl, integ.pairs, integ.n_own, 1.0, 1.3, 0.4, 0.15)
-        for conservative, damped in ((True, True), (True, False), (False, True)):
+        a, b, c = integ.pairs
+        d = c + (ul[a] - ul[b])
+        touching = np.flatnonzero(np.sqrt((d * d).sum(axis=1)) < 1.0)
+        vl2 = vl * 1.7 - 0.01
+        for damped in (True, False):
             out = []
             for jit in (True, False):
-                fc, fd = np.full((integ.n_own, 3), 7.0), np.full((integ.n_own, 3), 7.0)
-                active = ActivePairs(len(integ.a))
+                f = np.full((integ.n_own, 3), 7.0)
+                active = ActivePairs(len(a))
                 with _loops(jit):
-                    contact_forces(*args, conservative, damped, fc, fd, active)
-                out.append((fc, fd, active.index[:active.count].copy()))
-                if not conservative:  # the damping-only pass over the recorded pairs
-                    vl2 = vl * 1.7 - 0.01
-                    fd2 = np.full((integ.n_own, 3), 7.0)
-                    full = ActivePairs(len(integ.a))  # the same from a full pass
-                    fd3 = np.full((integ.n_own, 3), 7.0)
-                    with _loops(jit):
-                        contact_forces(ul, vl2, integ.pairs, integ.n_own, 1.0, 1.3, 0.4, 0.15,
-                                       False, True, fc, fd2, active)
-                        contact_forces(ul, vl2, integ.pairs, integ.n_own, 1.0, 1.3, 0.4, 0.15,
-                                       False, True, np.zeros_like(fc), fd3, full)
-                    assert np.array_equal(fd2, fd3) and np.abs(fd2 - fd).max() > 0
-            assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
-            if damped:  # the pairs in contact are recorded for the damping-only pass
-                assert np.array_equal(out[0][2], out[1][2]) and len(out[0][2]) > 0
-            assert (np.abs(out[0][0]).max() > 0) == conservative
-            assert (np.abs(out[0][1]).max() > 0) == damped
+                    count = contact_forces(ul, vl, integ.pairs, integ.n_own, 1.0, 1.3, 0.4,
+                                           0.15, damped, f, active)
+                    again = np.full_like(f, 7.0)  # new velocities, the recorded contacts
+                    recorded_forces(vl2, integ.n_own, 0.4, 0.15, damped, again, active)
+                    full = np.full_like(f, 7.0)  # the same from a full pass
+                    contact_forces(ul, vl2, integ.pairs, integ.n_own, 1.0, 1.3, 0.4, 0.15,
+                                   damped, full, ActivePairs(len(a)))
+                assert count == active.count == len(touching) > 0
+                assert np.array_equal(active.i[:count], a[touching])
+                assert np.array_equal(active.j[:count], b[touching])
+                assert np.array_equal(again, full)
+                assert (np.abs(again - f).max() > 0) == damped  # v is read only if damped
+                out.append((f, again, active.normal[:count].copy(), active.push[:count].copy()))
+            assert all(np.array_equal(x, y) for x, y in zip(*out))
+        with pytest.raises(ValueError, match="before a full pass"):
+            recorded_forces(vl, integ.n_own, 0.4, 0.15, True, f, ActivePairs(len(a)))
         # each pair's reference separation is R_a - R_b up to whole periods of the box
         a, b, c = integ.pairs
         R = gather_rows(COMM, packing.positions)

@@ -18,6 +18,10 @@
 DPD-VV exactly as the linear integrator, h = dt / (2 m):
 1. v += h (F^C + F^D + F^R); 2. u += dt v; 3. F^C(u), new F^R, F^D(u, v);
 4. v += h (F^C + F^D + F^R); 5. F^D(u, v) again (used by the next step).
+The contacts' F^C and dashpots are one sum over the contacts (``f_pair``: a
+full pass at step 3, a pass over the recorded contacts with their normals at
+step 5, :mod:`granmpi.kernels.nonlinear`), the Stokes drag ``-eta_s v``
+another (``f_drag``); the kicks add f_pair + f_drag + F^R in that order.
 The state is the displacement u = r - R from the inherent structure R (the
 packing) and v, both PETSc Vecs in the layout of the Hessian (particle i at
 rows 3i..3i+2 on the rank that owns it in the packing), so every observer of
@@ -57,7 +61,7 @@ from petsc4py import PETSc
 
 from ..decomposition import Halo, wrap
 from ..errors import InputError, check_integer, check_number
-from ..kernels import ActivePairs, contact_forces, kick, kick_drift, pair_list
+from ..kernels import ActivePairs, contact_forces, kick, kick_drift, pair_list, recorded_forces
 from ..noise import normal_forces
 from ..observables import (CurrentPsi, NonlinearContacts, NonlinearEnergy, Observable,
                            Observers, current_psi)
@@ -133,8 +137,8 @@ class NonlinearIntegrator(Destroyable):
         self._h = self.dt / (2.0 * self.mass)
         self._amplitude = math.sqrt(2.0 * self.B / self.dt)
         self.products_per_step = 2 if self.damped else 1  # passes over the pairs
-        # the force terms that are zero in this model (not read by the kicks)
-        self._zero = (not (self.damped or self.eta_s), self.B == 0.0)
+        # the force terms that are zero in this model (not read by the kicks): drag, noise
+        self._zero = (self.eta_s == 0.0, self.B == 0.0)
         # u and v are the first rows of (capacity, 3) buffers whose next rows take the
         # ghosts, so the passes read own and ghost rows without copying the own ones; a
         # rebuild with more ghosts than the capacity falls back to separate local arrays
@@ -146,14 +150,15 @@ class NonlinearIntegrator(Destroyable):
         size = (3 * n_own, 3 * self.n_total)
         self.u = PETSc.Vec().createWithArray(self._uf, size=size, comm=comm)
         self.v = PETSc.Vec().createWithArray(self._vf, size=size, comm=comm)
-        self.fc, self.fd, self.fr, self._scratch = (np.zeros((n_own, 3)) for _ in range(4))
+        # f_pair: the contacts' forces and dashpots; f_drag: -eta_s v; fr: F^R
+        self.f_pair, self.f_drag, self.fr = (np.zeros((n_own, 3)) for _ in range(3))
         self.rebuilds = 0
         self.step_count = 0
         self._ref_keys = self._reference_keys()
         self._build(halo)
         self.energy_R = self._listed_R  # u = 0: the list holds every contact of R
         self._draw(0)
-        self._forces(conservative=True)
+        self._forces(new_u=True)
 
     # -- pairs and ghosts
 
@@ -232,18 +237,20 @@ class NonlinearIntegrator(Destroyable):
         elif with_v:
             self.halo.exchange(self.v_a, out=self.v_l[n_own:])
 
-    def _forces(self, conservative):
-        """F^C (if ``conservative``) and F^D at the current u, v (collective)."""
-        self._locals(with_u=conservative, with_v=self.damped)
-        if conservative or self.damped:
-            fc = self.fc if conservative else self._scratch
+    def _forces(self, new_u):
+        """F^C and F^D at the current u, v (collective); ``new_u`` False: u has not changed
+        since the last call (DPD-VV's step 5), so the recorded contacts and normals serve
+        and, without pair dashpots, F^C is unchanged."""
+        if new_u:
+            self._locals(with_u=True, with_v=self.damped)
             contact_forces(self.u_l, self.v_l, self.pairs, self.n_own, self.sigma, self.k,
-                           self.eta_n, self.eta_t, conservative, self.damped, fc, self.fd,
-                           self.active)
-        else:
-            self.fd[:] = 0.0
+                           self.eta_n, self.eta_t, self.damped, self.f_pair, self.active)
+        elif self.damped:
+            self._locals(with_u=False, with_v=True)
+            recorded_forces(self.v_l, self.n_own, self.eta_n, self.eta_t, True, self.f_pair,
+                            self.active)
         if self.eta_s:
-            self.fd -= self.eta_s * self.v_a
+            np.multiply(self.v_a, -self.eta_s, out=self.f_drag)
 
     def _draw(self, step):
         if self.B == 0.0:
@@ -258,20 +265,20 @@ class NonlinearIntegrator(Destroyable):
     # -- the step
 
     def _kick(self):
-        kick(self.v_a, self.fc, self.fd, self.fr, self._h, *self._zero)
+        kick(self.v_a, self.f_pair, self.f_drag, self.fr, self._h, *self._zero)
 
     def step(self):
         """One DPD-VV step of eq. 1 (collective)."""
         if self.step_count + 1 >= 2**63:
             raise InputError("the step counter would pass 2**63")
-        top = kick_drift(self.u_a, self.v_a, self.fc, self.fd, self.fr, self._h,  # 1, 2
+        top = kick_drift(self.u_a, self.v_a, self.f_pair, self.f_drag, self.fr, self._h,  # 1, 2
                          self.dt, self.u_built, *self._zero)
         self.step_count += 1
         self._check_and_rebuild(top)
         self._draw(self.step_count)                    # 3
-        self._forces(conservative=True)
+        self._forces(new_u=True)
         self._kick()                                   # 4
-        self._forces(conservative=False)               # 5
+        self._forces(new_u=False)                      # 5
         self.u.stateIncrease()
         self.v.stateIncrease()
 
@@ -374,7 +381,7 @@ class NonlinearIntegrator(Destroyable):
             self.fr[:] = arrays["f_r"].reshape(-1, 3)
         else:
             self._draw(step)
-        self._forces(conservative=True)
+        self._forces(new_u=True)
         self.u.stateIncrease()
         self.v.stateIncrease()
 

@@ -21,7 +21,7 @@ from .forces import THREE_PASS_MAX_PAIRS, pair_forces, pair_scratch, separations
 from .hessian import contact_product
 from .incidence import halo_sends, incidence_csr
 from .noise import box_muller
-from .nonlinear import ActivePairs, contact_forces, kick, kick_drift
+from .nonlinear import ActivePairs, contact_forces, kick, kick_drift, recorded_forces
 from .pairs import image_shifts, pair_list
 from .reductions import column_absmax, scaled_int_sum
 from .registry import KERNELS, Kernel, compiled, kernel, numba_enabled, numpy_twins
@@ -30,5 +30,5 @@ __all__ = ["KERNELS", "Kernel", "kernel", "compiled", "numba_enabled", "numpy_tw
            "pair_list", "image_shifts", "incidence_csr", "halo_sends", "separations",
            "pair_forces", "pair_scratch", "THREE_PASS_MAX_PAIRS", "fire_terms",
            "fire_terms_max", "fire_move", "column_absmax", "scaled_int_sum",
-           "contact_product", "ActivePairs", "contact_forces", "kick", "kick_drift",
-           "box_muller"]
+           "contact_product", "ActivePairs", "contact_forces", "recorded_forces", "kick",
+           "kick_drift", "box_muller"]
