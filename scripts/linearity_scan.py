@@ -338,7 +338,9 @@ def hop_laws(points, n_target, t_target):
     r = A exp(-E / B) (hops over barriers E in units of B), and a power law,
     r = c B^alpha. For each, ``B_linear``: the B below which a packing of ``n_target``
     particles expects fewer than one hop in a run of ``t_target`` time units,
-    n_target t_target r(B) = 1. None for fewer than two points."""
+    n_target t_target r(B) = 1. None for fewer than two points, or when the fitted rate
+    does not grow with B (E <= 0 or alpha <= 0: the hops are not activated by the noise
+    over the B given, and no law extrapolates them)."""
     pts = [(B, r, e) for B, r, e in points if r > 0]
     if len({B for B, _, _ in pts}) < 2:
         return None
@@ -357,6 +359,8 @@ def hop_laws(points, n_target, t_target):
     ln_b = -(exposure + c) / alpha
     power = dict(c=math.exp(c), alpha=alpha, B_linear=math.exp(ln_b),
                  ln_err=spread(np.array([-1.0 / alpha, -ln_b / alpha]), cov))
+    if not (E > 0 and alpha > 0):
+        return None
     return dict(activated=act, power=power, points=len(pts))
 
 
@@ -398,7 +402,11 @@ def _law_lines(by_b, hops, n_target, t_target):
         (left if h[0] * interval >= SATURATED else points).append((B, h[0], h[1]))
     laws = hop_laws(points, n_target, t_target)
     if laws is None:
-        return []
+        if len({B for B, r, _ in points if r > 0}) < 2:
+            return []
+        used = ", ".join(f"{B:.0e}: {r:.2g}" for B, r, _ in sorted(points))
+        return [f"\nHop rates (B: rate) {used}: they do not grow with B, so no hop-rate "
+                "law is fitted (the hops are not activated by the noise over these B)."]
     act, power = laws["activated"], laws["power"]
     used = ", ".join(f"{B:.0e}" for B, _, _ in points)
     out = ", ".join(f"{B:.0e}" for B, _, _ in left) or "none"

@@ -247,6 +247,9 @@ def test_hop_laws_recover_an_exact_law_and_its_linear_B():
     assert 0 < tighter["ln_err"] == pytest.approx(power["ln_err"] / 2, rel=1e-8)
     # fewer than two points with hops: no law
     assert scan.hop_laws(points[:1], 512000, 1e4) is None
+    # rates that fall as B grows (E < 0, alpha < 0): no law either
+    falling = [(B, c * B**-2.0, 0.1 * c * B**-2.0) for B in Bs]
+    assert scan.hop_laws(falling, 512000, 1e4) is None
 
 
 def test_bstar_power_law_over_sizes_weights_by_the_scan_resolution():
