@@ -63,7 +63,7 @@ n32000)   # 2 packings, one noise seed, the B around B*(8000)
             --B ${BS:-1e-10 3e-10 1e-9 3e-9 1e-8 3e-8 1e-7 3e-7 1e-6} -o "$OUT/n32000_s$s.json"
     done ;;
 n128000)  # 1 packing, one noise seed, the B around B*(32000) (at or below 1e-8)
-    # about 13 core-hours: RANKS=16 or more on a cluster (docs/hops.md)
+    # about 11 core-hours with the modes: RANKS=16 or more on a cluster (docs/hops.md)
     # shellcheck disable=SC2086
     $RUN -n 128000 --seed "${SEEDS:-1}" --model normal --dt 0.1 --quench-every "$QUENCH" \
         --noise-seeds ${NOISE%% *} --nev 300 --steps 20000 --sample-every 10 --sv-every 200 \
