@@ -21,6 +21,7 @@ The integrator is :class:`granmpi.dynamics.NonlinearIntegrator`.
 
 import numpy as np
 
+from .forces import add_pair
 from .registry import compiled, kernel
 
 __all__ = ["ActivePairs", "contact_forces", "recorded_forces", "kick", "kick_drift"]
@@ -165,14 +166,7 @@ def _pair_sum(v, i, j, normal, push, count, n_own, eta_n, eta_t, damped, out):
                 w2 = w2 - eta_t * (e2 - n2 * t)
         else:
             w0, w1, w2 = n0 * s, n1 * s, n2 * s
-        if a < n_own:
-            out[a, 0] += w0
-            out[a, 1] += w1
-            out[a, 2] += w2
-        if b < n_own:
-            out[b, 0] -= w0
-            out[b, 1] -= w1
-            out[b, 2] -= w2
+        add_pair(out, a, b, n_own, w0, w1, w2)
 
 
 def contact_forces(u, v, pairs, n_own, sigma, k, eta_n, eta_t, damped, out, active):
